@@ -1,0 +1,1 @@
+"""ccrig_data: simulated environments, random-interaction collection, LeRobot v3 dataset I/O and storage."""

@@ -1,0 +1,35 @@
+"""The goal API every ccrig environment offers (and that a user's own env must offer to plug in).
+
+A goal-reaching env is a gymnasium env whose
+
+- observation is a dict with `image` (H x W x 3 uint8), `state` (float32 true state),
+  `achieved_goal` and `desired_goal` (float32, in goal space, a slice of the state);
+- `reset(seed=...)` draws a new context (object colour, walls, ...) and is deterministic per seed;
+- `info` (from reset and step) carries `context` (a dict of float32 arrays, the per-episode
+  descriptors that are stored in the dataset as `context.<name>`) and the true-state metrics
+  named by `metric_names` (distances, `success`), measured against the current desired goal;
+- `sample_goal()` draws a goal state (np.float32, goal space);
+- `set_goal(goal)` makes it the desired goal (metrics are measured against it);
+- `render_goal(goal)` renders the scene at that goal with the current episode's context,
+  without changing the current state.
+
+Evaluation and finetuning use only this protocol, so a real-robot env that implements it works.
+"""
+
+from __future__ import annotations
+
+from typing import Protocol, runtime_checkable
+
+import numpy as np
+
+
+@runtime_checkable
+class GoalEnv(Protocol):
+    metric_names: tuple[str, ...]
+    context_names: tuple[str, ...]
+
+    def sample_goal(self) -> np.ndarray: ...
+
+    def set_goal(self, goal: np.ndarray) -> None: ...
+
+    def render_goal(self, goal: np.ndarray) -> np.ndarray: ...

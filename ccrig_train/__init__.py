@@ -1,0 +1,1 @@
+"""ccrig_train: CC-VAE / VAE models and training, goal-conditioned TD3, evaluation."""

@@ -1,0 +1,1 @@
+"""The `ccrig` command-line interface (typer)."""

@@ -1,0 +1,12 @@
+"""Entry point of the `ccrig` console script: importing the command modules registers them."""
+
+from cli import data  # noqa: F401  (collect, info)
+from cli.app import app
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()
