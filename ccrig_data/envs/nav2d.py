@@ -1,0 +1,206 @@
+"""Multi-colour 2D point navigation: a ball of random colour moves among one of 15 wall layouts.
+
+A re-implementation of multiworld's image point-mass env as the CC-RIG experiments configured it
+(original-settings.md, "Environments"): pure numpy physics and OpenCV drawing, so it is fast.
+"""
+
+from __future__ import annotations
+
+import itertools
+from typing import Any
+
+import cv2
+import gymnasium as gym
+import numpy as np
+
+BOUND = 4.0
+BALL_RADIUS = 1.2
+VIEW_BOUND = 5.2
+WALL_HALF_SIZE = 1.5
+WALL_HALF_THICKNESS = 0.05
+SUCCESS_THRESHOLD = 0.6
+WALL_NAMES = ("right", "left", "bottom", "top")
+# Config id -> walls present: all subsets of WALL_NAMES of size 0..3, by size, then in
+# itertools.combinations order: 0 = none, 1..4 = one wall, 5..10 = two walls, 11..14 = three.
+WALL_CONFIGS: tuple[tuple[str, ...], ...] = tuple(
+    combo for size in range(4) for combo in itertools.combinations(WALL_NAMES, size)
+)
+# Each wall as a segment (x0, y0, x1, y1) on the central square.
+_H = WALL_HALF_SIZE
+WALL_SEGMENTS = {
+    "right": (_H, -_H, _H, _H),
+    "left": (-_H, -_H, -_H, _H),
+    "bottom": (-_H, -_H, _H, -_H),
+    "top": (-_H, _H, _H, _H),
+}
+# Fractional bits of the ball's pixel coordinates: small moves still change the image smoothly.
+_SHIFT = 4
+
+
+def _padded_box(wall: str) -> np.ndarray:
+    """The region the ball's centre may not enter: the thin wall box grown by the ball radius."""
+    x0, y0, x1, y1 = WALL_SEGMENTS[wall]
+    pad = WALL_HALF_THICKNESS + BALL_RADIUS
+    return np.array(
+        [[min(x0, x1) - pad, min(y0, y1) - pad], [max(x0, x1) + pad, max(y0, y1) + pad]]
+    )
+
+
+class MultiColorNav2DEnv(gym.Env):
+    """Navigate a random-colour ball to a goal position; the context is colour and wall layout."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    metric_names = ("distance", "success")
+    context_names = ("color", "walls")
+    state_names = ["x", "y"]
+    robot_type = "ccrig_point_robot"
+    fps = 10
+
+    def __init__(
+        self, image_size: int = 48, horizon: int = 20, render_mode: str | None = None
+    ) -> None:
+        self.image_size = image_size
+        self.horizon = horizon
+        self.render_mode = render_mode
+        space = gym.spaces.Box(-BOUND, BOUND, (2,), np.float32)
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.observation_space = gym.spaces.Dict(
+            {
+                "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
+                "state": space,
+                "achieved_goal": space,
+                "desired_goal": space,
+            }
+        )
+        self._pos = np.zeros(2)
+        self._goal = np.zeros(2, np.float32)
+        self._color = np.zeros(3, np.float32)
+        self._config = 0
+        self._boxes: list[np.ndarray] = []
+        self._background = np.full((image_size, image_size, 3), 255, np.uint8)
+        self._steps = 0
+        self._image = self._background
+
+    # --- gymnasium API -------------------------------------------------------------------
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+        super().reset(seed=seed)
+        self._color = self.np_random.uniform(0.0, 1.0, 3).astype(np.float32)
+        self._config = int(self.np_random.integers(len(WALL_CONFIGS)))
+        walls = WALL_CONFIGS[self._config]
+        self._boxes = [_padded_box(w) for w in walls]
+        self._background = self._draw_walls(walls)
+        self._pos = self._free_position()
+        self._goal = self.sample_goal()
+        self._steps = 0
+        obs = self._observe()
+        return obs, self._info()
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        delta = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
+        self._pos = self._move(self._pos, delta)
+        self._steps += 1
+        obs = self._observe()
+        info = self._info()
+        truncated = self._steps >= self.horizon
+        return obs, -info["distance"], False, truncated, info
+
+    def render(self) -> np.ndarray:
+        return self._image.copy()
+
+    # --- goal API (ccrig_data.envs.protocol.GoalEnv) -------------------------------------
+    def sample_goal(self) -> np.ndarray:
+        return self._free_position().astype(np.float32)
+
+    def set_goal(self, goal: np.ndarray) -> None:
+        self._goal = np.asarray(goal, np.float32).reshape(2).copy()
+
+    def render_goal(self, goal: np.ndarray) -> np.ndarray:
+        return self._draw(np.asarray(goal, np.float64).reshape(2))
+
+    # --- internals ------------------------------------------------------------------------
+    def _inside_wall(self, pos: np.ndarray) -> bool:
+        return any(bool(np.all((box[0] < pos) & (pos < box[1]))) for box in self._boxes)
+
+    def _free_position(self) -> np.ndarray:
+        pos = self.np_random.uniform(-BOUND, BOUND, 2)
+        while self._inside_wall(pos):
+            pos = self.np_random.uniform(-BOUND, BOUND, 2)
+        return pos
+
+    def _move(self, pos: np.ndarray, delta: np.ndarray) -> np.ndarray:
+        """Move one axis at a time, stopping at the first padded wall box the move would enter.
+
+        Per-axis handling lets the ball slide along a wall (as multiworld's point mass does).
+        The ball is never strictly inside a box, so the stopping point is the box's near face.
+        """
+        pos = pos.copy()
+        for axis in (0, 1):
+            other = 1 - axis
+            start = pos[axis]
+            end = float(np.clip(start + delta[axis], -BOUND, BOUND))
+            for lo, hi in self._boxes:
+                if not lo[other] < pos[other] < hi[other]:
+                    continue
+                if start <= lo[axis] < end:
+                    end = lo[axis]
+                elif end < hi[axis] <= start:
+                    end = hi[axis]
+            pos[axis] = end
+        return pos
+
+    def _to_pixels(self, xy: np.ndarray, scale: float) -> tuple[float, float]:
+        """World (y up, +-VIEW_BOUND) to image coordinates (row down) at `scale` pixels/unit."""
+        return (xy[0] + VIEW_BOUND) * scale, (VIEW_BOUND - xy[1]) * scale
+
+    def _draw_walls(self, walls: tuple[str, ...]) -> np.ndarray:
+        image = np.full((self.image_size, self.image_size, 3), 255, np.uint8)
+        scale = self.image_size / (2 * VIEW_BOUND)
+        thickness = max(1, round(self.image_size / 48))
+        for wall in walls:
+            x0, y0, x1, y1 = WALL_SEGMENTS[wall]
+            p0 = self._to_pixels(np.array([x0, y0]), scale)
+            p1 = self._to_pixels(np.array([x1, y1]), scale)
+            cv2.line(
+                image,
+                (round(p0[0]), round(p0[1])),
+                (round(p1[0]), round(p1[1])),
+                (0, 0, 0),
+                thickness,
+            )
+        return image
+
+    def _draw(self, pos: np.ndarray) -> np.ndarray:
+        """Draw the ball at `pos` over the walls, anti-aliased at sub-pixel precision."""
+        scale = self.image_size / (2 * VIEW_BOUND)
+        cx, cy = self._to_pixels(pos, scale)
+        f = 2**_SHIFT
+        image = self._background.copy()
+        color = tuple(float(c) for c in self._color * 255.0)
+        centre = (round(cx * f), round(cy * f))
+        cv2.circle(image, centre, round(BALL_RADIUS * scale * f), color, -1, cv2.LINE_AA, _SHIFT)
+        return image
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        state = self._pos.astype(np.float32)
+        self._image = self._draw(self._pos)
+        return {
+            "image": self._image,
+            "state": state,
+            "achieved_goal": state.copy(),
+            "desired_goal": self._goal.copy(),
+        }
+
+    def _info(self) -> dict[str, Any]:
+        distance = float(np.linalg.norm(self._pos.astype(np.float32) - self._goal))
+        return {
+            "context": {
+                "color": self._color.copy(),
+                "walls": np.array([self._config], np.float32),
+            },
+            "distance": distance,
+            "success": float(distance < SUCCESS_THRESHOLD),
+        }
