@@ -1,0 +1,194 @@
+"""`ccrig collect`: random-interaction episodes (uniform + OU noise) written as a LeRobot dataset.
+
+Episode i is generated from `SeedSequence([seed, i])` alone, so a collection that was killed
+and resumed equals an uninterrupted one. Episodes are stepped and rendered in `workers`
+processes; the parent is the single writer (`DatasetAppender`), which keeps the dataset
+readable at every moment.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import multiprocessing as mp
+import os
+import shutil
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ccrig_data.errors import CcrigError
+
+COLLECT_CONFIG = "meta/ccrig_collect.json"
+
+
+@dataclass
+class CollectConfig:
+    env: str = "pusher"
+    episodes: int = 100
+    horizon: int | None = None  # None: the env's default (pusher 100, nav2d 20)
+    out: str = "datasets/pusher"
+    seed: int = 0
+    workers: int = 0  # 0: one per CPU core
+    image_size: int = 48
+    ou_theta: float = 0.15
+    ou_sigma: float = 0.3
+    flush_episodes: int = 10
+    flush_seconds: float = 30.0
+
+    def validate(self) -> None:
+        from ccrig_data.envs import ENV_IDS
+
+        if self.env not in ENV_IDS:
+            raise CcrigError(f"unknown env {self.env!r}; choose one of {', '.join(ENV_IDS)}")
+        for name in ("episodes", "image_size", "flush_episodes"):
+            if getattr(self, name) <= 0:
+                raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+        if self.horizon is not None and self.horizon < 2:
+            raise CcrigError(f"--horizon must be at least 2 (one transition), got {self.horizon}")
+        if self.workers < 0:
+            raise CcrigError(f"--workers must be >= 0 (0 = one per core), got {self.workers}")
+
+    def identity(self) -> dict:
+        """The settings that must match for --resume to continue the same collection."""
+        keys = ("env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma")
+        return {k: getattr(self, k) for k in keys}
+
+
+class OUNoisePolicy:
+    """Uniform random action plus Ornstein-Uhlenbeck noise, clipped to the box (as rlkit's OU)."""
+
+    def __init__(self, low: np.ndarray, high: np.ndarray, theta: float, sigma: float,
+                 rng: np.random.Generator) -> None:
+        self.low, self.high, self.theta, self.sigma, self.rng = low, high, theta, sigma, rng
+        self.state = np.zeros_like(low)
+
+    def __call__(self) -> np.ndarray:
+        self.state = self.state + self.theta * -self.state + self.sigma * self.rng.standard_normal(
+            self.state.shape
+        )
+        action = self.rng.uniform(self.low, self.high) + self.state
+        return np.clip(action, self.low, self.high).astype(np.float32)
+
+
+def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, np.ndarray]:
+    """One episode of frames: observation t and the action taken at t (lerobot's convention)."""
+    env_seed, policy_seed = np.random.SeedSequence([config.seed, index]).generate_state(2)
+    space = env.action_space
+    policy = OUNoisePolicy(space.low, space.high, config.ou_theta, config.ou_sigma,
+                           np.random.default_rng(policy_seed))
+    obs, info = env.reset(seed=int(env_seed))
+    horizon = env.unwrapped.horizon
+    frames: dict[str, list] = {"observation.image": [], "observation.state": [], "action": []}
+    for _ in range(horizon):
+        action = policy()
+        frames["observation.image"].append(obs["image"])
+        frames["observation.state"].append(obs["state"])
+        frames["action"].append(action)
+        obs, _, _, _, _ = env.step(action)
+    episode = {k: np.stack(v) for k, v in frames.items()}
+    for name, value in info["context"].items():
+        episode["context." + name] = np.repeat(np.asarray(value, np.float32)[None], horizon, axis=0)
+    return episode
+
+
+_worker_env = None
+_worker_config: CollectConfig | None = None
+
+
+def _make_env(config: CollectConfig):
+    from ccrig_data.envs import make_env
+
+    kwargs = {"image_size": config.image_size}
+    if config.horizon is not None:
+        kwargs["horizon"] = config.horizon
+    return make_env(config.env, **kwargs)
+
+
+def _init_worker(config: CollectConfig) -> None:
+    global _worker_env, _worker_config
+    _worker_config = config
+    _worker_env = _make_env(config)
+
+
+def _worker_rollout(index: int) -> dict[str, np.ndarray]:
+    return rollout_random_episode(_worker_env, index, _worker_config)
+
+
+def _episodes(config: CollectConfig, start: int, workers: int) -> Iterator[dict[str, np.ndarray]]:
+    """Episodes start..N-1 in order, from `workers` processes (in-process when 1)."""
+    indices = range(start, config.episodes)
+    if workers == 1:
+        env = _make_env(config)
+        try:
+            for i in indices:
+                yield rollout_random_episode(env, i, config)
+        finally:
+            env.close()
+        return
+    ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
+    with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
+        yield from pool.imap(_worker_rollout, indices, chunksize=1)
+
+
+def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
+    """Check the output path and return the number of episodes already collected."""
+    from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
+    from ccrig_data.io import read_json
+
+    root = Path(config.out)
+    if not root.exists():
+        return 0
+    if resume:
+        if not (root / COLLECT_CONFIG).is_file():
+            raise CcrigError(f"{root} was not written by `ccrig collect`; cannot --resume it")
+        recover(root)
+        check_version(root)
+        stored = read_json(root / COLLECT_CONFIG)
+        mine = config.identity()
+        diff = {k: (stored.get(k), v) for k, v in mine.items() if stored.get(k) != v}
+        if diff:
+            detail = ", ".join(f"{k}: stored {a!r} vs given {b!r}" for k, (a, b) in diff.items())
+            raise CcrigError(f"--resume with different settings ({detail}); use the stored ones")
+        return read_json(root / "meta/info.json")["total_episodes"]
+    if overwrite:
+        if not is_lerobot_dataset(root) and any(root.iterdir()):
+            raise CcrigError(f"refusing to --overwrite {root}: it is not a LeRobot dataset")
+        shutil.rmtree(root)
+        return 0
+    if root.is_dir() and not any(root.iterdir()):
+        root.rmdir()
+        return 0
+    raise CcrigError(f"{root} already exists; pass --resume to continue it or --overwrite to replace it")
+
+
+def collect(config: CollectConfig, resume: bool = False, overwrite: bool = False,
+            progress: bool = True) -> Path:
+    """Collect `config.episodes` random episodes into `config.out`; returns the dataset root."""
+    from tqdm import tqdm
+
+    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender, dataset_features
+
+    config.validate()
+    probe = _make_env(config)
+    features = dataset_features(probe.unwrapped)
+    robot_type = probe.unwrapped.robot_type
+    config = dataclasses.replace(config, horizon=probe.unwrapped.horizon)
+    probe.close()
+    start = _prepare_out(config, resume, overwrite)
+    root = Path(config.out)
+    if start >= config.episodes:
+        return root
+    workers = min(config.workers or os.cpu_count() or 1, config.episodes - start)
+    bar = tqdm(total=config.episodes * config.horizon, initial=start * config.horizon,
+               unit="frame", desc=f"collect {config.env}", disable=not progress,
+               dynamic_ncols=True)
+    with DatasetAppender(root, features, robot_type, flush_episodes=config.flush_episodes,
+                         flush_seconds=config.flush_seconds,
+                         metadata={COLLECT_CONFIG: dataclasses.asdict(config)}) as appender:
+        for episode in _episodes(config, start, workers):
+            appender.add_episode(episode, RANDOM_TASK)
+            bar.update(config.horizon)
+    bar.close()
+    return root

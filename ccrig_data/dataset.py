@@ -1,0 +1,318 @@
+"""LeRobot v3.0 datasets: the feature schema, crash-safe appending, opening and bulk column reads.
+
+Appending goes through lerobot's own `LeRobotDataset` (`create` / `resume` / `add_frame` /
+`save_episode` / `finalize`), but never into the user's dataset directly: lerobot keeps parquet
+writers open until `finalize()`, so a kill -9 would leave footer-less files that make the whole
+dataset unreadable. Instead `DatasetAppender` writes into a staging copy next to the dataset
+(parquet files hard-linked, small metadata files copied), finalizes it every few episodes and
+then *commits*: the new complete files are moved into the dataset, `meta/info.json` last, under
+a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forward by
+`recover()`. At any moment the dataset directory is a finalized dataset that lerobot opens.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import shutil
+import time
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json, write_json
+
+# lerobot logs a long torchcodec traceback at import when FFmpeg libs are absent; image
+# datasets never decode video, so keep that out of users' terminals.
+logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
+
+import datasets  # noqa: E402
+import lerobot.datasets.dataset_writer as _lerobot_writer  # noqa: E402
+from datasets.table import embed_table_storage  # noqa: E402
+from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+datasets.disable_progress_bars()
+
+FPS = 10
+IMAGE_KEY = "observation.image"
+STATE_KEY = "observation.state"
+ACTION_KEY = "action"
+CONTEXT_PREFIX = "context."
+RANDOM_TASK = "random interaction"
+POLICY_TASK = "policy rollout"
+CODEBASE_VERSION = "v3.0"
+COMMIT_JOURNAL = "meta/ccrig_commit.json"
+
+
+def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
+    """lerobot's `embed_images` with `batched=True`: identical bytes, ~20x less per-row overhead.
+
+    lerobot 0.6.1 maps `embed_table_storage` one row at a time, which costs ~1.7 ms per frame and
+    dominated collection time; the batched map produces the same table (tests/test_dataset.py).
+    """
+    fmt = dataset.format
+    dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=1000)
+    return dataset.with_format(**fmt)
+
+
+_lerobot_writer.embed_images = _embed_images_batched
+
+
+def dataset_features(env: Any) -> dict[str, dict]:
+    """The LeRobot feature schema of a ccrig goal env's random-interaction data."""
+    h, w, c = env.observation_space["image"].shape
+    features: dict[str, dict] = {
+        IMAGE_KEY: {"dtype": "image", "shape": (h, w, c), "names": ["height", "width", "channels"]},
+        STATE_KEY: {
+            "dtype": "float32",
+            "shape": env.observation_space["state"].shape,
+            "names": list(env.state_names),
+        },
+        ACTION_KEY: {
+            "dtype": "float32",
+            "shape": env.action_space.shape,
+            "names": [f"a{i}" for i in range(env.action_space.shape[0])],
+        },
+    }
+    _, info = env.reset(seed=0)
+    for name in env.context_names:
+        value = np.asarray(info["context"][name], dtype=np.float32)
+        features[CONTEXT_PREFIX + name] = {"dtype": "float32", "shape": value.shape, "names": None}
+    return features
+
+
+def is_lerobot_dataset(root: Path) -> bool:
+    return (Path(root) / "meta" / "info.json").is_file()
+
+
+def check_version(root: Path) -> dict:
+    """Read `meta/info.json` and refuse anything but LeRobot v3.0, saying how to convert."""
+    info_path = Path(root) / "meta" / "info.json"
+    if not info_path.is_file():
+        raise CcrigError(f"{root} is not a LeRobot dataset (no meta/info.json)")
+    info = read_json(info_path)
+    version = info.get("codebase_version")
+    if version != CODEBASE_VERSION:
+        raise CcrigError(
+            f"{root} is a LeRobot {version} dataset; ccrig reads {CODEBASE_VERSION}. Convert it with "
+            "`python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id=<id>` (lerobot docs)"
+        )
+    return info
+
+
+def recover(root: Path) -> None:
+    """Finish a commit that a crash interrupted (roll forward from the staging copy)."""
+    root = Path(root)
+    journal_path = root / COMMIT_JOURNAL
+    if not journal_path.is_file():
+        return
+    journal = read_json(journal_path)
+    staging = Path(journal["staging"])
+    for rel in journal["files"]:
+        src = staging / rel
+        if src.exists():
+            (root / rel).parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, root / rel)
+    journal_path.unlink()
+
+
+def resolve_root(path_or_repo_id: str | Path) -> Path:
+    """A local dataset directory, or a repo id in lerobot's cache (`HF_LEROBOT_HOME`)."""
+    candidate = Path(path_or_repo_id).expanduser()
+    if is_lerobot_dataset(candidate):
+        return candidate
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
+    cached = Path(HF_LEROBOT_HOME) / str(path_or_repo_id)
+    if is_lerobot_dataset(cached):
+        return cached
+    raise CcrigError(
+        f"no LeRobot dataset at {path_or_repo_id!r} (looked for meta/info.json there and in "
+        f"{HF_LEROBOT_HOME}); pass a dataset directory, or `ccrig pull` it first"
+    )
+
+
+def repo_id_for(root: Path) -> str:
+    return f"local/{Path(root).resolve().name}"
+
+
+def open_dataset(path_or_repo_id: str | Path, **kwargs: Any) -> LeRobotDataset:
+    """Open a v3.0 dataset for reading with lerobot, finishing an interrupted commit first."""
+    root = resolve_root(path_or_repo_id)
+    recover(root)
+    check_version(root)
+    return LeRobotDataset(repo_id_for(root), root=root, **kwargs)
+
+
+def data_files(root: Path) -> list[Path]:
+    """The dataset's data parquet files in frame order (lerobot's own order)."""
+    files = sorted((Path(root) / "data").glob("*/*.parquet"))
+    if not files:
+        raise CcrigError(f"{root} has no data parquet files; is the dataset empty?")
+    return files
+
+
+def read_columns(root: Path, columns: Iterable[str]) -> dict[str, np.ndarray]:
+    """Read non-image columns of every frame in bulk (pyarrow, no per-sample decoding)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    columns = list(columns)
+    parts: dict[str, list[np.ndarray]] = {c: [] for c in columns}
+    for path in data_files(root):
+        table = pq.read_table(path, columns=columns)
+        for c in columns:
+            col = table.column(c).combine_chunks()
+            if pa.types.is_fixed_size_list(col.type):  # vector features
+                values = col.flatten().to_numpy().reshape(len(col), col.type.list_size)
+            else:
+                values = col.to_numpy(zero_copy_only=False)
+            parts[c].append(values)
+    return {c: np.concatenate(v) for c, v in parts.items()}
+
+
+def _staging_dir(root: Path) -> Path:
+    return root.parent / f".{root.name}.ccrig-staging"
+
+
+def _link_or_copy_tree(src: Path, dst: Path) -> None:
+    """Hard-link parquet payloads (never rewritten by lerobot) and copy the small metadata files
+    that lerobot rewrites in place (info.json) so the original is never touched."""
+    for dirpath, _, filenames in os.walk(src):
+        rel_dir = Path(dirpath).relative_to(src)
+        if rel_dir.parts[:1] in (("images",),):
+            continue
+        (dst / rel_dir).mkdir(parents=True, exist_ok=True)
+        for name in filenames:
+            s, d = Path(dirpath) / name, dst / rel_dir / name
+            if rel_dir.parts[:1] == ("data",) or rel_dir.parts[:2] == ("meta", "episodes"):
+                try:
+                    os.link(s, d)
+                    continue
+                except OSError:
+                    pass
+            shutil.copy2(s, d)
+
+
+class DatasetAppender:
+    """Append episodes to a LeRobot v3 dataset so that a crash loses only uncommitted episodes.
+
+    Use as a context manager; `add_episode` writes through lerobot into the staging copy and
+    commits every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first.
+    `metadata` maps a relative path to a JSON object written into a newly created dataset
+    (e.g. the collection config).
+    """
+
+    def __init__(
+        self,
+        root: Path,
+        features: dict[str, dict] | None = None,
+        robot_type: str | None = None,
+        fps: int = FPS,
+        flush_episodes: int = 10,
+        flush_seconds: float = 30.0,
+        metadata: dict[str, Any] | None = None,
+    ) -> None:
+        self.root = Path(root)
+        self.staging = _staging_dir(self.root)
+        self.features = features
+        self.robot_type = robot_type
+        self.fps = fps
+        self.flush_episodes = flush_episodes
+        self.flush_seconds = flush_seconds
+        self.metadata = metadata or {}
+        self._writer: LeRobotDataset | None = None
+        self._pending = 0
+        self._last_flush = time.monotonic()
+        if self.root.exists():
+            recover(self.root)
+            check_version(self.root)
+        elif features is None:
+            raise CcrigError(f"{self.root} does not exist and no features were given to create it")
+
+    @property
+    def num_episodes(self) -> int:
+        """Committed episodes plus those waiting for the next commit."""
+        committed = read_json(self.root / "meta/info.json")["total_episodes"] if self.root.exists() else 0
+        return committed + self._pending
+
+    def __enter__(self) -> DatasetAppender:
+        return self
+
+    def __exit__(self, exc_type: Any, exc: Any, tb: Any) -> None:
+        try:
+            self.flush()  # episodes saved before an error or Ctrl-C are complete: keep them
+        finally:
+            self._close()
+
+    def _open_writer(self) -> LeRobotDataset:
+        if self.staging.exists():
+            shutil.rmtree(self.staging)
+        repo_id = repo_id_for(self.root)
+        if not self.root.exists():
+            writer = LeRobotDataset.create(
+                repo_id, self.fps, self.features, root=self.staging,
+                robot_type=self.robot_type, use_videos=False,
+            )
+            for rel, obj in self.metadata.items():
+                write_json(self.staging / rel, obj)
+            return writer
+        _link_or_copy_tree(self.root, self.staging)
+        return LeRobotDataset.resume(repo_id, root=self.staging)
+
+    def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
+        """Write one episode: `frames` maps feature name -> array with one row per frame."""
+        if self._writer is None:
+            self._writer = self._open_writer()
+        length = len(next(iter(frames.values())))
+        for i in range(length):
+            frame = {key: value[i] for key, value in frames.items()}
+            frame["task"] = task
+            self._writer.add_frame(frame)
+        self._writer.save_episode()
+        self._pending += 1
+        if (
+            self._pending >= self.flush_episodes
+            or time.monotonic() - self._last_flush >= self.flush_seconds
+        ):
+            self.flush()
+
+    def flush(self) -> None:
+        """Finalize the staging copy and move its new files into the dataset."""
+        if self._writer is None or self._pending == 0:
+            return
+        self._writer.finalize()
+        self._writer = None
+        if not self.root.exists():
+            os.replace(self.staging, self.root)  # first commit: the whole directory at once
+        else:
+            self._commit()
+        self._pending = 0
+        self._last_flush = time.monotonic()
+
+    def _commit(self) -> None:
+        changed = []
+        for dirpath, _, filenames in os.walk(self.staging):
+            rel_dir = Path(dirpath).relative_to(self.staging)
+            if rel_dir.parts[:1] == ("images",):
+                continue
+            for name in filenames:
+                rel = rel_dir / name
+                target = self.root / rel
+                if not target.exists() or not os.path.samefile(self.staging / rel, target):
+                    changed.append(str(rel))
+        # parquet payloads first, info.json (the episode count readers trust) last
+        changed.sort(key=lambda r: (r == "meta/info.json", not r.startswith("data/"), r))
+        write_json(self.root / COMMIT_JOURNAL, {"staging": str(self.staging), "files": changed})
+        recover(self.root)
+        shutil.rmtree(self.staging)
+
+    def _close(self) -> None:
+        if self._writer is not None:
+            self._writer.finalize()
+            self._writer = None
+        if self.staging.exists():
+            shutil.rmtree(self.staging)

@@ -1,0 +1,78 @@
+"""`ccrig info`: a summary of any LeRobot v3 dataset, read from its metadata and columns only."""
+
+from __future__ import annotations
+
+from collections import Counter
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+
+from ccrig_data.dataset import CONTEXT_PREFIX, check_version, read_columns, recover, resolve_root
+
+
+def dataset_summary(path_or_repo_id: str | Path) -> dict:
+    """Episodes, frames, fps, features, tasks (episode counts), context statistics, disk size."""
+    root = resolve_root(path_or_repo_id)
+    recover(root)
+    info = check_version(root)
+    task_counts: Counter[str] = Counter()
+    for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
+        for tasks in pq.read_table(path, columns=["tasks"]).column("tasks").to_pylist():
+            task_counts.update(tasks)
+    features = {
+        name: {"dtype": ft["dtype"], "shape": list(ft["shape"])}
+        for name, ft in info["features"].items()
+    }
+    context_keys = [k for k in features if k.startswith(CONTEXT_PREFIX)]
+    contexts = {}
+    if context_keys and info["total_frames"] > 0:
+        columns = read_columns(root, context_keys + ["episode_index"])
+        _, first = np.unique(columns["episode_index"], return_index=True)
+        for key in context_keys:
+            per_episode = columns[key][first].reshape(len(first), -1)
+            contexts[key] = {
+                "mean": per_episode.mean(0).astype(float).round(4).tolist(),
+                "std": per_episode.std(0).astype(float).round(4).tolist(),
+                "min": per_episode.min(0).astype(float).round(4).tolist(),
+                "max": per_episode.max(0).astype(float).round(4).tolist(),
+                "distinct_per_episode": int(len(np.unique(per_episode, axis=0))),
+            }
+    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
+    return {
+        "root": str(root),
+        "codebase_version": info["codebase_version"],
+        "robot_type": info.get("robot_type"),
+        "episodes": info["total_episodes"],
+        "frames": info["total_frames"],
+        "fps": info["fps"],
+        "features": features,
+        "tasks": dict(task_counts),
+        "contexts": contexts,
+        "disk_bytes": size,
+    }
+
+
+def format_summary(summary: dict) -> str:
+    lines = [
+        f"dataset   {summary['root']} (LeRobot {summary['codebase_version']}, "
+        f"robot_type={summary['robot_type']})",
+        f"episodes  {summary['episodes']}",
+        f"frames    {summary['frames']}  at {summary['fps']} fps",
+        f"disk      {summary['disk_bytes'] / 2**20:.2f} MiB",
+        "features:",
+    ]
+    width = max(len(k) for k in summary["features"])
+    for name, ft in summary["features"].items():
+        lines.append(f"  {name:<{width}}  {ft['dtype']:<8} {tuple(ft['shape'])}")
+    lines.append("tasks (episodes):")
+    for task, count in summary["tasks"].items():
+        lines.append(f"  {count:>6}  {task}")
+    if summary["contexts"]:
+        lines.append("contexts (over episodes):")
+        for key, st in summary["contexts"].items():
+            lines.append(
+                f"  {key}: mean {st['mean']} std {st['std']} min {st['min']} max {st['max']}"
+                f" distinct {st['distinct_per_episode']}"
+            )
+    return "\n".join(lines)
