@@ -5,3 +5,7 @@ import os
 # lerobot re-enables `datasets` progress bars after each load; the env var keeps them off for good
 # (ccrig shows its own progress bars).
 os.environ.setdefault("HF_DATASETS_DISABLE_PROGRESS_BARS", "1")
+
+import warnings  # noqa: E402
+
+warnings.filterwarnings("ignore", message="Cannot enable progress bars")

@@ -4,7 +4,7 @@ Appending goes through lerobot's own `LeRobotDataset` (`create` / `resume` / `ad
 `save_episode` / `finalize`), but never into the user's dataset directly: lerobot keeps parquet
 writers open until `finalize()`, so a kill -9 would leave footer-less files that make the whole
 dataset unreadable. Instead `DatasetAppender` writes into a staging copy next to the dataset
-(parquet files hard-linked, small metadata files copied), finalizes it every few episodes and
+(just the metadata that lerobot's `resume` reads), finalizes it every few episodes and
 then *commits*: the new complete files are moved into the dataset, `meta/info.json` last, under
 a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forward by
 `recover()`. At any moment the dataset directory is a finalized dataset that lerobot opens.
@@ -178,23 +178,23 @@ def _staging_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.ccrig-staging"
 
 
-def _link_or_copy_tree(src: Path, dst: Path) -> None:
-    """Hard-link parquet payloads (never rewritten by lerobot) and copy the small metadata files
-    that lerobot rewrites in place (info.json) so the original is never touched."""
-    for dirpath, _, filenames in os.walk(src):
-        rel_dir = Path(dirpath).relative_to(src)
-        if rel_dir.parts[:1] in (("images",),):
-            continue
-        (dst / rel_dir).mkdir(parents=True, exist_ok=True)
-        for name in filenames:
-            s, d = Path(dirpath) / name, dst / rel_dir / name
-            if rel_dir.parts[:1] == ("data",) or rel_dir.parts[:2] == ("meta", "episodes"):
-                try:
-                    os.link(s, d)
-                    continue
-                except OSError:
-                    pass
-            shutil.copy2(s, d)
+def _stage_metadata(root: Path, staging: Path) -> None:
+    """Give lerobot's `resume` what it reads, nothing more: copies of the small metadata files
+    (lerobot rewrites info.json in place, so never a link) and a hard link of the newest
+    episodes-metadata file (for the next episode's indices; lerobot never rewrites it).
+    Data files stay out, so a commit costs the same at episode 10 and at episode 10,000."""
+    meta = root / "meta"
+    (staging / "meta").mkdir(parents=True)
+    for name in ("info.json", "stats.json", "tasks.parquet"):
+        if (meta / name).exists():
+            shutil.copy2(meta / name, staging / "meta" / name)
+    newest = sorted((meta / "episodes").glob("*/*.parquet"))[-1]
+    target = staging / newest.relative_to(root)
+    target.parent.mkdir(parents=True)
+    try:
+        os.link(newest, target)
+    except OSError:
+        shutil.copy2(newest, target)
 
 
 class DatasetAppender:
@@ -260,7 +260,7 @@ class DatasetAppender:
             for rel, obj in self.metadata.items():
                 write_json(self.staging / rel, obj)
             return writer
-        _link_or_copy_tree(self.root, self.staging)
+        _stage_metadata(self.root, self.staging)
         return LeRobotDataset.resume(repo_id, root=self.staging)
 
     def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:

@@ -1,0 +1,143 @@
+"""`hf://datasets/ORG/NAME`: the Hugging Face Hub, laid out so LeRobot loads it as usual.
+
+The Hub keeps files at their own paths (not `objects/<sha256>`) and has its own revisions, so
+here a revision is a Hub commit: one commit adds every file plus `.ccrig/manifest.json` (the
+same manifest as on S3) and deletes files the new revision no longer has, then the codebase
+version tag (as LeRobot's `push_to_hub` does) and `--tag` move to it. A commit is atomic on the
+Hub, and its upload dedupes content that is already there, which is what an interrupted push
+resumes from. Pull downloads the snapshot beside the destination, checks every file against
+the manifest and moves only the manifest's files into place.
+
+No live Hub is reachable from the CI machine, so this path is tested against a stand-in for
+`HfApi`/`snapshot_download` only; the manifest, verification and install steps are the ones the
+S3 tests exercise.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import hashlib
+import os
+import shutil
+import tempfile
+from collections.abc import Iterator
+from pathlib import Path
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import safe_join
+from ccrig_data.storage.backends import Location, parse_url
+from ccrig_data.storage.manifest import (
+    FileEntry,
+    decode_manifest,
+    describe_tree,
+    encode_manifest,
+    hash_file,
+    scan_tree,
+    verify_file,
+)
+from ccrig_data.storage.transfer import install_tree, parallel, push_refs
+
+MANIFEST_PATH = ".ccrig/manifest.json"
+
+
+@contextlib.contextmanager
+def _hub_errors(url: str) -> Iterator[None]:
+    """One-line messages for the Hub's failures; tokens never appear in them."""
+    import httpx
+    from huggingface_hub import errors
+
+    try:
+        yield
+    except CcrigError:
+        raise
+    except (errors.RevisionNotFoundError, errors.RemoteEntryNotFoundError) as exc:
+        raise CcrigError(f"{url}: {_first_line(exc)}; check --revision / the tag") from None
+    except errors.RepositoryNotFoundError:
+        raise CcrigError(
+            f"no dataset {url} on the Hub, or no access to it: check the name and log in "
+            "(`hf auth login` or HF_TOKEN)"
+        ) from None
+    except (errors.OfflineModeIsEnabled, errors.LocalEntryNotFoundError, httpx.TransportError):
+        raise CcrigError(
+            f"cannot reach the Hub for {url}: check the network, HF_ENDPOINT and HF_HUB_OFFLINE"
+        ) from None
+    except errors.HfHubHTTPError as exc:
+        raise CcrigError(f"the Hub refused a request for {url}: {_first_line(exc)}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+
+
+def push_hf(path: Path, url: str, tag: str | None = None) -> str:
+    """Push `path` as one Hub commit with its manifest; returns the commit id (the revision)."""
+    import huggingface_hub as hub
+
+    repo_id = parse_url(url).root
+    files = scan_tree(path)
+    source_kind, codebase_version = describe_tree(path)
+    tags = [name for name in push_refs(tag, codebase_version) if name != "main"]
+    entries: list[FileEntry] = []
+
+    def add(item: tuple[str, Path]) -> None:
+        entries.append(FileEntry(item[0], *hash_file(item[1])))
+
+    parallel(add, files)
+    revision, manifest = encode_manifest(entries, source_kind, codebase_version)
+    ops: list = [
+        hub.CommitOperationAdd(path_in_repo=rel, path_or_fileobj=str(p)) for rel, p in files
+    ]
+    ops.append(hub.CommitOperationAdd(path_in_repo=MANIFEST_PATH, path_or_fileobj=manifest))
+    keep = {rel for rel, _ in files} | {MANIFEST_PATH, ".gitattributes"}
+    api = hub.HfApi()
+    with _hub_errors(url):
+        api.create_repo(repo_id, repo_type="dataset", exist_ok=True)
+        stale = set(api.list_repo_files(repo_id, repo_type="dataset")) - keep
+        ops += [hub.CommitOperationDelete(path_in_repo=p) for p in sorted(stale)]
+        commit = api.create_commit(
+            repo_id,
+            ops,
+            commit_message=f"ccrig push: revision {revision}",
+            repo_type="dataset",
+        )
+        for name in tags:
+            with contextlib.suppress(hub.errors.RevisionNotFoundError):
+                api.delete_tag(repo_id, tag=name, repo_type="dataset")
+            api.create_tag(repo_id, tag=name, revision=commit.oid, repo_type="dataset")
+    return commit.oid
+
+
+def pull_hf(location: Location, out: Path, revision: str | None) -> Path:
+    """Download a Hub revision beside `out`, verify it against its manifest, move it into place."""
+    import huggingface_hub as hub
+
+    def fill(staging: Path) -> None:
+        snapshot = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.hub-"))
+        try:
+            with _hub_errors(location.url):
+                hub.snapshot_download(
+                    location.root,
+                    repo_type="dataset",
+                    revision=revision or "main",
+                    local_dir=snapshot,
+                )
+            data_path = snapshot / MANIFEST_PATH
+            if not data_path.is_file():
+                raise CcrigError(
+                    f"{location.url} has no {MANIFEST_PATH} (not pushed by `ccrig push`), so it "
+                    "cannot be verified; download it with huggingface_hub instead"
+                )
+            data = data_path.read_bytes()
+            manifest = decode_manifest(hashlib.sha256(data).hexdigest(), data, location.url)
+            for entry in manifest.files:
+                source = safe_join(snapshot, entry.path)
+                if not source.is_file():
+                    raise CcrigError(f"{entry.path} is missing from {location.url}; push again")
+                verify_file(source, entry)
+                target = safe_join(staging, entry.path)
+                target.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(source, target)
+        finally:
+            shutil.rmtree(snapshot, ignore_errors=True)
+
+    return install_tree(out, fill)

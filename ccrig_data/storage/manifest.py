@@ -1,0 +1,173 @@
+"""Revision manifests: what a push records and what a pull checks, for every backend.
+
+A manifest is canonical JSON (sorted keys, no spaces) listing every file's relative POSIX path,
+size and sha256, plus when it was made, what kind of tree it is and the LeRobot
+`codebase_version` when there is one. Its revision id is the sha256 of those exact bytes, so a
+manifest read back from a store proves itself: a pull recomputes the id before trusting any
+path or hash in it.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from dataclasses import dataclass
+from datetime import UTC, datetime
+from pathlib import Path, PurePosixPath
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import safe_join
+
+FORMAT = "ccrig-revision/1"
+_SHA256 = re.compile(r"[0-9a-f]{64}")
+_REF = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+
+
+@dataclass(frozen=True)
+class FileEntry:
+    path: str  # relative POSIX path inside the pushed directory
+    size: int
+    sha256: str
+
+
+@dataclass(frozen=True)
+class Manifest:
+    revision: str
+    created: str
+    source_kind: str
+    codebase_version: str | None
+    files: tuple[FileEntry, ...]
+
+    @property
+    def total_size(self) -> int:
+        return sum(f.size for f in self.files)
+
+
+def hash_file(path: Path) -> tuple[int, str]:
+    """(size, sha256 hex) of a file, streamed so big parquet/video files never sit in memory."""
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        digest = hashlib.file_digest(f, "sha256").hexdigest()
+    return size, digest
+
+
+def verify_file(path: Path, entry: FileEntry) -> None:
+    """Refuse a downloaded file whose size or sha256 differs from the manifest's."""
+    size, digest = hash_file(path)
+    if size != entry.size or digest != entry.sha256:
+        raise CcrigError(
+            f"{entry.path}: downloaded content does not match the manifest "
+            f"(sha256 {digest[:12]}..., {size} bytes; expected {entry.sha256[:12]}..., "
+            f"{entry.size} bytes): the store is corrupted; push the revision again"
+        )
+
+
+def scan_tree(root: Path) -> list[tuple[str, Path]]:
+    """Every regular file under `root` as (relative POSIX path, absolute path), sorted by path."""
+    root = Path(root)
+    if not root.is_dir():
+        raise CcrigError(f"{root} is not a directory; push takes a dataset or run directory")
+    found = []
+    for dirpath, _dirs, names in os.walk(root):
+        for name in names:
+            full = Path(dirpath) / name
+            if full.is_file():
+                found.append((full.relative_to(root).as_posix(), full))
+    if not found:
+        raise CcrigError(f"{root} has no files to push")
+    return sorted(found)
+
+
+def describe_tree(root: Path) -> tuple[str, str | None]:
+    """(source kind, codebase_version): a LeRobot dataset has meta/info.json, a run config.json."""
+    info = Path(root) / "meta" / "info.json"
+    if info.is_file():
+        try:
+            version = json.loads(info.read_text()).get("codebase_version")
+        except (OSError, ValueError, AttributeError) as exc:
+            raise CcrigError(f"{info} is not valid JSON ({exc}); fix or remove it") from None
+        return "lerobot-dataset", str(version) if version else None
+    if (Path(root) / "config.json").is_file():
+        return "run", None
+    return "directory", None
+
+
+def encode_manifest(
+    files: list[FileEntry], source_kind: str, codebase_version: str | None
+) -> tuple[str, bytes]:
+    """(revision id, manifest bytes) for these files; the id is the sha256 of the bytes."""
+    body = {
+        "format": FORMAT,
+        "created": datetime.now(UTC).isoformat(timespec="seconds").replace("+00:00", "Z"),
+        "source_kind": source_kind,
+        "codebase_version": codebase_version,
+        "total_size": sum(f.size for f in files),
+        "files": [
+            {"path": f.path, "size": f.size, "sha256": f.sha256}
+            for f in sorted(files, key=lambda f: f.path)
+        ],
+    }
+    data = json.dumps(body, sort_keys=True, separators=(",", ":")).encode() + b"\n"
+    return hashlib.sha256(data).hexdigest(), data
+
+
+def decode_manifest(revision: str, data: bytes, where: str) -> Manifest:
+    """Parse and check a manifest read from `where`: its hash, its schema, every path and hash."""
+    if hashlib.sha256(data).hexdigest() != revision:
+        raise CcrigError(f"manifest of revision {revision} at {where} is corrupted; push again")
+    try:
+        body = json.loads(data)
+        if body.get("format") != FORMAT:
+            raise ValueError(f"unknown format {body.get('format')!r}")
+        files = tuple(
+            FileEntry(str(f["path"]), int(f["size"]), str(f["sha256"])) for f in body["files"]
+        )
+        manifest = Manifest(
+            revision=revision,
+            created=str(body["created"]),
+            source_kind=str(body["source_kind"]),
+            codebase_version=body.get("codebase_version"),
+            files=files,
+        )
+    except (ValueError, KeyError, TypeError, AttributeError) as exc:
+        raise CcrigError(
+            f"revision {revision} at {where} has an unreadable manifest: {exc}"
+        ) from None
+    check_paths(manifest, where)
+    return manifest
+
+
+def check_paths(manifest: Manifest, where: str) -> None:
+    """Refuse paths that escape the destination, collide, or name a file and a folder at once."""
+    probe = Path("/ccrig-destination")
+    seen: set[str] = set()
+    for entry in manifest.files:
+        if not _SHA256.fullmatch(entry.sha256) or entry.size < 0:
+            raise CcrigError(f"revision {manifest.revision} at {where}: bad entry {entry}")
+        target = safe_join(probe, entry.path)
+        if target == probe or "\\" in entry.path:
+            raise CcrigError(
+                f"path {entry.path!r} in revision {manifest.revision} is not a file path"
+            )
+        seen_as = target.relative_to(probe).as_posix()
+        if seen_as in seen:
+            raise CcrigError(f"path {entry.path!r} appears twice in revision {manifest.revision}")
+        seen.add(seen_as)
+    for name in seen:
+        for parent in PurePosixPath(name).parents:
+            if str(parent) in seen:
+                raise CcrigError(
+                    f"{parent} is both a file and a folder in revision {manifest.revision}"
+                )
+
+
+def check_ref(name: str, what: str = "tag") -> str:
+    """Ref and tag names become object keys, so keep them to a safe, portable alphabet."""
+    if not _REF.fullmatch(name):
+        raise CcrigError(
+            f"{what} {name!r} is not allowed: use letters, digits, '.', '_' or '-' "
+            "(starting with a letter or digit, at most 128 characters)"
+        )
+    return name

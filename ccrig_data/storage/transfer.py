@@ -1,0 +1,236 @@
+"""Push a directory as a new revision, pull a revision into a directory (s3:// and file://).
+
+Push order is what makes it safe: every object first, then the manifest, then the refs. Until
+the refs move nothing points at the new revision, so a killed push is invisible, and the next
+push skips every object that is already stored at full size under its hash. Pull checks the
+destination before touching the network, downloads into a staging folder next to it, verifies
+every sha256, and only then renames the staging folder into place.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable, Iterable
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from dataclasses import dataclass
+from pathlib import Path
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import safe_join
+from ccrig_data.storage.backends import Store, open_store, parse_url
+from ccrig_data.storage.manifest import (
+    FileEntry,
+    Manifest,
+    check_ref,
+    decode_manifest,
+    describe_tree,
+    encode_manifest,
+    hash_file,
+    scan_tree,
+    verify_file,
+)
+
+WORKERS = 8  # concurrent object transfers; S3 latency, not bandwidth, is what they hide
+# Test hook: after this many uploaded objects the push stalls, so a test can kill it mid-way.
+PAUSE_ENV = "CCRIG_TEST_PUSH_PAUSE_AFTER"
+
+
+@dataclass(frozen=True)
+class PushResult:
+    revision: str
+    refs: tuple[str, ...]
+    files: int
+    uploaded: int  # objects sent this time
+    skipped: int  # objects already in the store (an earlier or interrupted push)
+    bytes_uploaded: int
+    total_bytes: int
+
+
+def object_key(sha256: str) -> str:
+    return f"objects/{sha256}"
+
+
+def revision_key(revision: str) -> str:
+    return f"revisions/{revision}.json"
+
+
+def ref_key(name: str) -> str:
+    return f"refs/{name}"
+
+
+def parallel[T](fn: Callable[[T], None], items: Iterable[T], workers: int = WORKERS) -> None:
+    """Run `fn` over `items` in threads; the first error stops the rest and is re-raised."""
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(fn, item) for item in items]
+        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
+        for future in futures:
+            future.cancel()
+        for future in done:
+            if future.exception() is not None:
+                raise future.exception()  # type: ignore[misc]
+
+
+def push_refs(tag: str | None, codebase_version: str | None) -> tuple[str, ...]:
+    """Refs a push moves: main, the codebase version (v3.0) and the user's tag, checked first."""
+    names = ["main"]
+    for name in (codebase_version, tag):
+        if name and name not in names:
+            names.append(check_ref(name))
+    return tuple(names)
+
+
+def push_revision(
+    path: Path, url: str, tag: str | None = None, endpoint_url: str | None = None
+) -> PushResult:
+    """Push `path` to an s3:// or file:// store as a new revision; see `push` for hf://."""
+    root = Path(path)
+    files = scan_tree(root)
+    source_kind, codebase_version = describe_tree(root)
+    refs = push_refs(tag, codebase_version)
+    store = open_store(parse_url(url), endpoint_url)
+    store.check()
+
+    entries: dict[str, FileEntry] = {}
+    claimed: set[str] = set()
+    lock = threading.Lock()
+    counts = {"uploaded": 0, "skipped": 0, "bytes": 0}
+    pause_after = int(os.environ.get(PAUSE_ENV, "0") or 0)
+
+    def send(item: tuple[str, Path]) -> None:
+        rel, local = item
+        before = local.stat()
+        size, digest = hash_file(local)
+        with lock:
+            entries[rel] = FileEntry(rel, size, digest)
+            first = digest not in claimed
+            claimed.add(digest)
+        if not first:  # same content as another file of this push
+            return
+        if store.size(object_key(digest)) == size:
+            with lock:
+                counts["skipped"] += 1
+            return
+        _pause_if_asked(pause_after, counts["uploaded"])
+        store.put_file(local, object_key(digest))
+        after = local.stat()
+        if (after.st_size, after.st_mtime_ns) != (before.st_size, before.st_mtime_ns):
+            raise CcrigError(
+                f"{rel} changed while it was pushed; push again when nothing writes it"
+            )
+        with lock:
+            counts["uploaded"] += 1
+            counts["bytes"] += size
+
+    parallel(send, files)
+    revision, manifest = encode_manifest(list(entries.values()), source_kind, codebase_version)
+    store.put_bytes(revision_key(revision), manifest)
+    for name in refs:
+        store.put_bytes(ref_key(name), (revision + "\n").encode())
+    return PushResult(
+        revision=revision,
+        refs=refs,
+        files=len(files),
+        uploaded=counts["uploaded"],
+        skipped=counts["skipped"],
+        bytes_uploaded=counts["bytes"],
+        total_bytes=sum(e.size for e in entries.values()),
+    )
+
+
+def _pause_if_asked(pause_after: int, uploaded: int) -> None:
+    if pause_after and uploaded >= pause_after:
+        print(f"ccrig: {PAUSE_ENV} reached after {uploaded} objects; pausing", file=sys.stderr)
+        sys.stderr.flush()
+        time.sleep(3600)
+
+
+def push(path: Path, url: str, tag: str | None = None, endpoint_url: str | None = None) -> str:
+    """Push a dataset or run directory to `url` (s3://, file:// or hf://); returns the revision."""
+    if parse_url(url).scheme == "hf":
+        from ccrig_data.storage.hf import push_hf
+
+        if endpoint_url:
+            raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
+        return push_hf(Path(path), url, tag=tag)
+    return push_revision(path, url, tag=tag, endpoint_url=endpoint_url).revision
+
+
+def resolve(store: Store, revision: str | None) -> Manifest:
+    """The manifest for a ref/tag name or a revision id (default: main), verified."""
+    name = revision or "main"
+    ref = store.get_bytes(ref_key(check_ref(name, "revision")))
+    revision_id = ref.decode().strip() if ref is not None else name
+    data = store.get_bytes(revision_key(revision_id)) if len(revision_id) == 64 else None
+    if data is None:
+        known = ", ".join(store.list("refs")) or "none"
+        raise CcrigError(
+            f"no revision or tag {name!r} at {store.url} (tags: {known}); "
+            "pass --revision with one of them or a full revision id"
+        )
+    return decode_manifest(revision_id, data, store.url)
+
+
+def check_destination(out: Path, overwrite: bool) -> Path:
+    """Refuse a non-empty destination unless asked, before anything is downloaded."""
+    out = Path(out).absolute()
+    if out.exists() and not overwrite:
+        if not out.is_dir() or any(out.iterdir()):
+            raise CcrigError(f"{out} exists and is not empty; pass --overwrite or choose --out")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
+    """Fill a staging folder beside `out`, then swap it into place; on failure leave `out` be."""
+    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.pull-"))
+    try:
+        fill(staging)
+        if out.exists() or out.is_symlink():
+            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
+            os.replace(out, old / "previous")
+            os.replace(staging, out)
+            shutil.rmtree(old, ignore_errors=True)
+        else:
+            os.replace(staging, out)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+    return out
+
+
+def download(store: Store, manifest: Manifest, staging: Path) -> None:
+    """Fetch and verify every file of `manifest` under `staging`."""
+
+    def fetch(entry: FileEntry) -> None:
+        target = safe_join(staging, entry.path)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        store.get_file(object_key(entry.sha256), target)
+        verify_file(target, entry)
+
+    parallel(fetch, manifest.files)
+
+
+def pull(
+    url: str,
+    out: Path,
+    revision: str | None = None,
+    overwrite: bool = False,
+    endpoint_url: str | None = None,
+) -> Path:
+    """Pull a revision (id, tag, or main) from `url` into `out`; every file's sha256 is checked."""
+    location = parse_url(url)
+    out = check_destination(Path(out), overwrite)
+    if location.scheme == "hf":
+        from ccrig_data.storage.hf import pull_hf
+
+        if endpoint_url:
+            raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
+        return pull_hf(location, out, revision)
+    store = open_store(location, endpoint_url)
+    store.check()
+    manifest = resolve(store, revision)
+    return install_tree(out, lambda staging: download(store, manifest, staging))
