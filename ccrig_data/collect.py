@@ -44,7 +44,9 @@ class CollectConfig:
             raise CcrigError(f"unknown env {self.env!r}; choose one of {', '.join(ENV_IDS)}")
         for name in ("episodes", "image_size", "flush_episodes"):
             if getattr(self, name) <= 0:
-                raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}")
+                raise CcrigError(
+                    f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
+                )
         if self.horizon is not None and self.horizon < 2:
             raise CcrigError(f"--horizon must be at least 2 (one transition), got {self.horizon}")
         if self.workers < 0:
@@ -59,14 +61,22 @@ class CollectConfig:
 class OUNoisePolicy:
     """Uniform random action plus Ornstein-Uhlenbeck noise, clipped to the box (as rlkit's OU)."""
 
-    def __init__(self, low: np.ndarray, high: np.ndarray, theta: float, sigma: float,
-                 rng: np.random.Generator) -> None:
+    def __init__(
+        self,
+        low: np.ndarray,
+        high: np.ndarray,
+        theta: float,
+        sigma: float,
+        rng: np.random.Generator,
+    ) -> None:
         self.low, self.high, self.theta, self.sigma, self.rng = low, high, theta, sigma, rng
         self.state = np.zeros_like(low)
 
     def __call__(self) -> np.ndarray:
-        self.state = self.state + self.theta * -self.state + self.sigma * self.rng.standard_normal(
-            self.state.shape
+        self.state = (
+            self.state
+            + self.theta * -self.state
+            + self.sigma * self.rng.standard_normal(self.state.shape)
         )
         action = self.rng.uniform(self.low, self.high) + self.state
         return np.clip(action, self.low, self.high).astype(np.float32)
@@ -76,8 +86,9 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
     """One episode of frames: observation t and the action taken at t (lerobot's convention)."""
     env_seed, policy_seed = np.random.SeedSequence([config.seed, index]).generate_state(2)
     space = env.action_space
-    policy = OUNoisePolicy(space.low, space.high, config.ou_theta, config.ou_sigma,
-                           np.random.default_rng(policy_seed))
+    policy = OUNoisePolicy(
+        space.low, space.high, config.ou_theta, config.ou_sigma, np.random.default_rng(policy_seed)
+    )
     obs, info = env.reset(seed=int(env_seed))
     horizon = env.unwrapped.horizon
     frames: dict[str, list] = {"observation.image": [], "observation.state": [], "action": []}
@@ -160,11 +171,14 @@ def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
     if root.is_dir() and not any(root.iterdir()):
         root.rmdir()
         return 0
-    raise CcrigError(f"{root} already exists; pass --resume to continue it or --overwrite to replace it")
+    raise CcrigError(
+        f"{root} already exists; pass --resume to continue it or --overwrite to replace it"
+    )
 
 
-def collect(config: CollectConfig, resume: bool = False, overwrite: bool = False,
-            progress: bool = True) -> Path:
+def collect(
+    config: CollectConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
+) -> Path:
     """Collect `config.episodes` random episodes into `config.out`; returns the dataset root."""
     from tqdm import tqdm
 
@@ -181,12 +195,22 @@ def collect(config: CollectConfig, resume: bool = False, overwrite: bool = False
     if start >= config.episodes:
         return root
     workers = min(config.workers or os.cpu_count() or 1, config.episodes - start)
-    bar = tqdm(total=config.episodes * config.horizon, initial=start * config.horizon,
-               unit="frame", desc=f"collect {config.env}", disable=not progress,
-               dynamic_ncols=True)
-    with DatasetAppender(root, features, robot_type, flush_episodes=config.flush_episodes,
-                         flush_seconds=config.flush_seconds,
-                         metadata={COLLECT_CONFIG: dataclasses.asdict(config)}) as appender:
+    bar = tqdm(
+        total=config.episodes * config.horizon,
+        initial=start * config.horizon,
+        unit="frame",
+        desc=f"collect {config.env}",
+        disable=not progress,
+        dynamic_ncols=True,
+    )
+    with DatasetAppender(
+        root,
+        features,
+        robot_type,
+        flush_episodes=config.flush_episodes,
+        flush_seconds=config.flush_seconds,
+        metadata={COLLECT_CONFIG: dataclasses.asdict(config)},
+    ) as appender:
         for episode in _episodes(config, start, workers):
             appender.add_episode(episode, RANDOM_TASK)
             bar.update(config.horizon)

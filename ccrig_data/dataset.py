@@ -29,10 +29,11 @@ from ccrig_data.io import read_json, write_json
 # datasets never decode video, so keep that out of users' terminals.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
-import datasets  # noqa: E402
 import lerobot.datasets.dataset_writer as _lerobot_writer  # noqa: E402
 from datasets.table import embed_table_storage  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
+
+import datasets  # noqa: E402
 
 datasets.disable_progress_bars()
 
@@ -236,7 +237,9 @@ class DatasetAppender:
     @property
     def num_episodes(self) -> int:
         """Committed episodes plus those waiting for the next commit."""
-        committed = read_json(self.root / "meta/info.json")["total_episodes"] if self.root.exists() else 0
+        committed = (
+            read_json(self.root / "meta/info.json")["total_episodes"] if self.root.exists() else 0
+        )
         return committed + self._pending
 
     def __enter__(self) -> DatasetAppender:
@@ -254,8 +257,12 @@ class DatasetAppender:
         repo_id = repo_id_for(self.root)
         if not self.root.exists():
             writer = LeRobotDataset.create(
-                repo_id, self.fps, self.features, root=self.staging,
-                robot_type=self.robot_type, use_videos=False,
+                repo_id,
+                self.fps,
+                self.features,
+                root=self.staging,
+                robot_type=self.robot_type,
+                use_videos=False,
             )
             for rel, obj in self.metadata.items():
                 write_json(self.staging / rel, obj)
@@ -286,19 +293,21 @@ class DatasetAppender:
             return
         self._writer.finalize()
         self._writer = None
+        shutil.rmtree(self.staging / "images", ignore_errors=True)  # lerobot's temporary PNGs
         if not self.root.exists():
             os.replace(self.staging, self.root)  # first commit: the whole directory at once
         else:
-            self._commit()
+            self._journal_commit()
+            recover(self.root)
+            shutil.rmtree(self.staging)
         self._pending = 0
         self._last_flush = time.monotonic()
 
-    def _commit(self) -> None:
+    def _journal_commit(self) -> None:
+        """List the staging files that are new or changed, in commit order, in the journal."""
         changed = []
         for dirpath, _, filenames in os.walk(self.staging):
             rel_dir = Path(dirpath).relative_to(self.staging)
-            if rel_dir.parts[:1] == ("images",):
-                continue
             for name in filenames:
                 rel = rel_dir / name
                 target = self.root / rel
@@ -307,8 +316,6 @@ class DatasetAppender:
         # parquet payloads first, info.json (the episode count readers trust) last
         changed.sort(key=lambda r: (r == "meta/info.json", not r.startswith("data/"), r))
         write_json(self.root / COMMIT_JOURNAL, {"staging": str(self.staging), "files": changed})
-        recover(self.root)
-        shutil.rmtree(self.staging)
 
     def _close(self) -> None:
         if self._writer is not None:

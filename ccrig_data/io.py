@@ -7,11 +7,9 @@ import json
 import os
 import tempfile
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import Any
 
 from ccrig_data.errors import CcrigError
-
-T = TypeVar("T")
 
 
 def write_atomic(path: Path, data: bytes) -> None:
@@ -31,7 +29,9 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    write_atomic(Path(path), (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode())
+    write_atomic(
+        Path(path), (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode()
+    )
 
 
 def read_json(path: Path) -> Any:
@@ -46,7 +46,7 @@ def save_config(config: Any, directory: Path, name: str = "config.json") -> Path
     return path
 
 
-def load_config(cls: type[T], path: Path) -> T:
+def load_config[T](cls: type[T], path: Path) -> T:
     """Rebuild a config dataclass from JSON, ignoring keys the class no longer has."""
     raw = read_json(path)
     names = {f.name for f in dataclasses.fields(cls)}

@@ -55,7 +55,7 @@ def _unflatten_optimizer(name: str, tensors: dict, plain: dict) -> dict:
     prefix = f"{name}."
     for key, value in tensors.items():
         if key.startswith(prefix):
-            pid, entry = key[len(prefix):].split(".", 1)
+            pid, entry = key[len(prefix) :].split(".", 1)
             state.setdefault(int(pid), {})[entry] = value
     return {"state": state, "param_groups": plain["param_groups"]}
 
@@ -107,12 +107,16 @@ def save_checkpoint(
     return final
 
 
-def load_weights(path: Path, modules: dict[str, torch.nn.Module], device: torch.device | str = "cpu") -> None:
+def load_weights(
+    path: Path, modules: dict[str, torch.nn.Module], device: torch.device | str = "cpu"
+) -> None:
     """Load `<name>.<param>` tensors from a safetensors file into the named modules."""
     weights = load_file(str(path), device=str(device))
     for name, module in modules.items():
         prefix = f"{name}."
-        module.load_state_dict({k[len(prefix):]: v for k, v in weights.items() if k.startswith(prefix)})
+        module.load_state_dict(
+            {k[len(prefix) :]: v for k, v in weights.items() if k.startswith(prefix)}
+        )
 
 
 def load_checkpoint(
@@ -126,7 +130,9 @@ def load_checkpoint(
     """Restore modules, optimizers and RNG states; returns `{"step": ..., **extra}`."""
     step = latest_step(run_dir) if step is None else step
     if step is None:
-        raise CcrigError(f"no checkpoint in {checkpoint_dir(run_dir)}; train first or drop --resume")
+        raise CcrigError(
+            f"no checkpoint in {checkpoint_dir(run_dir)}; train first or drop --resume"
+        )
     ckpt = checkpoint_dir(run_dir) / f"{step:08d}"
     load_weights(ckpt / "model.safetensors", modules, device)
     state = read_json(ckpt / "state.json")

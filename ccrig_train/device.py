@@ -15,7 +15,9 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if name.startswith("cuda") and not torch.cuda.is_available():
-        raise CcrigError("--device cuda was asked for but no CUDA device is available; use --device cpu")
+        raise CcrigError(
+            "--device cuda was asked for but no CUDA device is available; use --device cpu"
+        )
     if name != "cpu" and not name.startswith("cuda"):
         raise CcrigError(f"unknown device {name!r}; use auto, cpu or cuda")
     return torch.device(name)

@@ -31,7 +31,9 @@ def command(*args: Any, **kwargs: Any) -> Callable:
                 typer.echo(f"error: {exc}", err=True)
                 raise typer.Exit(2) from None
             except KeyboardInterrupt:
-                typer.echo("interrupted: results written so far are kept; rerun with --resume", err=True)
+                typer.echo(
+                    "interrupted: results written so far are kept; rerun with --resume", err=True
+                )
                 raise typer.Exit(130) from None
 
         return app.command(*args, **kwargs)(wrapper)

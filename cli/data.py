@@ -28,8 +28,15 @@ def collect(
     from ccrig_data.collect import collect as run_collect
     from ccrig_data.info import dataset_summary
 
-    config = CollectConfig(env=env, episodes=episodes, horizon=horizon or None, out=str(out),
-                           seed=seed, workers=workers, image_size=image_size)
+    config = CollectConfig(
+        env=env,
+        episodes=episodes,
+        horizon=horizon or None,
+        out=str(out),
+        seed=seed,
+        workers=workers,
+        image_size=image_size,
+    )
     root = run_collect(config, resume=resume, overwrite=overwrite, progress=not quiet)
     summary = dataset_summary(root)
     typer.echo(f"{root}: {summary['episodes']} episodes, {summary['frames']} frames")

@@ -1,0 +1,31 @@
+"""Shared fixtures: small real datasets written by the real collector (real MuJoCo, real LeRobot)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import pytest
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def collect_small(out: Path, env: str, episodes: int, horizon: int, seed: int = 0, **kw) -> Path:
+    from ccrig_data.collect import CollectConfig, collect
+
+    config = CollectConfig(
+        env=env, episodes=episodes, horizon=horizon, out=str(out), seed=seed, workers=1, **kw
+    )
+    return collect(config, progress=False)
+
+
+@pytest.fixture(scope="session")
+def nav2d_dataset(tmp_path_factory) -> Path:
+    """24 nav2d episodes of 10 frames."""
+    return collect_small(tmp_path_factory.mktemp("data") / "nav2d", "nav2d", 24, 10)
+
+
+@pytest.fixture(scope="session")
+def pusher_dataset(tmp_path_factory) -> Path:
+    """12 pusher episodes of 10 frames."""
+    return collect_small(tmp_path_factory.mktemp("data") / "pusher", "pusher", 12, 10)

@@ -1,0 +1,312 @@
+"""`ccrig collect` / `ccrig info`: real LeRobot datasets, determinism, crash safety, bad input."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+from conftest import collect_small
+
+from ccrig_data.collect import CollectConfig, rollout_random_episode
+from ccrig_data.dataset import DatasetAppender, open_dataset, read_columns
+from ccrig_data.envs import make_env
+from ccrig_data.info import dataset_summary
+
+CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
+
+
+def run_cli(*args: str, **kw) -> subprocess.CompletedProcess:
+    return subprocess.run([*CCRIG, *args], capture_output=True, text=True, timeout=300, **kw)
+
+
+def image_bytes(root: Path) -> list[bytes]:
+    out = []
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        out += [img["bytes"] for img in pq.read_table(path).column("observation.image").to_pylist()]
+    return out
+
+
+def test_dataset_opens_in_lerobot_with_the_frames_written(nav2d_dataset):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    ds = LeRobotDataset("local/nav2d", root=nav2d_dataset)
+    assert ds.num_episodes == 24 and ds.num_frames == 240 and ds.fps == 10
+    assert ds.meta.robot_type == "ccrig_point_robot"
+    assert set(ds.meta.tasks.index) == {"random interaction"}
+    env = make_env("nav2d", horizon=10)
+    expected = rollout_random_episode(env, 3, CollectConfig(env="nav2d", horizon=10, seed=0))
+    for t in (0, 9):
+        item = ds[3 * 10 + t]
+        assert int(item["episode_index"]) == 3 and int(item["frame_index"]) == t
+        image = (item["observation.image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        np.testing.assert_array_equal(image, expected["observation.image"][t])  # lossless
+        np.testing.assert_allclose(
+            item["observation.state"].numpy(), expected["observation.state"][t]
+        )
+        np.testing.assert_allclose(item["action"].numpy(), expected["action"][t])
+        np.testing.assert_allclose(item["context.color"].numpy(), expected["context.color"][t])
+
+
+def test_context_is_constant_within_episodes_and_differs_across(nav2d_dataset):
+    cols = read_columns(nav2d_dataset, ["episode_index", "context.color", "context.walls"])
+    colours = []
+    for ep in range(24):
+        rows = cols["context.color"][cols["episode_index"] == ep]
+        assert np.all(rows == rows[0])
+        colours.append(rows[0])
+    assert len(np.unique(np.round(colours, 5), axis=0)) == 24
+    assert len(np.unique(cols["context.walls"])) > 3
+
+
+def test_actions_are_uniform_plus_ou_and_clipped(pusher_dataset):
+    actions = read_columns(pusher_dataset, ["action"])["action"]
+    assert actions.shape == (120, 2) and actions.dtype == np.float32
+    assert actions.min() >= -1 and actions.max() <= 1 and actions.std() > 0.3
+
+
+def test_same_seed_same_dataset_and_other_seed_differs(tmp_path, nav2d_dataset):
+    again = collect_small(tmp_path / "again", "nav2d", 24, 10)
+    other = collect_small(tmp_path / "other", "nav2d", 24, 10, seed=1)
+    assert image_bytes(again) == image_bytes(nav2d_dataset)
+    assert image_bytes(other) != image_bytes(nav2d_dataset)
+
+
+def test_resume_equals_uninterrupted_and_commits_every_flush(tmp_path, nav2d_dataset):
+    root = tmp_path / "resumed"
+    collect_small(root, "nav2d", 7, 10, flush_episodes=3)
+    assert open_dataset(root).num_episodes == 7
+    from ccrig_data.collect import collect
+
+    collect(
+        CollectConfig(
+            env="nav2d", episodes=24, horizon=10, out=str(root), workers=1, flush_episodes=5
+        ),
+        resume=True,
+        progress=False,
+    )
+    assert image_bytes(root) == image_bytes(nav2d_dataset)
+    a = read_columns(root, ["index", "episode_index", "frame_index", "observation.state"])
+    b = read_columns(nav2d_dataset, ["index", "episode_index", "frame_index", "observation.state"])
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])
+    assert not (tmp_path / ".resumed.ccrig-staging").exists()
+
+
+def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):
+    from ccrig_data.collect import collect
+
+    root = tmp_path / "parallel"
+    collect(
+        CollectConfig(env="nav2d", episodes=24, horizon=10, out=str(root), workers=2),
+        progress=False,
+    )
+    assert image_bytes(root) == image_bytes(nav2d_dataset)
+
+
+def test_batched_image_embedding_matches_lerobots_own(tmp_path):
+    import lerobot.datasets.io_utils as io_utils
+
+    import datasets
+    from ccrig_data.dataset import _embed_images_batched
+
+    png = tmp_path / "a.png"
+    import cv2
+
+    cv2.imwrite(str(png), np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3))
+    features = datasets.Features({"img": datasets.Image(), "x": datasets.Value("int64")})
+    ds = datasets.Dataset.from_dict({"img": [str(png)] * 3, "x": [1, 2, 3]}, features=features)
+    ours = _embed_images_batched(ds).with_format("arrow")[:]
+    theirs = io_utils.embed_images(ds).with_format("arrow")[:]
+    assert ours.equals(theirs)
+
+
+def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path / "killed"
+    args = [
+        "collect",
+        "--env",
+        "nav2d",
+        "--episodes",
+        "400",
+        "--horizon",
+        "10",
+        "--out",
+        str(root),
+        "--workers",
+        "1",
+        "--quiet",
+    ]
+    proc = subprocess.Popen([*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    info = root / "meta" / "info.json"
+    deadline = time.time() + 120
+    while time.time() < deadline and proc.poll() is None:
+        if info.exists() and json.loads(info.read_text())["total_episodes"] >= 20:
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "collection finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ds = LeRobotDataset("local/killed", root=root)  # lerobot itself opens it, no repair step
+    committed = ds.num_episodes
+    assert committed >= 20 and committed % 10 == 0 and ds.num_frames == 10 * committed
+    assert len(ds.hf_dataset) == ds.num_frames
+    before = image_bytes(root)
+    target = committed + 5
+    resumed = run_cli(
+        "collect",
+        "--env",
+        "nav2d",
+        "--episodes",
+        str(target),
+        "--horizon",
+        "10",
+        "--out",
+        str(root),
+        "--workers",
+        "1",
+        "--quiet",
+        "--resume",
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    ds = LeRobotDataset("local/killed", root=root)
+    assert ds.num_episodes == target
+    assert image_bytes(root)[: len(before)] == before  # earlier episodes untouched
+    fresh = collect_small(tmp_path / "fresh", "nav2d", target, 10)
+    assert image_bytes(root) == image_bytes(fresh)
+
+
+def test_interrupted_commit_is_rolled_forward(tmp_path, nav2d_dataset):
+    root = tmp_path / "torn"
+    collect_small(root, "nav2d", 4, 10)
+    env = make_env("nav2d", horizon=10)
+    episode = rollout_random_episode(env, 4, CollectConfig(env="nav2d", horizon=10))
+    appender = DatasetAppender(root)
+    appender.add_episode(episode, "random interaction")
+    appender._writer.finalize()
+    appender._writer = None
+    appender._journal_commit()
+    journal = json.loads((root / "meta/ccrig_commit.json").read_text())
+    first = journal["files"][0]
+    os.replace(appender.staging / first, root / first)  # crash after moving one file
+    ds = open_dataset(root)
+    assert ds.num_episodes == 5 and ds.num_frames == 50
+    assert not (root / "meta/ccrig_commit.json").exists()
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--env", "cartpole"], "unknown env"),
+        (["--episodes", "0"], "--episodes must be positive"),
+        (["--horizon", "1"], "--horizon must be at least 2"),
+        (["--workers", "-1"], "--workers must be >= 0"),
+    ],
+)
+def test_bad_arguments_fail_with_one_line_and_touch_nothing(tmp_path, args, message):
+    out = tmp_path / "ds"
+    result = run_cli("collect", "--out", str(out), "--env", "nav2d", *args)
+    assert result.returncode == 2
+    assert result.stderr.strip().count("\n") == 0 and message in result.stderr
+    assert not out.exists()
+
+
+def test_existing_output_is_never_overwritten_without_asking(tmp_path, nav2d_dataset):
+    root = tmp_path / "mine"
+    collect_small(root, "nav2d", 3, 10)
+    before = image_bytes(root)
+    result = run_cli(
+        "collect", "--env", "nav2d", "--episodes", "3", "--horizon", "10", "--out", str(root)
+    )
+    assert result.returncode == 2 and "--resume" in result.stderr and "--overwrite" in result.stderr
+    result = run_cli(
+        "collect",
+        "--env",
+        "nav2d",
+        "--episodes",
+        "5",
+        "--horizon",
+        "10",
+        "--seed",
+        "9",
+        "--out",
+        str(root),
+        "--resume",
+    )
+    assert result.returncode == 2 and "seed" in result.stderr
+    assert image_bytes(root) == before
+    precious = tmp_path / "precious"
+    precious.mkdir()
+    (precious / "notes.txt").write_text("keep me")
+    result = run_cli(
+        "collect", "--env", "nav2d", "--episodes", "3", "--out", str(precious), "--overwrite"
+    )
+    assert result.returncode == 2 and "not a LeRobot dataset" in result.stderr
+    assert (precious / "notes.txt").read_text() == "keep me"
+    result = run_cli(
+        "collect",
+        "--env",
+        "nav2d",
+        "--episodes",
+        "2",
+        "--horizon",
+        "10",
+        "--seed",
+        "4",
+        "--out",
+        str(root),
+        "--overwrite",
+        "--quiet",
+    )
+    assert result.returncode == 0 and open_dataset(root).num_episodes == 2
+
+
+def test_info_summarises_ours_and_plain_lerobot_datasets(tmp_path, nav2d_dataset):
+    summary = dataset_summary(nav2d_dataset)
+    assert summary["episodes"] == 24 and summary["frames"] == 240 and summary["fps"] == 10
+    assert summary["tasks"] == {"random interaction": 24}
+    assert summary["features"]["observation.image"] == {"dtype": "image", "shape": [48, 48, 3]}
+    assert summary["contexts"]["context.color"]["distinct_per_episode"] == 24
+    result = run_cli("info", str(nav2d_dataset))
+    assert result.returncode == 0 and "context.walls" in result.stdout and "24" in result.stdout
+
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    plain = LeRobotDataset.create(
+        "someone/arm",
+        30,
+        {"action": {"dtype": "float32", "shape": (3,), "names": None}},
+        root=tmp_path / "plain",
+        use_videos=False,
+    )
+    for _ in range(4):
+        plain.add_frame({"action": np.zeros(3, np.float32), "task": "wave"})
+    plain.save_episode()
+    plain.finalize()
+    summary = dataset_summary(tmp_path / "plain")
+    assert (
+        summary["episodes"] == 1 and summary["tasks"] == {"wave": 1} and summary["contexts"] == {}
+    )
+    result = run_cli("info", str(tmp_path / "nothing"))
+    assert result.returncode == 2 and "no LeRobot dataset" in result.stderr
+
+
+def test_old_lerobot_versions_are_refused_with_conversion_advice(tmp_path, nav2d_dataset):
+    import shutil
+
+    old = tmp_path / "old"
+    shutil.copytree(nav2d_dataset, old)
+    info = json.loads((old / "meta/info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    (old / "meta/info.json").write_text(json.dumps(info))
+    result = run_cli("info", str(old))
+    assert result.returncode == 2 and "v2.1" in result.stderr and "convert" in result.stderr
