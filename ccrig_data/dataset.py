@@ -12,6 +12,7 @@ a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forwar
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
@@ -46,6 +47,7 @@ RANDOM_TASK = "random interaction"
 POLICY_TASK = "policy rollout"
 CODEBASE_VERSION = "v3.0"
 COMMIT_JOURNAL = "meta/ccrig_commit.json"
+EPISODE_RECORDS = "meta/ccrig_episodes.jsonl"
 
 
 def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
@@ -175,6 +177,15 @@ def read_columns(root: Path, columns: Iterable[str]) -> dict[str, np.ndarray]:
     return {c: np.concatenate(v) for c, v in parts.items()}
 
 
+def read_episode_records(root: Path) -> dict[int, dict]:
+    """Per-episode records (e.g. rollout goals) by episode index; empty for random data."""
+    path = Path(root) / EPISODE_RECORDS
+    if not path.is_file():
+        return {}
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    return {r["episode_index"]: r for r in records}
+
+
 def _staging_dir(root: Path) -> Path:
     return root.parent / f".{root.name}.ccrig-staging"
 
@@ -186,9 +197,9 @@ def _stage_metadata(root: Path, staging: Path) -> None:
     Data files stay out, so a commit costs the same at episode 10 and at episode 10,000."""
     meta = root / "meta"
     (staging / "meta").mkdir(parents=True)
-    for name in ("info.json", "stats.json", "tasks.parquet"):
-        if (meta / name).exists():
-            shutil.copy2(meta / name, staging / "meta" / name)
+    for path in meta.iterdir():  # info.json, stats.json, tasks.parquet, ccrig's own records
+        if path.is_file() and path.name != Path(COMMIT_JOURNAL).name:
+            shutil.copy2(path, staging / "meta" / path.name)
     newest = sorted((meta / "episodes").glob("*/*.parquet"))[-1]
     target = staging / newest.relative_to(root)
     target.parent.mkdir(parents=True)
@@ -270,10 +281,20 @@ class DatasetAppender:
         _stage_metadata(self.root, self.staging)
         return LeRobotDataset.resume(repo_id, root=self.staging)
 
-    def add_episode(self, frames: dict[str, np.ndarray], task: str) -> None:
-        """Write one episode: `frames` maps feature name -> array with one row per frame."""
+    def add_episode(
+        self, frames: dict[str, np.ndarray], task: str, record: dict[str, Any] | None = None
+    ) -> None:
+        """Write one episode: `frames` maps feature name -> array with one row per frame.
+
+        `record` (JSON-able, e.g. the goal an on-policy rollout pursued) is appended with the
+        episode's index to `meta/ccrig_episodes.jsonl` and committed together with the episode.
+        """
         if self._writer is None:
             self._writer = self._open_writer()
+        if record is not None:
+            index = self._writer.meta.total_episodes
+            with open(self.staging / EPISODE_RECORDS, "a") as f:
+                f.write(json.dumps({"episode_index": index, **record}) + "\n")
         length = len(next(iter(frames.values())))
         for i in range(length):
             frame = {key: value[i] for key, value in frames.items()}
