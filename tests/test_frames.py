@@ -1,0 +1,149 @@
+"""Bulk frame decoding: correctness against lerobot, the memmap cache, video features, pairs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+
+import numpy as np
+import pytest
+
+from ccrig_data import frames as frames_mod
+from ccrig_data.collect import CollectConfig, collect
+from ccrig_data.errors import CcrigError
+from ccrig_data.frames import (
+    dataset_fingerprint,
+    load_frames,
+    pair_rows,
+    pick_image_key,
+    split_episodes,
+)
+
+
+@pytest.fixture(scope="module")
+def nav2d(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "nav2d"
+    collect(CollectConfig(env="nav2d", episodes=12, horizon=10, out=str(root), seed=0, workers=1))
+    return root
+
+
+@pytest.fixture(scope="module")
+def video_dataset(tmp_path_factory):
+    """Episodes of 5, 1 and 4 frames of 32x40 images stored as an mp4 video feature."""
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    root = tmp_path_factory.mktemp("video") / "vid"
+    features = {
+        "cam": {"dtype": "video", "shape": (32, 40, 3), "names": ["height", "width", "channels"]}
+    }
+    ds = LeRobotDataset.create("local/vid", 10, features, root=root, use_videos=True)
+    rng = np.random.default_rng(0)
+    originals = []
+    for length in (5, 1, 4):
+        base = rng.integers(40, 215, 3)
+        for t in range(length):
+            im = np.zeros((32, 40, 3), np.uint8) + base.astype(np.uint8)
+            im[8:24, 4 + 6 * t : 14 + 6 * t] = 255 - base  # a block that moves with t
+            originals.append(im)
+            ds.add_frame({"cam": im, "task": "x"})
+        ds.save_episode()
+    ds.finalize()
+    return root, np.stack(originals)
+
+
+def test_images_match_lerobot_and_pairs_index(nav2d, tmp_path):
+    from ccrig_data.dataset import open_dataset
+
+    f = load_frames(nav2d, cache_dir=tmp_path)
+    assert f.images.shape == (120, 48, 48, 3) and f.images.dtype == np.uint8
+    assert isinstance(f.images, np.memmap)
+    ds = open_dataset(nav2d)
+    for i in (0, 37, 119):
+        ref = (ds[i]["observation.image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
+        np.testing.assert_array_equal(f.images[i], ref)
+    assert (f.episode_index[f.first_frame] == f.episode_index).all()
+    assert (f.frame_index[f.first_frame] == 0).all()
+
+
+def test_pairs_never_cross_episodes_and_split_by_episode(nav2d, tmp_path):
+    f = load_frames(nav2d, cache_dir=tmp_path)
+    train, val = split_episodes(f.episode_index, 0.25, seed=0)
+    assert len(val) == 3 and not set(train) & set(val) and len(train) + len(val) == 12
+    rows = pair_rows(f, train)
+    assert set(f.episode_index[rows]) == set(train)
+    assert (f.episode_index[f.first_frame[rows]] == f.episode_index[rows]).all()
+
+
+def test_cache_reused_and_invalidated_on_append(nav2d, tmp_path, monkeypatch):
+    root = tmp_path / "nav"
+    shutil.copytree(nav2d, root)
+    load_frames(root, cache_dir=tmp_path / "cache")
+    (cached,) = (tmp_path / "cache").glob("*.npy")
+
+    def fail(*args, **kwargs):
+        raise AssertionError("decoded again although the cache is valid")
+
+    monkeypatch.setattr(frames_mod, "_decode_image_feature", fail)
+    assert len(load_frames(root, cache_dir=tmp_path / "cache")) == 120
+    monkeypatch.undo()
+    before = dataset_fingerprint(root)
+    collect(
+        CollectConfig(env="nav2d", episodes=13, horizon=10, out=str(root), seed=0, workers=1),
+        resume=True,
+    )
+    assert dataset_fingerprint(root) != before
+    f = load_frames(root, cache_dir=tmp_path / "cache")
+    assert len(f) == 130 and len(list((tmp_path / "cache").glob("*.npy"))) == 2
+    np.testing.assert_array_equal(f.images[:120], np.load(cached))
+
+
+def test_interrupted_decode_leaves_no_cache(nav2d, tmp_path, monkeypatch):
+    calls = {"n": 0}
+    real = frames_mod._decode_png
+
+    def flaky(data, size):
+        calls["n"] += 1
+        if calls["n"] > 50:
+            raise KeyboardInterrupt
+        return real(data, size)
+
+    monkeypatch.setattr(frames_mod, "_decode_png", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        load_frames(nav2d, cache_dir=tmp_path)
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_resize_to_64(nav2d, tmp_path):
+    assert load_frames(nav2d, image_size=64, cache_dir=tmp_path).images.shape == (120, 64, 64, 3)
+
+
+def test_video_feature_loads_resized(video_dataset, tmp_path):
+    root, originals = video_dataset
+    f = load_frames(root, cache_dir=tmp_path)
+    assert f.image_key == "cam" and f.images.shape == (10, 48, 48, 3)
+    expected = frames_mod.resize_images(originals, 48).astype(int)
+    assert np.abs(f.images.astype(int) - expected).mean() < 8  # lossy video codec
+    assert list(f.episode_index) == [0] * 5 + [1] + [2] * 4
+    rows = pair_rows(f, np.array([0, 1, 2]))
+    assert 1 not in set(f.episode_index[rows])  # the one-frame episode has no pair
+
+
+def test_image_key_choice_and_errors():
+    img = {"dtype": "image"}
+    assert pick_image_key({"a": img, "s": {"dtype": "float32"}}, None) == "a"
+    with pytest.raises(CcrigError, match="several.*a, b"):
+        pick_image_key({"a": img, "b": {"dtype": "video"}}, None)
+    with pytest.raises(CcrigError, match="no image"):
+        pick_image_key({"s": {"dtype": "float32"}}, None)
+    with pytest.raises(CcrigError, match="candidates: a"):
+        pick_image_key({"a": img}, "nope")
+
+
+def test_non_v3_dataset_gets_conversion_advice(nav2d, tmp_path):
+    root = tmp_path / "old"
+    shutil.copytree(nav2d / "meta", root / "meta")
+    info = json.loads((root / "meta" / "info.json").read_text())
+    info["codebase_version"] = "v2.1"
+    (root / "meta" / "info.json").write_text(json.dumps(info))
+    with pytest.raises(CcrigError, match="convert_dataset_v21_to_v30"):
+        load_frames(root, cache_dir=tmp_path)
