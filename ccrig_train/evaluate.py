@@ -1,0 +1,342 @@
+"""Goal-image evaluation of a trained policy: env rollouts, videos, held-out dataset diagnostics.
+
+Env evaluation follows the authors' protocol: every episode resets the env (new colour / walls),
+keeps s0 (the image at reset) for z_c, lets the env sample a goal state, renders the goal image
+with that episode's context, encodes z_g = encode(goal image, s0) and runs the deterministic
+actor for the horizon. The true-state metrics at the final step (`env.metric_names`) and the final
+latent distance ||zbar_T - z_g|| are reported as mean, std and per episode, beside the same
+numbers for a uniform-random policy on the same episodes (same seeds, same goals).
+
+`GoalReachingPolicy` is the same policy for use outside our envs (a user's robot loop).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json, write_json
+from ccrig_train.latents import Observer
+from ccrig_train.td3 import TD3
+
+POLICY_FILE = "policy.json"
+VIDEO_SCALE = 4  # 48 px -> 192 px per panel
+
+
+def write_policy_file(run_dir: Path, method: str, vae: str | None) -> None:
+    """Record how a run's observations are encoded, so `GoalReachingPolicy.load` can rebuild it."""
+    vae_path = str(Path(vae).resolve()) if vae else None
+    write_json(Path(run_dir) / POLICY_FILE, {"method": method, "vae": vae_path})
+
+
+class GoalReachingPolicy:
+    """A trained goal-conditioned policy: images (or states, oracle) in, actions out."""
+
+    def __init__(self, agent: TD3, observer: Observer) -> None:
+        self.agent = agent
+        self.observer = observer
+        self.method = observer.method
+
+    @classmethod
+    def load(
+        cls, run_dir: str | Path, device: str = "auto", step: int | None = None
+    ) -> GoalReachingPolicy:
+        """The policy of an `offline-rl` (or `finetune`) run directory, newest checkpoint."""
+        from ccrig_train.device import resolve_device
+
+        run_dir = Path(run_dir)
+        if not (run_dir / POLICY_FILE).is_file():
+            raise CcrigError(
+                f"{run_dir} is not an RL run (no {POLICY_FILE}); run `ccrig offline-rl`"
+            )
+        spec = read_json(run_dir / POLICY_FILE)
+        dev = resolve_device(device)
+        encoder = None
+        if spec["vae"] is not None:
+            from ccrig_train.encoder import load_encoder
+
+            encoder = load_encoder(spec["vae"], str(dev))
+        agent, _ = TD3.load(run_dir, dev, step=step)
+        return cls(agent, Observer(spec["method"], encoder))
+
+    def act_latent(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Action for one observation and goal already in the method's space."""
+        return self.agent.act(np.asarray(obs)[None], np.asarray(goal)[None])[0]
+
+    def act(
+        self,
+        image: np.ndarray | None,
+        context_image: np.ndarray | None,
+        goal_image: np.ndarray | None,
+        state: np.ndarray | None = None,
+        goal_state: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Action from the current image, the episode's first image s0 and a goal image.
+
+        Oracle policies take `state` and `goal_state` instead. Encodes all three each call; in a
+        loop, encode the goal once with `self.observer` and use `act_latent`.
+        """
+        if context_image is not None:
+            self.observer.reset(context_image)
+        obs = self.observer.observe(image, state)
+        return self.act_latent(obs, self.observer.goal(goal_image, goal_state))
+
+
+# --- env rollouts ---------------------------------------------------------------------------
+@dataclass
+class EvalConfig:
+    """`ccrig eval` settings; saved beside the metrics they produced."""
+
+    run: str
+    env: str | None = None
+    dataset: str | None = None
+    episodes: int = 10
+    seed: int = 0
+    video: bool = False
+    videos: int = 3  # episodes recorded with --video
+    goal_image: str | None = None
+    horizon: int | None = None  # None: the env's
+    device: str = "auto"
+
+    def validate(self) -> None:
+        if (self.env is None) == (self.dataset is None):
+            raise CcrigError("pass exactly one of --env (rollouts) or --dataset (diagnostics)")
+        if self.episodes <= 0:
+            raise CcrigError(f"--episodes must be positive, got {self.episodes}")
+
+
+def _video_frame(frame: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Current frame and goal image side by side, upscaled (nearest) for visibility."""
+    both = np.concatenate([frame, goal], axis=1)
+    return np.repeat(np.repeat(both, VIDEO_SCALE, axis=0), VIDEO_SCALE, axis=1)
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
+    """H.264 MP4 (yuv420p, plays everywhere) with PyAV."""
+    import av
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
+        for frame in frames:
+            image = np.ascontiguousarray(frame[: h - h % 2, : w - w % 2])
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
+        container.mux(stream.encode())
+
+
+def _load_goal_image(path: str, size: int) -> np.ndarray:
+    import cv2
+
+    bgr = cv2.imread(path, cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise CcrigError(f"cannot read goal image {path!r} (need a PNG/JPEG file)")
+    rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+    return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
+
+
+def rollout(
+    policy: GoalReachingPolicy | None,
+    env: Any,
+    seed: int,
+    horizon: int,
+    action_rng: np.random.Generator,
+    observer: Observer,
+    goal_image: np.ndarray | None = None,
+    record: bool = False,
+) -> dict[str, Any]:
+    """One evaluation episode; `policy=None` acts uniformly at random (the baseline).
+
+    The env's goal state is sampled right after reset, so the random baseline on the same seed
+    faces the same colour, walls, start and goal as the policy.
+    """
+    obs, _ = env.reset(seed=seed)
+    observer.reset(obs["image"])
+    goal_state = env.sample_goal()
+    env.set_goal(goal_state)
+    if goal_image is None:
+        goal_image = env.render_goal(goal_state)
+    goal = observer.goal(goal_image, goal_state)
+    frames = [_video_frame(obs["image"], goal_image)] if record else []
+    space = env.action_space
+    info: dict[str, Any] = {}
+    for _ in range(horizon):
+        if policy is None:
+            action = action_rng.uniform(space.low, space.high).astype(np.float32)
+        else:
+            action = policy.act_latent(observer.observe(obs["image"], obs["state"]), goal)
+        obs, _, _, _, info = env.step(action)
+        if record:
+            frames.append(_video_frame(obs["image"], goal_image))
+    final = observer.observe(obs["image"], obs["state"])
+    result = {name: float(info[name]) for name in env.metric_names}
+    result["latent_distance"] = float(np.linalg.norm(final - goal))
+    return {"metrics": result, "frames": frames}
+
+
+def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
+    names = list(per_episode[0])
+    out: dict[str, Any] = {}
+    for name in names:
+        values = np.array([m[name] for m in per_episode])
+        out[name] = {
+            "mean": float(values.mean()),
+            "std": float(values.std()),
+            "per_episode": values.tolist(),
+        }
+    return out
+
+
+def evaluate_env(
+    policy: GoalReachingPolicy,
+    env_name: str,
+    episodes: int,
+    seed: int = 0,
+    horizon: int | None = None,
+    video_dir: Path | None = None,
+    videos: int = 3,
+    goal_image: np.ndarray | None = None,
+) -> dict[str, Any]:
+    """Policy and random-baseline metrics over `episodes` env episodes (seeds seed..seed+N-1)."""
+    from ccrig_data.envs import make_env
+
+    env = make_env(env_name) if horizon is None else make_env(env_name, horizon=horizon)
+    try:
+        if env.action_space.shape[0] != policy.agent.action_dim:
+            raise CcrigError(
+                f"the policy has {policy.agent.action_dim}-D actions but {env_name} takes "
+                f"{env.action_space.shape[0]}-D; evaluate in the env the data came from"
+            )
+        steps = env.horizon
+        results: dict[str, Any] = {}
+        for name, actor in (("policy", policy), ("random", None)):
+            rng = np.random.default_rng(seed)
+            per_episode = []
+            for i in range(episodes):
+                record = video_dir is not None and actor is not None and i < videos
+                out = rollout(actor, env, seed + i, steps, rng, policy.observer, goal_image, record)
+                per_episode.append(out["metrics"])
+                if record:
+                    write_video(Path(video_dir) / f"episode_{i:03d}.mp4", out["frames"], env.fps)
+            results[name] = _summarise(per_episode)
+        return {"env": env_name, "episodes": episodes, "horizon": steps, "seed": seed, **results}
+    finally:
+        env.close()
+
+
+# --- held-out dataset diagnostics ------------------------------------------------------------
+def dataset_diagnostics(
+    run_dir: Path, policy: GoalReachingPolicy, dataset: str, seed: int = 0, samples: int = 4096
+) -> dict[str, Any]:
+    """Offline checks on held-out episodes, for data without a simulator.
+
+    With hindsight goals g = zbar_{t'} (t' a later frame of the same episode): TD error of both
+    critics, Q(s_t, a_t, g) against the discounted return actually observed in the data
+    (sum of gamma^k * -||zbar_{t+k+1} - g|| up to t'), and the latent distance to the goal.
+    Held-out episodes are those the run set aside (`split.json`) when D is its training data,
+    else all of D's episodes.
+    """
+    from ccrig_data.dataset import resolve_root
+    from ccrig_train.latents import dataset_latents
+
+    root = resolve_root(dataset)
+    latents = dataset_latents(root, policy.method, policy.observer.encoder, None)
+    split_path = Path(run_dir) / "split.json"
+    heldout = None
+    if split_path.is_file():
+        split = read_json(split_path)
+        if Path(split["dataset"]).resolve() == root.resolve():
+            heldout = np.asarray(split["heldout_episodes"], np.int64)
+            if len(heldout) == 0:
+                raise CcrigError(
+                    f"{run_dir} was trained on every episode of {dataset}; none held out"
+                )
+    keep = np.isin(latents.episode_index, heldout) if heldout is not None else slice(None)
+    obs, action = latents.obs[keep], latents.action[keep]
+    episode = latents.episode_index[keep]
+    end = np.empty(len(episode), np.int64)  # row -> last row of its episode
+    starts = np.r_[0, np.flatnonzero(np.diff(episode)) + 1]
+    lengths = np.diff(np.r_[starts, len(episode)])
+    end[:] = np.repeat(starts + lengths - 1, lengths)
+    rows = np.flatnonzero(np.arange(len(episode)) < end)
+    if len(rows) == 0:
+        raise CcrigError(f"{dataset} has no held-out transitions to diagnose")
+    rng = np.random.default_rng(seed)
+    row = rows[rng.integers(len(rows), size=samples)]
+    goal_row = row + 1 + (rng.random(samples) * (end[row] - row)).astype(np.int64)
+    goal = obs[goal_row]
+    gamma = policy.agent.config.gamma
+    # observed return to the goal frame: rewards of steps t..t'-1 (r_k = -||zbar_{k+1} - g||)
+    span = int((goal_row - row).max())
+    k = np.arange(span)
+    step_rows = np.minimum(row[:, None] + 1 + k[None], goal_row[:, None])
+    valid = (row[:, None] + k[None]) < goal_row[:, None]
+    rewards = -np.linalg.norm(obs[step_rows] - goal[:, None], axis=2) * valid
+    returns = (rewards * gamma ** k[None]).sum(1)
+
+    agent = policy.agent
+    dev = agent.device
+
+    def t(x: np.ndarray) -> torch.Tensor:
+        return torch.as_tensor(x, dtype=torch.float32, device=dev)
+
+    with torch.no_grad():
+        q = agent.q_values(t(obs[row]), t(action[row]), t(goal)).cpu().numpy()
+        next_action = agent.act(obs[row + 1], goal)
+        next_q = agent.q_values(t(obs[row + 1]), t(next_action), t(goal)).cpu().numpy().min(0)
+    reward = -np.linalg.norm(obs[row + 1] - goal, axis=1)
+    td_error = q - (reward + gamma * next_q)[None]
+    latent_distance = np.linalg.norm(obs[row] - goal, axis=1)
+
+    def stats(x: np.ndarray) -> dict[str, float]:
+        return {"mean": float(np.mean(x)), "std": float(np.std(x))}
+
+    return {
+        "dataset": str(root),
+        "episodes": int(len(np.unique(episode))),
+        "samples": samples,
+        "td_error_abs": stats(np.abs(td_error)),
+        "q": stats(q[0]),
+        "hindsight_return": stats(returns),
+        "q_minus_return": stats(q.min(0) - returns),
+        "q_return_correlation": float(np.corrcoef(q.min(0), returns)[0, 1]),
+        "latent_distance_to_goal": stats(latent_distance),
+    }
+
+
+def evaluate(config: EvalConfig) -> Path:
+    """Run `ccrig eval`; returns the metrics JSON path (RL_DIR/eval_<env>.json / eval_dataset.json)."""
+    config.validate()
+    run_dir = Path(config.run)
+    policy = GoalReachingPolicy.load(run_dir, config.device)
+    if config.dataset is not None:
+        result = dataset_diagnostics(run_dir, policy, config.dataset, config.seed)
+        path = run_dir / "eval_dataset.json"
+    else:
+        goal = None
+        if config.goal_image is not None:
+            if policy.method == "oracle":
+                raise CcrigError("an oracle policy takes goal states, not --goal-image")
+            goal = _load_goal_image(config.goal_image, policy.observer.encoder.image_size)
+        suffix = "_goal_image" if goal is not None else ""
+        video_dir = run_dir / f"videos_{config.env}{suffix}" if config.video else None
+        result = evaluate_env(
+            policy,
+            config.env,
+            config.episodes,
+            config.seed,
+            config.horizon,
+            video_dir,
+            config.videos,
+            goal,
+        )
+        path = run_dir / f"eval_{config.env}{suffix}.json"
+    write_json(path, {"config": dataclasses.asdict(config), **result})
+    return path

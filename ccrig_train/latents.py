@@ -1,0 +1,234 @@
+"""The observation space RL works in, per method, and the whole dataset mapped into it once.
+
+- `ccrig`: zbar = [mu(s_t, s0), z_c(s0)] from a CC-VAE run (the last `context_dim` entries are z_c);
+- `rig`:   mu(s_t) from a plain VAE run (no context);
+- `oracle`: the true state `observation.state` (goals in state space; for the pusher the state
+  [hand xy, puck xy] is exactly the env's goal space).
+
+`dataset_latents` encodes every frame in big batches and caches the result as .npy keyed by the
+encoder's and the dataset's fingerprints (a retrained VAE or appended episodes miss the cache).
+`Observer` maps single env observations and goal images into the same space, so evaluation and
+finetuning encode exactly as training did.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ccrig_data.dataset import (
+    ACTION_KEY,
+    STATE_KEY,
+    check_version,
+    read_columns,
+    read_episode_records,
+    recover,
+    resolve_root,
+)
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json
+
+METHODS = ("ccrig", "rig", "oracle")
+_ENCODER_KIND = {"ccrig": "ccvae", "rig": "vae"}
+ENCODE_BATCH = 4096  # frames per encode call: bounds memory, large enough to amortise overhead
+
+
+@dataclass
+class DatasetLatents:
+    """Every frame of a dataset in the method's space, sorted by (episode, frame)."""
+
+    obs: np.ndarray  # (N, D) float32
+    action: np.ndarray  # (N, A) float32: action taken at this frame (the last one has no successor)
+    episode_index: np.ndarray  # (N,) int64
+    frame_index: np.ndarray  # (N,) int64
+    context_dim: int  # trailing entries of obs that are z_c (constant within an episode)
+    rollout_goals: dict[int, np.ndarray] = field(default_factory=dict)  # episode -> goal (D,)
+
+    def episodes(self) -> list[tuple[int, slice]]:
+        """(episode index, row slice) of each episode, in order."""
+        starts = np.r_[0, np.flatnonzero(np.diff(self.episode_index)) + 1]
+        ends = np.r_[starts[1:], len(self.episode_index)]
+        return [
+            (int(self.episode_index[s]), slice(s, e)) for s, e in zip(starts, ends, strict=True)
+        ]
+
+
+def check_method(method: str, encoder: Any | None) -> None:
+    """The method/encoder pairing rules, as one-line user errors."""
+    if method not in METHODS:
+        raise CcrigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if method == "oracle":
+        if encoder is not None:
+            raise CcrigError("--method oracle uses the true state; drop --vae")
+        return
+    if encoder is None:
+        kind = "CC-VAE" if method == "ccrig" else "VAE"
+        raise CcrigError(f"--method {method} needs a trained {kind} run: pass --vae RUN_DIR")
+    if encoder.kind != _ENCODER_KIND[method]:
+        want = _ENCODER_KIND[method]
+        raise CcrigError(
+            f"--method {method} needs a {want} run but --vae is a {encoder.kind} run; "
+            f"use --method {'ccrig' if encoder.kind == 'ccvae' else 'rig'} or another --vae"
+        )
+
+
+def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """The action box from the dataset's stats (min/max); [-1, 1] when stats are missing."""
+    stats_path = Path(root) / "meta" / "stats.json"
+    stats = read_json(stats_path).get(ACTION_KEY, {}) if stats_path.is_file() else {}
+    if "min" not in stats or "max" not in stats:
+        return -np.ones(action_dim, np.float32), np.ones(action_dim, np.float32)
+    low = np.asarray(stats["min"], np.float32).reshape(action_dim)
+    high = np.asarray(stats["max"], np.float32).reshape(action_dim)
+    # Random data in a box nearly always touches its bounds; widen to [-1, 1] when inside it so a
+    # policy is not forbidden actions the data merely never sampled to the last digit.
+    unit = (low >= -1.0) & (high <= 1.0)
+    return np.where(unit, -1.0, low).astype(np.float32), np.where(unit, 1.0, high).astype(
+        np.float32
+    )
+
+
+def _cache_path(encoder: Any, root: Path, vae_dir: Path, cache_dir: Path | None) -> Path:
+    from ccrig_data.frames import dataset_fingerprint
+
+    if cache_dir is None:
+        env_dir = os.environ.get("CCRIG_CACHE")
+        cache_dir = Path(env_dir) / "latents" if env_dir else vae_dir / "latents"
+    return Path(cache_dir) / f"{encoder.fingerprint}-{dataset_fingerprint(root)}.npy"
+
+
+def encode_frames(
+    encoder: Any, root: Path, vae_dir: Path, cache_dir: Path | None = None, progress: bool = False
+) -> np.ndarray:
+    """zbar of every frame of the dataset (dataset order), from the cache when it is there."""
+    from tqdm import tqdm
+
+    from ccrig_data.frames import load_frames
+
+    path = _cache_path(encoder, root, vae_dir, cache_dir)
+    if path.is_file():
+        return np.load(path)
+    frames = load_frames(root, image_size=encoder.image_size, progress=progress)
+    out = np.empty((len(frames), encoder.latent_dim), np.float32)
+    with tqdm(total=len(frames), desc="encoding", unit="frame", disable=not progress) as bar:
+        for start in range(0, len(frames), ENCODE_BATCH):
+            rows = slice(start, min(start + ENCODE_BATCH, len(frames)))
+            context = frames.images[frames.first_frame[rows]] if encoder.context_dim else None
+            out[rows] = encoder.encode(frames.images[rows], context).cpu().numpy()
+            bar.update(rows.stop - rows.start)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npy")
+    np.save(tmp, out)
+    os.replace(tmp, path)
+    return out
+
+
+def _rollout_goals(root: Path, method: str, dim: int, fingerprint: str | None) -> dict:
+    """Goals of on-policy episodes (meta/ccrig_episodes.jsonl) that live in this method's space.
+
+    A latent goal is only meaningful for the encoder that produced it, so a record must name
+    that encoder (`encoder`, its fingerprint); oracle runs use `goal_state`.
+    """
+    goals = {}
+    for episode, record in read_episode_records(root).items():
+        if method == "oracle":
+            goal = record.get("goal_state")
+        elif record.get("encoder") == fingerprint:
+            goal = record.get("goal_latent")
+        else:
+            goal = None
+        if goal is not None and len(goal) == dim:
+            goals[int(episode)] = np.asarray(goal, np.float32)
+    return goals
+
+
+def dataset_latents(
+    dataset: str | Path,
+    method: str,
+    encoder: Any | None = None,
+    vae_dir: Path | None = None,
+    cache_dir: Path | None = None,
+    progress: bool = False,
+) -> DatasetLatents:
+    """Map a dataset into the method's observation space (see the module docstring)."""
+    check_method(method, encoder)
+    root = resolve_root(dataset)
+    recover(root)
+    info = check_version(root)
+    features = info["features"]
+    if ACTION_KEY not in features:
+        raise CcrigError(f"{root} has no {ACTION_KEY!r} feature; offline RL needs the actions")
+    columns = ["episode_index", "frame_index", ACTION_KEY]
+    if method == "oracle":
+        if STATE_KEY not in features:
+            raise CcrigError(
+                f"--method oracle needs {STATE_KEY!r} in the dataset; {root} has none "
+                "(use --method ccrig or rig with a VAE)"
+            )
+        columns.append(STATE_KEY)
+    cols = read_columns(root, columns)
+    if method == "oracle":
+        obs = cols[STATE_KEY].astype(np.float32).reshape(len(cols[ACTION_KEY]), -1)
+        context_dim, fingerprint = 0, None
+    else:
+        obs = encode_frames(encoder, root, Path(vae_dir or "."), cache_dir, progress)
+        context_dim, fingerprint = encoder.context_dim, encoder.fingerprint
+    episode = cols["episode_index"].astype(np.int64).reshape(-1)
+    frame = cols["frame_index"].astype(np.int64).reshape(-1)
+    order = np.lexsort((frame, episode))
+    action = cols[ACTION_KEY].astype(np.float32).reshape(len(episode), -1)
+    return DatasetLatents(
+        obs=np.ascontiguousarray(obs[order]),
+        action=np.ascontiguousarray(action[order]),
+        episode_index=episode[order],
+        frame_index=frame[order],
+        context_dim=context_dim,
+        rollout_goals=_rollout_goals(root, method, obs.shape[1], fingerprint),
+    )
+
+
+class Observer:
+    """Env observations, goal states and goal images -> the method's space (one episode at a time).
+
+    For `ccrig` the episode's context image s0 must be set with `reset(s0)` before `observe`.
+    """
+
+    def __init__(self, method: str, encoder: Any | None = None) -> None:
+        check_method(method, encoder)
+        self.method = method
+        self.encoder = encoder
+        self._context: np.ndarray | None = None
+
+    def reset(self, context_image: np.ndarray) -> None:
+        """Start an episode: remember s0 (the image at reset) for every encoding that follows."""
+        self._context = np.asarray(context_image, np.uint8)
+
+    def _encode(self, images: np.ndarray) -> np.ndarray:
+        if self.encoder.context_dim and self._context is None:
+            raise CcrigError("Observer.reset(s0) must be called before encoding with a CC-VAE")
+        context = self._context[None] if self.encoder.context_dim else None
+        return self.encoder.encode(np.asarray(images, np.uint8), context).cpu().numpy()
+
+    def observe(self, image: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+        """One observation (H, W, 3) image / true state -> (D,) float32."""
+        if self.method == "oracle":
+            if state is None:
+                raise CcrigError("an oracle policy acts on the true state; pass the state")
+            return np.asarray(state, np.float32).reshape(-1)
+        return self._encode(np.asarray(image)[None])[0]
+
+    def goal(
+        self, goal_image: np.ndarray | None, goal_state: np.ndarray | None = None
+    ) -> np.ndarray:
+        """The goal in the method's space: z_g = encode(goal image, s0), or the state (oracle)."""
+        if self.method == "oracle":
+            if goal_state is None:
+                raise CcrigError("an oracle policy needs the goal state, not a goal image")
+            return np.asarray(goal_state, np.float32).reshape(-1)
+        if goal_image is None:
+            raise CcrigError(f"a {self.method} policy needs a goal image")
+        return self._encode(np.asarray(goal_image)[None])[0]

@@ -1,0 +1,273 @@
+"""`ccrig offline-rl`: goal-conditioned TD3 trained purely from a dataset (no env interaction).
+
+The paper's off-policy experiment: the random dataset goes into the relabelling buffer, then N
+gradient updates. RL_DIR gets config.json, split.json (held-out episodes), agent.json and
+policy.json (what `TD3.load` / `GoalReachingPolicy.load` need), checkpoints/ (safetensors,
+`last`), tb/ (TensorBoard) and, with --eval-env, eval.csv. A resumed run equals an
+uninterrupted one at the same step: the buffer's and TD3's generators are checkpointed and
+evaluation consumes neither.
+"""
+
+from __future__ import annotations
+
+import csv
+import dataclasses
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json, save_config, write_json
+from ccrig_train.buffer import RelabelConfig, ReplayBuffer
+from ccrig_train.latents import DatasetLatents, check_method
+from ccrig_train.td3 import TD3, TD3Config
+
+# Settings that may differ between a run and its --resume (everything else must match).
+RESUMABLE = {"steps", "save_every", "log_every", "eval_every", "eval_episodes", "device", "threads"}
+
+
+@dataclass
+class OfflineRLConfig:
+    """Everything an offline-rl run depends on; saved as RL_DIR/config.json."""
+
+    dataset: str
+    out: str
+    method: str = "ccrig"  # ccrig | rig | oracle
+    vae: str | None = None  # VAE run dir (ccrig: CC-VAE, rig: VAE, oracle: none)
+    steps: int = 100_000
+    seed: int = 0
+    device: str = "auto"
+    td3: TD3Config = field(default_factory=TD3Config)
+    relabel: RelabelConfig = field(default_factory=RelabelConfig)
+    holdout: float = 0.1  # fraction of episodes kept out for `ccrig eval --dataset`
+    save_every: int = 5000
+    log_every: int = 250
+    eval_env: str | None = None
+    eval_every: int = 0  # 0: no periodic evaluation
+    eval_episodes: int = 10
+    cache_dir: str | None = None  # latent cache (None: $CCRIG_CACHE or VAE_RUN/latents)
+    threads: int = 0  # torch CPU threads; 0 keeps torch's default
+
+    def validate(self) -> None:
+        self.td3.validate()
+        self.relabel.validate()
+        if self.steps <= 0 or self.save_every <= 0 or self.log_every <= 0:
+            raise CcrigError("--steps, save_every and log_every must be positive")
+        if not 0.0 <= self.holdout < 1.0:
+            raise CcrigError(f"--holdout must be in [0, 1), got {self.holdout}")
+        if self.eval_every < 0 or self.eval_episodes <= 0:
+            raise CcrigError("--eval-every must be >= 0 and --eval-episodes positive")
+        if self.eval_every and self.eval_env is None:
+            raise CcrigError("--eval-every needs --eval-env (pusher or nav2d)")
+        if self.vae is None:  # the method name, and the VAE that ccrig / rig need
+            check_method(self.method, None)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> OfflineRLConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        raw = {k: v for k, v in raw.items() if k in names}
+        raw["td3"] = TD3Config(**raw.get("td3", {}))
+        raw["relabel"] = RelabelConfig(**raw.get("relabel", {}))
+        return cls(**raw)
+
+
+def _prepare_out(config: OfflineRLConfig, resume: bool, overwrite: bool) -> Path:
+    out = Path(config.out)
+    if resume:
+        if not (out / "config.json").is_file():
+            raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
+        saved = dataclasses.asdict(OfflineRLConfig.from_dict(read_json(out / "config.json")))
+        mine = dataclasses.asdict(config)
+        diff = sorted(k for k in mine if k not in RESUMABLE and saved.get(k) != mine[k])
+        if diff:
+            raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
+        return out
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def build_buffer(
+    latents: DatasetLatents,
+    episodes: np.ndarray,
+    method: str,
+    relabel: RelabelConfig,
+    seed: int,
+    device: torch.device,
+) -> ReplayBuffer:
+    """The relabelling buffer over `episodes` of the dataset, with the method's goal prior."""
+    buffer = ReplayBuffer(
+        latents.obs.shape[1],
+        latents.action.shape[1],
+        context_dim=latents.context_dim,
+        prior="states" if method == "oracle" else "gaussian",
+        relabel=relabel,
+        seed=seed,
+        device=device,
+    )
+    keep = set(episodes.tolist())
+    for episode, rows in latents.episodes():
+        if episode in keep:
+            buffer.add_episode(
+                latents.obs[rows], latents.action[rows], latents.rollout_goals.get(episode)
+            )
+    if buffer.num_transitions == 0:
+        raise CcrigError("the dataset has no transitions (every episode has a single frame)")
+    return buffer
+
+
+def _check_env(env_name: str, action_dim: int) -> None:
+    from ccrig_data.envs import make_env
+
+    env = make_env(env_name)
+    try:
+        if env.action_space.shape != (action_dim,):
+            raise CcrigError(
+                f"the dataset's actions are {action_dim}-D but {env_name} takes "
+                f"{env.action_space.shape[0]}-D actions; --eval-env must be the data's env"
+            )
+    finally:
+        env.close()
+
+
+class _EvalLog:
+    """Appends periodic evaluation rows to RL_DIR/eval.csv (kept across --resume)."""
+
+    def __init__(self, path: Path, start: int) -> None:
+        """Rows after `start` (evaluated after the checkpoint a resume starts from) are dropped."""
+        self.path = path
+        if path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start]
+            path.unlink()
+            for r in rows:
+                self._append(r)
+
+    def _append(self, row: dict[str, Any]) -> None:
+        new = not self.path.is_file()
+        with open(self.path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def write(self, step: int, result: dict[str, Any]) -> dict[str, float]:
+        row = {"step": step}
+        for who in ("policy", "random"):
+            row.update({f"{who}/{k}": v["mean"] for k, v in result[who].items()})
+        self._append(row)
+        return row
+
+
+def train_offline(
+    config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
+) -> Path:
+    """Train (or resume) an offline-rl run; returns RL_DIR."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from ccrig_data.dataset import resolve_root
+    from ccrig_data.frames import split_episodes
+    from ccrig_train.device import resolve_device, seed_everything
+    from ccrig_train.evaluate import GoalReachingPolicy, evaluate_env, write_policy_file
+    from ccrig_train.latents import Observer, action_bounds, dataset_latents
+
+    config.validate()
+    root = resolve_root(config.dataset)
+    device = resolve_device(config.device)
+    if config.threads:
+        torch.set_num_threads(config.threads)
+    encoder = None
+    if config.vae is not None:
+        from ccrig_train.encoder import load_encoder
+
+        encoder = load_encoder(config.vae, str(device))
+    check_method(config.method, encoder)
+    out = _prepare_out(config, resume, overwrite)
+    seed_everything(config.seed)
+
+    latents = dataset_latents(
+        root,
+        config.method,
+        encoder,
+        Path(config.vae) if config.vae else None,
+        Path(config.cache_dir) if config.cache_dir else None,
+        progress,
+    )
+    action_dim = latents.action.shape[1]
+    if config.eval_env is not None:
+        _check_env(config.eval_env, action_dim)
+    train_eps, heldout_eps = split_episodes(latents.episode_index, config.holdout, config.seed)
+    if config.holdout == 0.0:
+        train_eps, heldout_eps = np.unique(latents.episode_index), np.zeros(0, np.int64)
+    buffer = build_buffer(latents, train_eps, config.method, config.relabel, config.seed, device)
+
+    if resume and (out / "agent.json").is_file():
+        agent, state = TD3.load(out, device, rng=buffer.rng)
+        start = state["step"]
+    else:
+        low, high = action_bounds(root, action_dim)
+        agent = TD3(
+            latents.obs.shape[1],
+            latents.obs.shape[1],
+            low,
+            high,
+            config.td3,
+            device,
+            seed=config.seed,
+        )
+        start = 0
+    save_config(config, out)
+    write_json(
+        out / "split.json",
+        {
+            "dataset": str(root.resolve()),
+            "train_episodes": train_eps.tolist(),
+            "heldout_episodes": heldout_eps.tolist(),
+        },
+    )
+    write_policy_file(out, config.method, config.vae)
+
+    tb = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
+    eval_log = _EvalLog(out / "eval.csv", start)
+    policy = GoalReachingPolicy(agent, Observer(config.method, encoder))
+    sums: dict[str, torch.Tensor] = {}
+    counts: dict[str, int] = {}
+    bar = tqdm(
+        total=config.steps,
+        initial=start,
+        unit="update",
+        disable=not progress,
+        desc=f"offline-rl {config.method}",
+    )
+    try:
+        for step in range(start + 1, config.steps + 1):
+            metrics = agent.update(buffer.sample(config.td3.batch_size))
+            for key, value in metrics.items():  # stays on the device until the log step
+                sums[key] = sums[key] + value if key in sums else value
+                counts[key] = counts.get(key, 0) + 1
+            if step % config.log_every == 0:
+                logged = {k: float(v) / counts[k] for k, v in sums.items()}
+                for key, value in logged.items():
+                    tb.add_scalar(f"train/{key}", value, step)
+                bar.set_postfix(critic=f"{logged['critic_loss']:.3g}", q=f"{logged['q']:.3g}")
+                sums, counts = {}, {}
+            if config.eval_every and step % config.eval_every == 0:
+                result = evaluate_env(policy, config.eval_env, config.eval_episodes, config.seed)
+                for key, value in eval_log.write(step, result).items():
+                    if key != "step":
+                        tb.add_scalar(f"eval/{key}", value, step)
+            if step % config.save_every == 0 or step == config.steps:
+                agent.save(out, step, rng=buffer.rng)
+            bar.update(1)
+    finally:
+        bar.close()
+        tb.close()
+    return out

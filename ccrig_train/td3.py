@@ -1,0 +1,300 @@
+"""Goal-conditioned TD3 (Fujimoto et al. 2018), the one agent used by `offline-rl` and `finetune`.
+
+The update is written out in full in `TD3.update`, CleanRL style, so it reads top to bottom. It
+is the same algorithm as CleanRL's `td3_continuous_action.py`; three things make it faster
+without changing the maths (bench/td3.py measures them against a plain CleanRL update):
+
+- the twin critics are one stacked network (weights `(2, in, out)`, batched matmuls), so both
+  critics cost one call per layer and one optimizer parameter per layer;
+- Adam runs fused (CPU and CUDA) and the target networks move with one foreach lerp;
+- the actor loss backpropagates through critic 1 with the critic's weights frozen, so no weight
+  gradients are computed there that would only be thrown away; `update` returns detached
+  tensors, never `.item()`, so the caller decides when to pay for a device sync.
+
+Inputs are `concat(observation latent, goal latent)`; the critics see that plus the action.
+There are no terminal states (goal reaching is truncated at the horizon), so no done mask.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json, write_json
+from ccrig_train.buffer import Batch
+from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
+
+AGENT_FILE = "agent.json"
+
+
+@dataclass
+class TD3Config:
+    """TD3 hyperparameters; the defaults are the CC-RIG authors' (original-settings.md, TD3)."""
+
+    hidden: list[int] = field(default_factory=lambda: [400, 300])
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    gamma: float = 0.99
+    tau: float = 0.01
+    policy_noise: float = 0.2
+    noise_clip: float = 0.5
+    policy_delay: int = 2
+    batch_size: int = 128
+    reward_scale: float = 1.0
+
+    def validate(self) -> None:
+        if not self.hidden or min(self.hidden) <= 0:
+            raise CcrigError(f"--hidden needs positive layer sizes, got {self.hidden}")
+        if self.batch_size <= 0 or self.policy_delay <= 0:
+            raise CcrigError("--batch-size and the policy delay must be positive")
+        if not 0.0 <= self.gamma < 1.0 or not 0.0 < self.tau <= 1.0:
+            raise CcrigError(f"need 0 <= gamma < 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
+
+
+def _mlp(sizes: list[int]) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for i in range(len(sizes) - 1):
+        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
+        if i < len(sizes) - 2:
+            layers.append(nn.ReLU())
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """Deterministic policy: MLP -> tanh, rescaled to the action box."""
+
+    def __init__(self, in_dim: int, hidden: list[int], low: np.ndarray, high: np.ndarray) -> None:
+        super().__init__()
+        low_t = torch.as_tensor(low, dtype=torch.float32)
+        high_t = torch.as_tensor(high, dtype=torch.float32)
+        self.net = _mlp([in_dim, *hidden, len(low_t)])
+        self.register_buffer("action_scale", (high_t - low_t) / 2)
+        self.register_buffer("action_bias", (high_t + low_t) / 2)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.net(x)) * self.action_scale + self.action_bias
+
+
+class EnsembleCritic(nn.Module):
+    """`n` independent Q MLPs stored as stacked weights: each layer is one batched matmul.
+
+    Initialised like `nn.Linear` (uniform +-1/sqrt(fan_in)), each member independently.
+    """
+
+    def __init__(self, in_dim: int, hidden: list[int], n: int = 2) -> None:
+        super().__init__()
+        sizes = [in_dim, *hidden, 1]
+        self.weights = nn.ParameterList()
+        self.biases = nn.ParameterList()
+        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+            bound = 1.0 / math.sqrt(fan_in)
+            self.weights.append(
+                nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound))
+            )
+            self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
+
+    def forward(
+        self, x: torch.Tensor, action: torch.Tensor, members: int | None = None
+    ) -> torch.Tensor:
+        """Q values of shape (members, B); `members=1` evaluates critic 1 alone (actor loss)."""
+        h = torch.cat([x, action], dim=1)
+        last = len(self.weights) - 1
+        for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
+            if members is not None:  # a view; only used where the weights need no gradient
+                w, b = w[:members], b[:members]
+            h = torch.baddbmm(b, h, w) if h.dim() == 3 else torch.matmul(h, w) + b
+            if i < last:
+                h = torch.relu(h)
+        return h.squeeze(-1)
+
+
+def _adam(params: Any, lr: float, device: torch.device) -> torch.optim.Adam:
+    """Fused Adam where torch supports it for the device (CPU and CUDA), else foreach."""
+    try:
+        return torch.optim.Adam(params, lr=lr, fused=True)
+    except RuntimeError:
+        return torch.optim.Adam(params, lr=lr, foreach=True)
+
+
+class TD3:
+    """Actor, twin critics, their targets and optimizers, and the update rule.
+
+    Build it fresh (`TD3(...)`) for `offline-rl`, or from a run directory (`TD3.load`) to
+    evaluate or finetune; `save` writes the checkpoint that `load` reads.
+    """
+
+    def __init__(
+        self,
+        obs_dim: int,
+        goal_dim: int,
+        action_low: np.ndarray,
+        action_high: np.ndarray,
+        config: TD3Config | None = None,
+        device: torch.device | str = "cpu",
+        seed: int = 0,
+    ) -> None:
+        self.config = config or TD3Config()
+        self.config.validate()
+        self.device = torch.device(device)
+        self.obs_dim, self.goal_dim = obs_dim, goal_dim
+        self.action_low = np.asarray(action_low, np.float32)
+        self.action_high = np.asarray(action_high, np.float32)
+        self.action_dim = len(self.action_low)
+        hidden = list(self.config.hidden)
+        in_dim = obs_dim + goal_dim
+        self.actor = Actor(in_dim, hidden, self.action_low, self.action_high).to(self.device)
+        self.critic = EnsembleCritic(in_dim + self.action_dim, hidden).to(self.device)
+        self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
+        self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
+        self.actor_opt = _adam(self.actor.parameters(), self.config.actor_lr, self.device)
+        self.critic_opt = _adam(self.critic.parameters(), self.config.critic_lr, self.device)
+        self._low = torch.as_tensor(self.action_low, device=self.device)
+        self._high = torch.as_tensor(self.action_high, device=self.device)
+        # Target-policy noise has its own generator, saved with the checkpoint, so a resumed
+        # run draws the same noise as an uninterrupted one (on CPU and on CUDA).
+        self.generator = torch.Generator(self.device)
+        self.generator.manual_seed(seed)
+        self.num_updates = 0
+        self._online = [*self.actor.parameters(), *self.critic.parameters()]
+        self._targets = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+
+    # --- the update --------------------------------------------------------------------------
+    def update(self, batch: Batch) -> dict[str, torch.Tensor]:
+        """One TD3 gradient step; returns detached scalar tensors (no device sync here)."""
+        cfg = self.config
+        obs = torch.cat([batch.obs, batch.goal], dim=1)
+        next_obs = torch.cat([batch.next_obs, batch.goal], dim=1)
+
+        with torch.no_grad():
+            noise = torch.randn(batch.action.shape, generator=self.generator, device=self.device)
+            noise = (noise * cfg.policy_noise).clamp(-cfg.noise_clip, cfg.noise_clip)
+            next_action = self.actor_target(next_obs) + noise * self.actor.action_scale
+            next_action = torch.maximum(torch.minimum(next_action, self._high), self._low)
+            next_q = self.critic_target(next_obs, next_action).min(dim=0).values
+            target = cfg.reward_scale * batch.reward + cfg.gamma * next_q
+
+        q = self.critic(obs, batch.action)  # (2, B): both critics at once
+        critic_loss = (q - target).pow(2).mean(dim=1).sum()  # = MSE(Q1) + MSE(Q2)
+        self.critic_opt.zero_grad(set_to_none=True)
+        critic_loss.backward()
+        self.critic_opt.step()
+        self.num_updates += 1
+        metrics = {"critic_loss": critic_loss.detach(), "q": q.detach().mean()}
+
+        if self.num_updates % cfg.policy_delay == 0:
+            self.critic.requires_grad_(False)  # gradients flow to the action, not to Q's weights
+            actor_loss = -self.critic(obs, self.actor(obs), members=1).mean()
+            self.critic.requires_grad_(True)
+            self.actor_opt.zero_grad(set_to_none=True)
+            actor_loss.backward()
+            self.actor_opt.step()
+            with torch.no_grad():
+                torch._foreach_lerp_(self._targets, self._online, cfg.tau)
+            metrics["actor_loss"] = actor_loss.detach()
+        return metrics
+
+    # --- acting and evaluating ---------------------------------------------------------------
+    @torch.no_grad()
+    def act(self, obs: torch.Tensor | np.ndarray, goal: torch.Tensor | np.ndarray) -> np.ndarray:
+        """Deterministic actions for (N, obs_dim) observations and (N, goal_dim) goals."""
+        obs_t = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
+        goal_t = torch.as_tensor(np.asarray(goal, np.float32), device=self.device)
+        return self.actor(torch.cat([obs_t, goal_t], dim=1)).cpu().numpy()
+
+    @torch.no_grad()
+    def q_values(self, obs: torch.Tensor, action: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
+        """Both critics' Q(obs, action, goal), shape (2, N)."""
+        return self.critic(torch.cat([obs, goal], dim=1), action)
+
+    # --- persistence -------------------------------------------------------------------------
+    def modules(self) -> dict[str, nn.Module]:
+        return {
+            "actor": self.actor,
+            "critic": self.critic,
+            "actor_target": self.actor_target,
+            "critic_target": self.critic_target,
+        }
+
+    def optimizers(self) -> dict[str, torch.optim.Optimizer]:
+        return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
+
+    def spec(self) -> dict[str, Any]:
+        """What `load` needs to rebuild the networks (written once as RUN_DIR/agent.json)."""
+        return {
+            "obs_dim": self.obs_dim,
+            "goal_dim": self.goal_dim,
+            "action_low": self.action_low.tolist(),
+            "action_high": self.action_high.tolist(),
+            "td3": dataclasses.asdict(self.config),
+        }
+
+    def save(
+        self,
+        run_dir: Path,
+        step: int,
+        rng: np.random.Generator | None = None,
+        extra: dict[str, Any] | None = None,
+    ) -> Path:
+        """Checkpoint networks, targets, optimizers, update count and RNG states at `step`."""
+        write_json(Path(run_dir) / AGENT_FILE, self.spec())
+        state = {
+            "num_updates": self.num_updates,
+            "td3_rng": self.generator.get_state().tolist(),
+            **(extra or {}),
+        }
+        return save_checkpoint(
+            run_dir, step, self.modules(), self.optimizers(), extra=state, rng=rng
+        )
+
+    @classmethod
+    def load(
+        cls,
+        run_dir: Path,
+        device: torch.device | str = "cpu",
+        step: int | None = None,
+        rng: np.random.Generator | None = None,
+        config: TD3Config | None = None,
+    ) -> tuple[TD3, dict[str, Any]]:
+        """Rebuild the agent from a run directory's checkpoint (`step`, default the newest).
+
+        Returns the agent and the checkpoint's `{"step", **extra}`; `rng` (a buffer's
+        generator) is restored too when given. `config` overrides the saved hyperparameters
+        that do not change the networks' shapes (e.g. a finetune learning rate); optimizer
+        states are restored, then the new learning rates applied.
+        """
+        run_dir = Path(run_dir)
+        if not (run_dir / AGENT_FILE).is_file() or latest_step(run_dir) is None and step is None:
+            raise CcrigError(f"{run_dir} holds no TD3 checkpoint (no {AGENT_FILE} / checkpoints)")
+        spec = read_json(run_dir / AGENT_FILE)
+        saved = TD3Config(**spec["td3"])
+        if config is not None and list(config.hidden) != list(saved.hidden):
+            raise CcrigError(f"hidden sizes {config.hidden} differ from the run's {saved.hidden}")
+        agent = cls(
+            spec["obs_dim"],
+            spec["goal_dim"],
+            np.asarray(spec["action_low"], np.float32),
+            np.asarray(spec["action_high"], np.float32),
+            config or saved,
+            device,
+        )
+        info = load_checkpoint(
+            run_dir, agent.modules(), agent.optimizers(), rng=rng, step=step, device=agent.device
+        )
+        agent.num_updates = int(info.pop("num_updates"))
+        agent.generator.set_state(torch.tensor(info.pop("td3_rng"), dtype=torch.uint8))
+        for opt, lr in (
+            (agent.actor_opt, agent.config.actor_lr),
+            (agent.critic_opt, agent.config.critic_lr),
+        ):
+            for group in opt.param_groups:
+                group["lr"] = lr
+        return agent, info
