@@ -214,6 +214,12 @@ def evaluate_env(
                 f"the policy has {policy.agent.action_dim}-D actions but {env_name} takes "
                 f"{env.action_space.shape[0]}-D; evaluate in the env the data came from"
             )
+        state_dim = env.observation_space["state"].shape[0]
+        if policy.method == "oracle" and state_dim != policy.agent.obs_dim:
+            raise CcrigError(
+                f"the oracle policy was trained on {policy.agent.obs_dim}-D states but "
+                f"{env_name} has {state_dim}-D states; evaluate in the env the data came from"
+            )
         steps = env.horizon
         results: dict[str, Any] = {}
         for name, actor in (("policy", policy), ("random", None)):

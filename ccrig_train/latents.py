@@ -118,7 +118,8 @@ def encode_frames(
         for start in range(0, len(frames), ENCODE_BATCH):
             rows = slice(start, min(start + ENCODE_BATCH, len(frames)))
             context = frames.images[frames.first_frame[rows]] if encoder.context_dim else None
-            out[rows] = encoder.encode(frames.images[rows], context).cpu().numpy()
+            images = np.array(frames.images[rows])  # a writable copy of the memmap chunk
+            out[rows] = encoder.encode(images, context).cpu().numpy()
             bar.update(rows.stop - rows.start)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npy")

@@ -1,6 +1,7 @@
 """Entry point of the `ccrig` console script: importing the command modules registers them."""
 
 from cli import data  # noqa: F401  (collect, info)
+from cli import rl  # noqa: F401  (offline-rl, eval)
 from cli.app import app
 
 

@@ -1,0 +1,335 @@
+"""Offline RL: relabelling buffer, TD3 learning, resume, goal-image eval, CLI errors.
+
+Everything runs on real datasets from the real collector (nav2d, 60 episodes x 20 steps) and a
+real (tiny, briefly trained) CC-VAE; the whole module takes well under a minute on one core.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+from typer.testing import CliRunner
+
+import cli.rl  # noqa: F401  (registers offline-rl and eval)
+from ccrig_data.collect import CollectConfig, collect
+from ccrig_data.errors import CcrigError
+from ccrig_train.buffer import RelabelConfig, ReplayBuffer
+from ccrig_train.evaluate import EvalConfig, GoalReachingPolicy, evaluate, evaluate_env
+from ccrig_train.latents import dataset_latents
+from ccrig_train.offline import OfflineRLConfig, build_buffer, train_offline
+from ccrig_train.td3 import TD3Config
+from cli.app import app
+
+SMALL = TD3Config(hidden=[64, 64])
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    """Small matmuls on a shared CPU: one thread is faster and avoids OpenMP stalls."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def nav(tmp_path_factory):
+    out = tmp_path_factory.mktemp("data") / "nav2d"
+    config = CollectConfig(
+        env="nav2d", episodes=60, horizon=20, out=str(out), seed=0, workers=1, flush_episodes=100
+    )
+    return collect(config, progress=False)
+
+
+@pytest.fixture(scope="module")
+def ccvae(nav, tmp_path_factory):
+    """A real CC-VAE run, trained for a few steps: enough to give z_c per episode."""
+    from ccrig_train.vae_train import VAETrainConfig, train_vae
+
+    root = tmp_path_factory.mktemp("vae")
+    config = VAETrainConfig(
+        dataset=str(nav),
+        out=str(root / "ccvae"),
+        model="ccvae",
+        steps=10,
+        batch_size=16,
+        eval_every=10,
+        save_every=10,
+        log_every=10,
+        cache_dir=str(root / "cache"),
+    )
+    return train_vae(config, progress=False)
+
+
+def _oracle_buffer(nav, **kwargs) -> tuple[ReplayBuffer, object]:
+    latents = dataset_latents(nav, "oracle")
+    buffer = ReplayBuffer(2, 2, prior="states", **kwargs)
+    for _, rows in latents.episodes():
+        buffer.add_episode(latents.obs[rows], latents.action[rows])
+    return buffer, latents
+
+
+def test_transitions_never_cross_episodes(nav):
+    buffer, lat = _oracle_buffer(nav)
+    episodes = len(np.unique(lat.episode_index))
+    assert buffer.num_transitions == len(lat.obs) - episodes == 60 * 19
+    a = buffer.sample_arrays(20_000)
+    row = a["row"]
+    assert (lat.episode_index[row] == lat.episode_index[row + 1]).all()
+    assert (lat.frame_index[row + 1] == lat.frame_index[row] + 1).all()
+    assert lat.frame_index[row].max() == 18  # the last frame (19) is never a transition start
+    np.testing.assert_array_equal(a["next_obs"], lat.obs[row + 1])
+    np.testing.assert_array_equal(a["action"], lat.action[row])
+    # hindsight goals: a later frame of the same episode
+    future = a["source"] == 2
+    for r, g in zip(row[future][:500], a["goal"][future][:500], strict=True):
+        same = np.flatnonzero((lat.obs == g).all(1))
+        assert any(lat.episode_index[s] == lat.episode_index[r] and s > r for s in same)
+
+
+def test_prior_goal_keeps_own_context(nav, ccvae):
+    from ccrig_train.encoder import load_encoder
+
+    encoder = load_encoder(ccvae, "cpu")
+    lat = dataset_latents(nav, "ccrig", encoder, ccvae)
+    c = encoder.context_dim
+    assert c > 0 and lat.context_dim == c and lat.obs.shape[1] == encoder.latent_dim
+    # z_c is a function of s0 only: constant within an episode, different across episodes
+    for _, rows in lat.episodes()[:5]:
+        assert np.abs(lat.obs[rows, -c:] - lat.obs[rows.start, -c:]).max() < 1e-5
+    assert not np.allclose(lat.obs[0, -c:], lat.obs[-1, -c:])
+    buffer = build_buffer(lat, np.unique(lat.episode_index), "ccrig", RelabelConfig(), 0, "cpu")
+    a = buffer.sample_arrays(10_000)
+    prior = a["source"] == 1
+    np.testing.assert_array_equal(a["goal"][prior][:, -c:], a["obs"][prior][:, -c:])
+    z_t = a["goal"][prior][:, :-c]
+    assert abs(z_t.mean()) < 0.05 and abs(z_t.std() - 1) < 0.05  # N(0, I) on the z_t part
+    # random data has no rollout goal: its 0.2 share goes to the prior (0.7 prior, 0.3 future)
+    assert not (a["source"] == 0).any()
+    assert abs(prior.mean() - 0.7) < 0.02 and abs((a["source"] == 2).mean() - 0.3) < 0.02
+
+
+def test_rollout_goals_online_fraction_and_capacity(nav):
+    buffer, lat = _oracle_buffer(nav)
+    goal = np.array([3.0, -3.0], np.float32)
+    rows = lat.episodes()[0][1]
+    for _ in range(5):
+        buffer.add_episode(lat.obs[rows] + 100.0, lat.action[rows], goal=goal, online=True)
+    a = buffer.sample_arrays(20_000, online_fraction=0.5)
+    online = a["obs"][:, 0] > 50
+    assert abs(online.mean() - 0.5) < 1e-3
+    src = a["source"][online]  # online episodes carry a goal: the authors' 0.2 / 0.5 / 0.3
+    assert abs((src == 0).mean() - 0.2) < 0.02 and abs((src == 1).mean() - 0.5) < 0.02
+    np.testing.assert_array_equal(
+        a["goal"][online][src == 0], np.broadcast_to(goal, ((src == 0).sum(), 2))
+    )
+    assert not (a["source"][~online] == 0).any()
+    small = ReplayBuffer(2, 2, prior="states", capacity=50)
+    for i in range(5):  # 5 episodes of 20 frames into 50: the 2 newest whole ones remain
+        small.add_episode(lat.obs[rows] + i, lat.action[rows])
+    assert small.num_frames == 40 and small.num_transitions == 38
+    assert small.sample_arrays(1000)["obs"][:, 0].min() >= lat.obs[rows, 0].min() + 3
+
+
+def test_reward_shapes_and_values(nav):
+    buffer, _ = _oracle_buffer(nav)
+    b = buffer.sample(128)
+    assert b.obs.shape == b.next_obs.shape == b.goal.shape == (128, 2)
+    assert b.action.shape == (128, 2) and b.reward.shape == (128,)
+    assert b.reward.dtype == torch.float32
+    torch.testing.assert_close(b.reward, -(b.next_obs - b.goal).norm(dim=1))
+    assert (b.reward <= 0).all()
+
+
+def test_same_seed_same_batches(nav):
+    a, _ = _oracle_buffer(nav, seed=3)
+    b, _ = _oracle_buffer(nav, seed=3)
+    c, _ = _oracle_buffer(nav, seed=4)
+    x, y, z = a.sample_arrays(64), b.sample_arrays(64), c.sample_arrays(64)
+    for key in x:
+        np.testing.assert_array_equal(x[key], y[key])
+    assert not np.array_equal(x["goal"], z["goal"])
+
+
+def test_oracle_beats_random_on_nav2d(nav, tmp_path):
+    config = OfflineRLConfig(
+        dataset=str(nav),
+        out=str(tmp_path / "rl"),
+        method="oracle",
+        steps=3000,
+        td3=SMALL,
+        holdout=0.0,
+        save_every=3000,
+        device="cpu",
+    )
+    policy = GoalReachingPolicy.load(train_offline(config, progress=False), "cpu")
+    result = evaluate_env(policy, "nav2d", episodes=30, seed=1000)
+    ours, rand = result["policy"], result["random"]
+    assert len(ours["distance"]["per_episode"]) == 30
+    # random ends ~4.5 from the goal; a learned policy is typically at ~1.5
+    assert ours["distance"]["mean"] < 0.6 * rand["distance"]["mean"]
+    assert ours["success"]["mean"] >= rand["success"]["mean"] + 0.25
+
+
+def _weights(run_dir, step):
+    return load_file(str(run_dir / "checkpoints" / f"{step:08d}" / "model.safetensors"))
+
+
+def test_resume_equals_uninterrupted(nav, tmp_path):
+    def config(out, steps):
+        return OfflineRLConfig(
+            dataset=str(nav),
+            out=str(out),
+            method="oracle",
+            steps=steps,
+            td3=SMALL,
+            save_every=20,
+            log_every=10,
+            device="cpu",
+            seed=5,
+        )
+
+    full = train_offline(config(tmp_path / "full", 60), progress=False)
+    part = train_offline(config(tmp_path / "part", 20), progress=False)
+    with pytest.raises(CcrigError, match="--resume or --overwrite"):
+        train_offline(config(tmp_path / "part", 60), progress=False)
+    with pytest.raises(CcrigError, match="different settings"):
+        train_offline(dataclasses.replace(config(tmp_path / "part", 60), seed=6), resume=True)
+    train_offline(config(tmp_path / "part", 60), resume=True, progress=False)
+    a, b = _weights(full, 60), _weights(part, 60)
+    assert a.keys() == b.keys() and len(a) > 8
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], rtol=0, atol=0)
+    state = [json.loads((r / "checkpoints/00000060/state.json").read_text()) for r in (full, part)]
+    assert state[0]["numpy_rng"] == state[1]["numpy_rng"]
+    assert state[0]["extra"] == state[1]["extra"]
+
+
+def test_ccrig_train_eval_video_goal_image_and_diagnostics(nav, ccvae, tmp_path):
+    import av
+    import cv2
+
+    out = tmp_path / "rl"
+    config = OfflineRLConfig(
+        dataset=str(nav),
+        out=str(out),
+        method="ccrig",
+        vae=str(ccvae),
+        steps=40,
+        td3=SMALL,
+        save_every=40,
+        log_every=20,
+        device="cpu",
+        eval_env="nav2d",
+        eval_every=20,
+        eval_episodes=2,
+        cache_dir=str(tmp_path / "latents"),
+    )
+    train_offline(config, progress=False)
+    assert len(list((tmp_path / "latents").glob("*.npy"))) == 1  # encoded once, cached
+    rows = (out / "eval.csv").read_text().splitlines()
+    assert len(rows) == 3 and "policy/latent_distance" in rows[0]
+    assert list((out / "tb").glob("events.*"))
+
+    path = evaluate(
+        EvalConfig(run=str(out), env="nav2d", episodes=3, video=True, videos=2, device="cpu")
+    )
+    result = json.loads(path.read_text())
+    for who in ("policy", "random"):
+        assert set(result[who]) == {"distance", "success", "latent_distance"}
+        assert len(result[who]["latent_distance"]["per_episode"]) == 3
+    videos = sorted((out / "videos_nav2d").glob("*.mp4"))
+    assert len(videos) == 2
+    with av.open(str(videos[0])) as container:
+        frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
+    assert len(frames) == 21 and frames[0].shape == (192, 384, 3)  # frame | goal, 4x upscaled
+
+    policy = GoalReachingPolicy.load(out, "cpu")
+    from ccrig_data.envs import make_env
+
+    env = make_env("nav2d")
+    obs, _ = env.reset(seed=0)
+    goal_image = env.render_goal(env.sample_goal())
+    action = policy.act(obs["image"], obs["image"], goal_image)
+    assert action.shape == (2,) and np.abs(action).max() <= 1.0
+    png = tmp_path / "goal.png"
+    cv2.imwrite(str(png), cv2.cvtColor(goal_image, cv2.COLOR_RGB2BGR))
+    runner = CliRunner()
+    res = runner.invoke(
+        app,
+        [
+            "eval",
+            str(out),
+            "--env",
+            "nav2d",
+            "--episodes",
+            "2",
+            "--goal-image",
+            str(png),
+            "--device",
+            "cpu",
+        ],
+    )
+    assert res.exit_code == 0, res.output
+    assert (out / "eval_nav2d_goal_image.json").is_file()
+
+    diag = json.loads(
+        evaluate(EvalConfig(run=str(out), dataset=str(nav), device="cpu")).read_text()
+    )
+    split = json.loads((out / "split.json").read_text())
+    assert diag["episodes"] == len(split["heldout_episodes"]) == 6
+    assert {"td_error_abs", "q", "hindsight_return", "latent_distance_to_goal"} <= set(diag)
+
+
+def test_cli_errors(nav, ccvae, tmp_path):
+    runner = CliRunner()
+
+    def run(*args):
+        res = runner.invoke(app, list(args))
+        assert res.exit_code == 2, res.output
+        assert res.output.count("\n") == 1 and res.output.startswith("error: ")
+        return res.output
+
+    base = ["offline-rl", "--dataset", str(nav), "--steps", "5", "--device", "cpu", "--quiet"]
+    assert "needs a trained CC-VAE" in run(*base, "--method", "ccrig", "--out", str(tmp_path / "a"))
+    assert "needs a vae run" in run(
+        *base, "--method", "rig", "--vae", str(ccvae), "--out", str(tmp_path / "b")
+    )
+    assert "unknown method" in run(*base, "--method", "sac", "--out", str(tmp_path / "c"))
+    assert "--hidden" in run(*base, "--method", "oracle", "--hidden", "4x4", "--out", str(tmp_path))
+    no_state = tmp_path / "no_state"
+    shutil.copytree(nav, no_state)
+    info = json.loads((no_state / "meta/info.json").read_text())
+    del info["features"]["observation.state"]
+    (no_state / "meta/info.json").write_text(json.dumps(info))
+    base[2] = str(no_state)
+    assert "observation.state" in run(*base, "--method", "oracle", "--out", str(tmp_path / "d"))
+    ok = runner.invoke(
+        app,
+        [
+            "offline-rl",
+            "--dataset",
+            str(nav),
+            "--method",
+            "oracle",
+            "--steps",
+            "5",
+            "--hidden",
+            "16",
+            "--out",
+            str(tmp_path / "e"),
+            "--quiet",
+            "--device",
+            "cpu",
+        ],
+    )
+    assert ok.exit_code == 0, ok.output
+    assert "2-D states but pusher has 4-D" in run("eval", str(tmp_path / "e"), "--env", "pusher")
+    assert "exactly one of" in run("eval", str(tmp_path / "e"))
+    assert "not an RL run" in run("eval", str(tmp_path), "--env", "nav2d")
