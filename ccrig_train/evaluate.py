@@ -344,5 +344,10 @@ def evaluate(config: EvalConfig) -> Path:
             goal,
         )
         path = run_dir / f"eval_{config.env}{suffix}.json"
+        if goal is not None:
+            result["note"] = (
+                "every episode pursued the given goal image; the state metrics are measured "
+                "against the env's own sampled goal, so only latent_distance refers to it"
+            )
     write_json(path, {"config": dataclasses.asdict(config), **result})
     return path

@@ -47,6 +47,7 @@ class DatasetLatents:
     frame_index: np.ndarray  # (N,) int64
     context_dim: int  # trailing entries of obs that are z_c (constant within an episode)
     rollout_goals: dict[int, np.ndarray] = field(default_factory=dict)  # episode -> goal (D,)
+    online: set[int] = field(default_factory=set)  # on-policy episodes (those with a record)
 
     def episodes(self) -> list[tuple[int, slice]]:
         """(episode index, row slice) of each episode, in order."""
@@ -189,6 +190,7 @@ def dataset_latents(
         frame_index=frame[order],
         context_dim=context_dim,
         rollout_goals=_rollout_goals(root, method, obs.shape[1], fingerprint),
+        online=set(read_episode_records(root)),
     )
 
 

@@ -115,15 +115,17 @@ def build_buffer(
     keep = set(episodes.tolist())
     for episode, rows in latents.episodes():
         if episode in keep:
+            goal = latents.rollout_goals.get(episode)
             buffer.add_episode(
-                latents.obs[rows], latents.action[rows], latents.rollout_goals.get(episode)
+                latents.obs[rows], latents.action[rows], goal, online=episode in latents.online
             )
     if buffer.num_transitions == 0:
         raise CcrigError("the dataset has no transitions (every episode has a single frame)")
     return buffer
 
 
-def _check_env(env_name: str, action_dim: int) -> None:
+def _env_action_bounds(env_name: str, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
+    """The eval env's action box, after checking that it fits the dataset's actions."""
     from ccrig_data.envs import make_env
 
     env = make_env(env_name)
@@ -133,6 +135,7 @@ def _check_env(env_name: str, action_dim: int) -> None:
                 f"the dataset's actions are {action_dim}-D but {env_name} takes "
                 f"{env.action_space.shape[0]}-D actions; --eval-env must be the data's env"
             )
+        return env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
     finally:
         env.close()
 
@@ -202,8 +205,10 @@ def train_offline(
         progress,
     )
     action_dim = latents.action.shape[1]
-    if config.eval_env is not None:
-        _check_env(config.eval_env, action_dim)
+    if config.eval_env is not None:  # the env's box, else the dataset's stats
+        low, high = _env_action_bounds(config.eval_env, action_dim)
+    else:
+        low, high = action_bounds(root, action_dim)
     train_eps, heldout_eps = split_episodes(latents.episode_index, config.holdout, config.seed)
     if config.holdout == 0.0:
         train_eps, heldout_eps = np.unique(latents.episode_index), np.zeros(0, np.int64)
@@ -213,7 +218,6 @@ def train_offline(
         agent, state = TD3.load(out, device, rng=buffer.rng)
         start = state["step"]
     else:
-        low, high = action_bounds(root, action_dim)
         agent = TD3(
             latents.obs.shape[1],
             latents.obs.shape[1],

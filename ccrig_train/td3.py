@@ -106,14 +106,15 @@ class EnsembleCritic(nn.Module):
         self, x: torch.Tensor, action: torch.Tensor, members: int | None = None
     ) -> torch.Tensor:
         """Q values of shape (members, B); `members=1` evaluates critic 1 alone (actor loss)."""
-        h = torch.cat([x, action], dim=1)
+        n = len(self.weights[0]) if members is None else members
+        h = torch.cat([x, action], dim=1).expand(n, -1, -1)  # the same input for every member
         last = len(self.weights) - 1
         for i, (w, b) in enumerate(zip(self.weights, self.biases, strict=True)):
             if members is not None:  # a view; only used where the weights need no gradient
                 w, b = w[:members], b[:members]
-            h = torch.baddbmm(b, h, w) if h.dim() == 3 else torch.matmul(h, w) + b
+            h = torch.baddbmm(b, h, w)
             if i < last:
-                h = torch.relu(h)
+                h = h.relu_()  # in place: baddbmm's backward needs its inputs, not its output
         return h.squeeze(-1)
 
 
@@ -272,7 +273,7 @@ class TD3:
         states are restored, then the new learning rates applied.
         """
         run_dir = Path(run_dir)
-        if not (run_dir / AGENT_FILE).is_file() or latest_step(run_dir) is None and step is None:
+        if not (run_dir / AGENT_FILE).is_file() or (step is None and latest_step(run_dir) is None):
             raise CcrigError(f"{run_dir} holds no TD3 checkpoint (no {AGENT_FILE} / checkpoints)")
         spec = read_json(run_dir / AGENT_FILE)
         saved = TD3Config(**spec["td3"])
