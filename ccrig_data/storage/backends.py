@@ -7,14 +7,19 @@ and renames it), so a killed push never leaves a partial object under a final ke
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
+import hashlib
+import json
 import os
 import shutil
 import tempfile
-from collections.abc import Iterator
+import threading
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Protocol
 from urllib.parse import unquote, urlparse
 
 from ccrig_data.errors import CcrigError
@@ -25,9 +30,15 @@ from ccrig_data.io import safe_join, write_atomic
 CONNECT_TIMEOUT_S = 3
 READ_TIMEOUT_S = 120
 RETRIES = 2
-# Objects at least twice this size go up as multipart in parts of this size; smaller ones in one
-# PUT. Bounds memory per upload (s3fs reads a single-PUT object whole).
+# Objects at least twice PART_SIZE go up as multipart, PART_CONCURRENCY parts at a time; smaller
+# ones in one PUT, which s3fs reads whole. With S3_BATCH transfers in flight that bounds the
+# memory a push holds to about S3_BATCH * 2 * PART_SIZE (16 * 32 MiB), whatever the file sizes.
+# Downloads stream in 64 KiB reads, so more of them can be in flight.
 PART_SIZE = 16 * 2**20
+PART_CONCURRENCY = 4
+S3_BATCH = 16
+S3_GET_BATCH = 128
+LOCAL_WORKERS = 4
 
 
 @dataclass(frozen=True)
@@ -65,12 +76,12 @@ class Store(Protocol):
     url: str
 
     def check(self) -> None: ...
-    def size(self, key: str) -> int | None: ...
-    def put_file(self, local: Path, key: str) -> None: ...
+    def sizes(self, folder: str) -> dict[str, int]: ...
+    def put_files(self, pairs: list[tuple[Path, str]]) -> None: ...
     def put_bytes(self, key: str, data: bytes) -> None: ...
     def get_bytes(self, key: str) -> bytes | None: ...
-    def get_file(self, key: str, local: Path) -> None: ...
-    def list(self, prefix: str) -> list[str]: ...
+    def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None: ...
+    def list(self, folder: str) -> list[str]: ...
 
 
 class LocalStore:
@@ -87,11 +98,17 @@ class LocalStore:
         if self.root.exists() and not self.root.is_dir():
             raise CcrigError(f"{self.root} is a file, not a store directory; pick another path")
 
-    def size(self, key: str) -> int | None:
-        path = self._path(key)
-        return path.stat().st_size if path.is_file() else None
+    def sizes(self, folder: str) -> dict[str, int]:
+        path = self._path(folder)
+        if not path.is_dir():
+            return {}
+        return {p.name: p.stat().st_size for p in path.iterdir() if not p.name.startswith(".")}
 
-    def put_file(self, local: Path, key: str) -> None:
+    def put_files(self, pairs: list[tuple[Path, str]]) -> None:
+        with ThreadPoolExecutor(LOCAL_WORKERS) as pool:
+            list(pool.map(lambda pair: self._put_file(*pair), pairs))
+
+    def _put_file(self, local: Path, key: str) -> None:
         target = self._path(key)
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
@@ -110,7 +127,15 @@ class LocalStore:
         path = self._path(key)
         return path.read_bytes() if path.is_file() else None
 
-    def get_file(self, key: str, local: Path) -> None:
+    def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None:
+        def get(index: int) -> None:
+            self._get_file(*pairs[index])
+            done(index)
+
+        with ThreadPoolExecutor(LOCAL_WORKERS) as pool:
+            list(pool.map(get, range(len(pairs))))
+
+    def _get_file(self, key: str, local: Path) -> None:
         source = self._path(key)
         if not source.is_file():
             raise CcrigError(f"object {key} is missing from {self.url}; push the revision again")
@@ -129,8 +154,6 @@ class S3Store:
     """An S3-compatible bucket via s3fs; endpoint and credentials come the standard AWS ways."""
 
     def __init__(self, location: Location, endpoint_url: str | None = None) -> None:
-        import s3fs  # imported here: the CLI should start fast when no S3 URL is involved
-
         self.url = location.url
         self.bucket = location.root
         self.prefix = location.prefix
@@ -140,16 +163,7 @@ class S3Store:
             or os.environ.get("AWS_ENDPOINT_URL")
             or "the default AWS endpoint"
         )
-        self.fs = s3fs.S3FileSystem(
-            endpoint_url=endpoint_url,
-            skip_instance_cache=True,  # never reuse a client made with other credentials
-            config_kwargs={
-                "connect_timeout": CONNECT_TIMEOUT_S,
-                "read_timeout": READ_TIMEOUT_S,
-                "retries": {"max_attempts": RETRIES, "mode": "standard"},
-            },
-        )
-        self.fs.retries = RETRIES
+        self.fs = _client(endpoint_url)
 
     def _full(self, key: str) -> str:
         return "/".join(p for p in (self.bucket, self.prefix, key) if p)
@@ -201,17 +215,26 @@ class S3Store:
                     "(e.g. `aws s3 mb s3://BUCKET`) or fix the URL"
                 ) from None
 
-    def size(self, key: str) -> int | None:
+    def sizes(self, folder: str) -> dict[str, int]:
+        """One paginated listing instead of a HEAD per object: cheap to resume and to dedupe."""
         with self._errors():
             try:
-                info: dict[str, Any] = self.fs.info(self._full(key))
+                found = self.fs.ls(self._full(folder), detail=True, refresh=True)
             except FileNotFoundError:
-                return None
-            return int(info["size"]) if info.get("type") == "file" else None
+                return {}
+        return {i["name"].rsplit("/", 1)[-1]: int(i["size"]) for i in found if i["type"] == "file"}
 
-    def put_file(self, local: Path, key: str) -> None:
+    def put_files(self, pairs: list[tuple[Path, str]]) -> None:
+        if not pairs:
+            return
         with self._errors():
-            self.fs.put_file(str(local), self._full(key), chunksize=PART_SIZE)
+            self.fs.put(
+                [str(local) for local, _ in pairs],
+                [self._full(key) for _, key in pairs],
+                batch_size=S3_BATCH,
+                chunksize=PART_SIZE,
+                max_concurrency=PART_CONCURRENCY,
+            )
 
     def put_bytes(self, key: str, data: bytes) -> None:
         with self._errors():
@@ -224,24 +247,75 @@ class S3Store:
             except FileNotFoundError:
                 return None
 
-    def get_file(self, key: str, local: Path) -> None:
+    def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None:
+        """Download with up to S3_GET_BATCH in flight, calling `done(i)` as each one lands."""
+        from fsspec.asyn import sync
+
+        async def one(index: int, gate: asyncio.Semaphore) -> None:
+            key, local = pairs[index]
+            async with gate:
+                await self.fs._get_file(self._full(key), str(local))
+            done(index)
+
+        async def every() -> None:
+            gate = asyncio.Semaphore(S3_GET_BATCH)
+            jobs = [one(i, gate) for i in range(len(pairs))]
+            for result in await asyncio.gather(*jobs, return_exceptions=True):
+                if isinstance(result, BaseException):
+                    raise result
+
         with self._errors():
             try:
-                self.fs.get_file(self._full(key), str(local))
-            except FileNotFoundError:
+                sync(self.fs.loop, every)
+            except FileNotFoundError as exc:
                 raise CcrigError(
-                    f"object {key} is missing from {self.url}; push the revision again"
+                    f"an object is missing from {self.url} ({_one_line(exc)}); "
+                    "push the revision again"
                 ) from None
 
-    def list(self, prefix: str) -> list[str]:
-        with self._errors():
-            try:
-                return sorted(
-                    p.rsplit("/", 1)[-1]
-                    for p in self.fs.ls(self._full(prefix), detail=False, refresh=True)
-                )
-            except FileNotFoundError:
-                return []
+    def list(self, folder: str) -> list[str]:
+        return sorted(self.sizes(folder))
+
+
+_CLIENTS: dict[str, object] = {}
+_CLIENTS_LOCK = threading.Lock()
+
+
+def _client(endpoint_url: str | None):  # -> s3fs.S3FileSystem, imported lazily
+    """One s3fs client per endpoint and set of AWS credential variables, kept for the process.
+
+    Building a client costs ~0.1 s, which repeated API calls (a training loop syncing runs)
+    should not pay each time; a change of any AWS credential or endpoint variable gets a fresh
+    client, so a wrong secret is never masked by a client made with the right one.
+    """
+    import s3fs  # imported here: the CLI should start fast when no S3 URL is involved
+
+    names = (
+        "AWS_ACCESS_KEY_ID",
+        "AWS_SECRET_ACCESS_KEY",
+        "AWS_SESSION_TOKEN",
+        "AWS_PROFILE",
+        "AWS_ENDPOINT_URL",
+        "AWS_ENDPOINT_URL_S3",
+        "AWS_CONFIG_FILE",
+        "AWS_SHARED_CREDENTIALS_FILE",
+    )
+    identity = json.dumps([endpoint_url, *(os.environ.get(n) for n in names)])
+    cache_key = hashlib.sha256(identity.encode()).hexdigest()  # no secret kept in the clear
+    with _CLIENTS_LOCK:
+        if cache_key not in _CLIENTS:
+            fs = s3fs.S3FileSystem(
+                endpoint_url=endpoint_url,
+                skip_instance_cache=True,  # fsspec's cache ignores credentials from the env
+                config_kwargs={
+                    "connect_timeout": CONNECT_TIMEOUT_S,
+                    "read_timeout": READ_TIMEOUT_S,
+                    "retries": {"max_attempts": RETRIES, "mode": "standard"},
+                },
+            )
+            fs.retries = RETRIES
+            _CLIENTS[cache_key] = fs
+        return _CLIENTS[cache_key]
 
 
 def _one_line(exc: BaseException) -> str:

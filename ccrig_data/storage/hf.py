@@ -21,6 +21,7 @@ import os
 import shutil
 import tempfile
 from collections.abc import Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 from ccrig_data.errors import CcrigError
@@ -35,7 +36,7 @@ from ccrig_data.storage.manifest import (
     scan_tree,
     verify_file,
 )
-from ccrig_data.storage.transfer import install_tree, parallel, push_refs
+from ccrig_data.storage.transfer import HASH_WORKERS, install_tree, push_refs
 
 MANIFEST_PATH = ".ccrig/manifest.json"
 
@@ -77,12 +78,11 @@ def push_hf(path: Path, url: str, tag: str | None = None) -> str:
     files = scan_tree(path)
     source_kind, codebase_version = describe_tree(path)
     tags = [name for name in push_refs(tag, codebase_version) if name != "main"]
-    entries: list[FileEntry] = []
-
-    def add(item: tuple[str, Path]) -> None:
-        entries.append(FileEntry(item[0], *hash_file(item[1])))
-
-    parallel(add, files)
+    with ThreadPoolExecutor(max_workers=HASH_WORKERS) as pool:
+        hashes = list(pool.map(hash_file, [local for _, local in files]))
+    entries = [
+        FileEntry(rel, size, digest) for (rel, _), (size, digest) in zip(files, hashes, strict=True)
+    ]
     revision, manifest = encode_manifest(entries, source_kind, codebase_version)
     ops: list = [
         hub.CommitOperationAdd(path_in_repo=rel, path_or_fileobj=str(p)) for rel, p in files

@@ -136,7 +136,7 @@ class SeaweedServer:
         return self
 
     def _wait_ready(self, timeout: float) -> None:
-        """Ready means a bucket can be made and an object written and read back."""
+        """Ready means the bucket exists and an object can be written and read back."""
         fs = self.filesystem()
         deadline = time.monotonic() + timeout
         last: Exception | None = None
@@ -146,8 +146,11 @@ class SeaweedServer:
             try:
                 if not fs.exists(self.bucket):
                     fs.mkdir(self.bucket)
-                fs.pipe(f"{self.bucket}/.ready", b"ok")
-                if fs.cat(f"{self.bucket}/.ready") == b"ok":
+                # 1 MiB, not a few bytes: that makes SeaweedFS grow its volumes now, rather than
+                # stall the first burst of concurrent uploads for seconds to a minute.
+                probe = os.urandom(2**20)
+                fs.pipe(f"{self.bucket}/.ready", probe)
+                if fs.cat(f"{self.bucket}/.ready") == probe:
                     fs.rm(f"{self.bucket}/.ready")
                     return
             except Exception as exc:  # server still starting

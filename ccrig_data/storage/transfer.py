@@ -13,10 +13,9 @@ import os
 import shutil
 import sys
 import tempfile
-import threading
 import time
-from collections.abc import Callable, Iterable
-from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -35,8 +34,12 @@ from ccrig_data.storage.manifest import (
     verify_file,
 )
 
-WORKERS = 8  # concurrent object transfers; S3 latency, not bandwidth, is what they hide
-# Test hook: after this many uploaded objects the push stalls, so a test can kill it mid-way.
+# A push uploads in groups (one batched store call each) while threads hash the next group, so
+# hashing and transfer overlap; a group is also the unit an interrupted push resumes from.
+GROUP_FILES = 64
+GROUP_BYTES = 256 * 2**20
+HASH_WORKERS = 2
+# Test hook: the push stalls once this many objects are uploaded, so a test can kill it mid-way.
 PAUSE_ENV = "CCRIG_TEST_PUSH_PAUSE_AFTER"
 
 
@@ -63,18 +66,6 @@ def ref_key(name: str) -> str:
     return f"refs/{name}"
 
 
-def parallel[T](fn: Callable[[T], None], items: Iterable[T], workers: int = WORKERS) -> None:
-    """Run `fn` over `items` in threads; the first error stops the rest and is re-raised."""
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(fn, item) for item in items]
-        done, _ = wait(futures, return_when=FIRST_EXCEPTION)
-        for future in futures:
-            future.cancel()
-        for future in done:
-            if future.exception() is not None:
-                raise future.exception()  # type: ignore[misc]
-
-
 def push_refs(tag: str | None, codebase_version: str | None) -> tuple[str, ...]:
     """Refs a push moves: main, the codebase version (v3.0) and the user's tag, checked first."""
     names = ["main"]
@@ -94,40 +85,47 @@ def push_revision(
     refs = push_refs(tag, codebase_version)
     store = open_store(parse_url(url), endpoint_url)
     store.check()
-
-    entries: dict[str, FileEntry] = {}
-    claimed: set[str] = set()
-    lock = threading.Lock()
-    counts = {"uploaded": 0, "skipped": 0, "bytes": 0}
+    stored = store.sizes("objects")
     pause_after = int(os.environ.get(PAUSE_ENV, "0") or 0)
+    group_files = pause_after or GROUP_FILES
 
-    def send(item: tuple[str, Path]) -> None:
-        rel, local = item
-        before = local.stat()
-        size, digest = hash_file(local)
-        with lock:
-            entries[rel] = FileEntry(rel, size, digest)
-            first = digest not in claimed
-            claimed.add(digest)
-        if not first:  # same content as another file of this push
-            return
-        if store.size(object_key(digest)) == size:
-            with lock:
-                counts["skipped"] += 1
-            return
-        _pause_if_asked(pause_after, counts["uploaded"])
-        store.put_file(local, object_key(digest))
-        after = local.stat()
-        if (after.st_size, after.st_mtime_ns) != (before.st_size, before.st_mtime_ns):
-            raise CcrigError(
-                f"{rel} changed while it was pushed; push again when nothing writes it"
-            )
-        with lock:
-            counts["uploaded"] += 1
-            counts["bytes"] += size
+    entries: list[FileEntry] = []
+    queued: set[str] = set()
+    group: list[tuple[str, Path, os.stat_result, FileEntry]] = []
+    uploaded = bytes_uploaded = skipped = 0
 
-    parallel(send, files)
-    revision, manifest = encode_manifest(list(entries.values()), source_kind, codebase_version)
+    def flush() -> None:
+        nonlocal uploaded, bytes_uploaded
+        store.put_files([(local, object_key(entry.sha256)) for _, local, _, entry in group])
+        for rel, local, before, _ in group:
+            after = local.stat()
+            if (after.st_size, after.st_mtime_ns) != (before.st_size, before.st_mtime_ns):
+                raise CcrigError(f"{rel} changed while it was pushed; push again when it is done")
+        uploaded += len(group)
+        bytes_uploaded += sum(entry.size for *_, entry in group)
+        group.clear()
+        if pause_after and uploaded >= pause_after:
+            print(f"ccrig: {PAUSE_ENV}={pause_after} reached; pausing", file=sys.stderr, flush=True)
+            time.sleep(3600)
+
+    # Hashing runs ahead in threads while this thread uploads the groups already hashed.
+    with ThreadPoolExecutor(max_workers=HASH_WORKERS) as hasher:
+        for rel, local, before, (size, digest) in hasher.map(_stat_and_hash, files):
+            entry = FileEntry(rel, size, digest)
+            entries.append(entry)
+            if digest in queued:  # same content as another file of this push
+                continue
+            queued.add(digest)
+            if stored.get(digest) == size:
+                skipped += 1
+                continue
+            group.append((rel, local, before, entry))
+            if len(group) >= group_files or sum(e.size for *_, e in group) >= GROUP_BYTES:
+                flush()
+        if group:
+            flush()
+
+    revision, manifest = encode_manifest(entries, source_kind, codebase_version)
     store.put_bytes(revision_key(revision), manifest)
     for name in refs:
         store.put_bytes(ref_key(name), (revision + "\n").encode())
@@ -135,18 +133,16 @@ def push_revision(
         revision=revision,
         refs=refs,
         files=len(files),
-        uploaded=counts["uploaded"],
-        skipped=counts["skipped"],
-        bytes_uploaded=counts["bytes"],
-        total_bytes=sum(e.size for e in entries.values()),
+        uploaded=uploaded,
+        skipped=skipped,
+        bytes_uploaded=bytes_uploaded,
+        total_bytes=sum(e.size for e in entries),
     )
 
 
-def _pause_if_asked(pause_after: int, uploaded: int) -> None:
-    if pause_after and uploaded >= pause_after:
-        print(f"ccrig: {PAUSE_ENV} reached after {uploaded} objects; pausing", file=sys.stderr)
-        sys.stderr.flush()
-        time.sleep(3600)
+def _stat_and_hash(item: tuple[str, Path]) -> tuple[str, Path, os.stat_result, tuple[int, str]]:
+    rel, local = item
+    return rel, local, local.stat(), hash_file(local)
 
 
 def push(path: Path, url: str, tag: str | None = None, endpoint_url: str | None = None) -> str:
@@ -167,6 +163,7 @@ def resolve(store: Store, revision: str | None) -> Manifest:
     revision_id = ref.decode().strip() if ref is not None else name
     data = store.get_bytes(revision_key(revision_id)) if len(revision_id) == 64 else None
     if data is None:
+        store.check()  # a missing bucket or no access explains it better than "no revision"
         known = ", ".join(store.list("refs")) or "none"
         raise CcrigError(
             f"no revision or tag {name!r} at {store.url} (tags: {known}); "
@@ -203,15 +200,20 @@ def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
 
 
 def download(store: Store, manifest: Manifest, staging: Path) -> None:
-    """Fetch and verify every file of `manifest` under `staging`."""
-
-    def fetch(entry: FileEntry) -> None:
-        target = safe_join(staging, entry.path)
+    """Fetch every file of `manifest` under `staging`; each is verified as soon as it lands."""
+    targets = [safe_join(staging, entry.path) for entry in manifest.files]
+    for target in targets:
         target.parent.mkdir(parents=True, exist_ok=True)
-        store.get_file(object_key(entry.sha256), target)
-        verify_file(target, entry)
+    with ThreadPoolExecutor(max_workers=HASH_WORKERS) as verifier:
+        checks = []
 
-    parallel(fetch, manifest.files)
+        def landed(index: int) -> None:
+            checks.append(verifier.submit(verify_file, targets[index], manifest.files[index]))
+
+        keys = [object_key(entry.sha256) for entry in manifest.files]
+        store.get_files(list(zip(keys, targets, strict=True)), landed)
+        for check in checks:
+            check.result()
 
 
 def pull(
@@ -231,6 +233,5 @@ def pull(
             raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
         return pull_hf(location, out, revision)
     store = open_store(location, endpoint_url)
-    store.check()
     manifest = resolve(store, revision)
     return install_tree(out, lambda staging: download(store, manifest, staging))
