@@ -66,6 +66,7 @@ class SeaweedServer:
         self.endpoint = ""
         self._dir: Path | None = None
         self._proc: subprocess.Popen | None = None
+        self._ports: dict[str, int] = {}
 
     def env(self) -> dict[str, str]:
         """Environment variables that point AWS clients at this server (and nowhere else)."""
@@ -103,6 +104,7 @@ class SeaweedServer:
         }
         (self._dir / "s3.json").write_text(json.dumps(config))
         ports = dict(zip(_COMPONENTS, _free_port_pairs(len(_COMPONENTS)), strict=True))
+        self._ports = ports
         args = [
             weed_binary(),
             f"-logdir={self._dir}",
@@ -169,6 +171,12 @@ class SeaweedServer:
                 self._proc.kill()
                 self._proc.wait()
         self._proc = None
+        for name in ("master", "volume"):  # these two gRPC sockets ignore TMPDIR
+            port = self._ports.get(name)
+            if port:
+                Path(f"/tmp/seaweedfs-{name}-grpc-{port + _GRPC_OFFSET}.sock").unlink(
+                    missing_ok=True
+                )
         if self._dir is not None:
             shutil.rmtree(self._dir, ignore_errors=True)
             self._dir = None
