@@ -203,8 +203,12 @@ def evaluate_env(
     video_dir: Path | None = None,
     videos: int = 3,
     goal_image: np.ndarray | None = None,
+    baseline: bool = True,
 ) -> dict[str, Any]:
-    """Policy and random-baseline metrics over `episodes` env episodes (seeds seed..seed+N-1)."""
+    """Policy and random-baseline metrics over `episodes` env episodes (seeds seed..seed+N-1).
+
+    `baseline=False` skips the random policy (periodic evaluation computes it once).
+    """
     from ccrig_data.envs import make_env
 
     env = make_env(env_name) if horizon is None else make_env(env_name, horizon=horizon)
@@ -222,7 +226,8 @@ def evaluate_env(
             )
         steps = env.horizon
         results: dict[str, Any] = {}
-        for name, actor in (("policy", policy), ("random", None)):
+        actors = [("policy", policy), ("random", None)] if baseline else [("policy", policy)]
+        for name, actor in actors:
             rng = np.random.default_rng(seed)
             per_episode = []
             for i in range(episodes):

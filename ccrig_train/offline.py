@@ -242,6 +242,7 @@ def train_offline(
     tb = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
     eval_log = _EvalLog(out / "eval.csv", start)
     policy = GoalReachingPolicy(agent, Observer(config.method, encoder))
+    baseline: dict[str, Any] | None = None
     sums: dict[str, torch.Tensor] = {}
     counts: dict[str, int] = {}
     bar = tqdm(
@@ -264,7 +265,14 @@ def train_offline(
                 bar.set_postfix(critic=f"{logged['critic_loss']:.3g}", q=f"{logged['q']:.3g}")
                 sums, counts = {}, {}
             if config.eval_every and step % config.eval_every == 0:
-                result = evaluate_env(policy, config.eval_env, config.eval_episodes, config.seed)
+                result = evaluate_env(
+                    policy,
+                    config.eval_env,
+                    config.eval_episodes,
+                    config.seed,
+                    baseline=baseline is None,
+                )  # the random policy's numbers do not change: computed at the first eval only
+                baseline = result.setdefault("random", baseline)
                 for key, value in eval_log.write(step, result).items():
                     if key != "step":
                         tb.add_scalar(f"eval/{key}", value, step)
