@@ -2,6 +2,7 @@
 
 from cli import data  # noqa: F401  (collect, info)
 from cli import rl  # noqa: F401  (offline-rl, eval)
+from cli import vae  # noqa: F401  (train-vae, vae-report)
 from cli.app import app
 
 

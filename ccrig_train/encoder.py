@@ -1,0 +1,115 @@
+"""`load_encoder(run_dir)`: a trained VAE run as a frozen image -> zbar function for RL and eval.
+
+CC-VAE: zbar = [mu(s_t, s0), z_c(s0)]; VAE: zbar = mu(s_t). Images of any size are resized
+with the same filter as the training frames (`ccrig_data.frames.resize_images`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.frames import resize_images
+from ccrig_data.io import load_config
+from ccrig_train.checkpoint import checkpoint_dir, latest_step, load_weights
+from ccrig_train.device import resolve_device
+from ccrig_train.vae_train import VAETrainConfig, make_model, to_tensor, to_uint8
+
+BATCH = 1024
+
+
+class Encoder:
+    """Batched, no-grad, eval-mode encoding with a trained CC-VAE or VAE."""
+
+    def __init__(
+        self, model: torch.nn.Module, config: VAETrainConfig, device: torch.device, fingerprint: str
+    ) -> None:
+        self.model = model.eval()
+        self.config = config
+        self.kind: str = config.model
+        self.z_dim: int = config.z_dim
+        self.context_dim: int = config.context_dim
+        self.latent_dim: int = self.z_dim + self.context_dim
+        self.image_size: int = config.image_size
+        self.device = device
+        self.fingerprint = fingerprint
+
+    def _prepare(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
+        if torch.is_tensor(images):
+            images = images.cpu().numpy()
+        images = np.asarray(images)
+        if images.ndim == 3:
+            images = images[None]
+        if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
+            raise CcrigError(
+                f"encode expects uint8 (N, H, W, 3) images, got {images.dtype} {images.shape}"
+            )
+        return resize_images(images, self.image_size)
+
+    @torch.no_grad()
+    def encode(
+        self,
+        images: np.ndarray | torch.Tensor,
+        context_images: np.ndarray | torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device.
+
+        CC-VAE needs `context_images` (each row's s0; one image is broadcast to all rows).
+        """
+        images = self._prepare(images)
+        if self.kind == "ccvae":
+            if context_images is None:
+                raise CcrigError(
+                    "a CC-VAE encoder needs context_images (the episode's first frame)"
+                )
+            context_images = self._prepare(context_images)
+            if len(context_images) == 1 and len(images) > 1:
+                context_images = np.broadcast_to(context_images, images.shape)
+            if len(context_images) != len(images):
+                raise CcrigError(f"{len(images)} images but {len(context_images)} context images")
+        out = []
+        for i in range(0, len(images), BATCH):
+            s_t = to_tensor(
+                np.array(images[i : i + BATCH]), self.device
+            )  # copy: memmaps are read-only
+            if self.kind == "ccvae":
+                s0 = to_tensor(np.array(context_images[i : i + BATCH]), self.device)
+                z_c = self.model.encode_context(s0)
+                mu, _ = self.model.encode(s_t, z_c)
+                out.append(torch.cat([mu, z_c], dim=1))
+            else:
+                out.append(self.model.encode(s_t)[0])
+        return torch.cat(out) if out else torch.zeros(0, self.latent_dim, device=self.device)
+
+    @torch.no_grad()
+    def decode(self, zbar: torch.Tensor | np.ndarray) -> np.ndarray:
+        """(N, latent_dim) -> uint8 (N, S, S, 3) images (goal pictures, sample figures)."""
+        zbar = torch.as_tensor(zbar, dtype=torch.float32, device=self.device).reshape(
+            -1, self.latent_dim
+        )
+        if self.kind == "ccvae":
+            return to_uint8(self.model.decode(zbar[:, : self.z_dim], zbar[:, self.z_dim :]))
+        return to_uint8(self.model.decode(zbar))
+
+
+def load_encoder(run_dir: str | Path, device: str = "auto") -> Encoder:
+    """The newest checkpoint of a `ccrig train-vae` run, frozen for encoding."""
+    run_dir = Path(run_dir)
+    if not (run_dir / "config.json").is_file():
+        raise CcrigError(
+            f"{run_dir} is not a VAE run (no config.json); run `ccrig train-vae` first"
+        )
+    step = latest_step(run_dir)
+    if step is None:
+        raise CcrigError(f"{run_dir} has no checkpoint yet; let `ccrig train-vae` save one first")
+    config = load_config(VAETrainConfig, run_dir / "config.json")
+    dev = resolve_device(device)
+    model = make_model(config).to(dev)
+    weights = checkpoint_dir(run_dir) / f"{step:08d}" / "model.safetensors"
+    load_weights(weights, {"model": model}, dev)
+    fingerprint = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+    return Encoder(model, config, dev, fingerprint)

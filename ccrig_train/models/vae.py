@@ -1,0 +1,57 @@
+"""Plain conv VAE for the RIG baseline: the CC-VAE's encoder/decoder shapes, no context."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+from torch import nn
+
+from ccrig_train.models.blocks import (
+    CONV_CHANNELS,
+    ENCODER_HIDDEN,
+    ConvDecoder,
+    ConvEncoder,
+    reparameterize,
+)
+
+
+class VAE(nn.Module):
+    kind = "vae"
+    context_dim = 0
+
+    def __init__(
+        self,
+        image_size: int,
+        z_dim: int,
+        channels: Sequence[int] = CONV_CHANNELS,
+        hidden: Sequence[int] = ENCODER_HIDDEN,
+    ) -> None:
+        super().__init__()
+        self.z_dim = z_dim
+        self.encoder = ConvEncoder(image_size, channels, hidden)
+        self.fc_mu = nn.Linear(self.encoder.out_dim, z_dim)
+        self.fc_logvar = nn.Linear(self.encoder.out_dim, z_dim)
+        self.decoder = ConvDecoder(
+            image_size, z_dim, self.encoder.spatial, channels[-1], hidden[::-1]
+        )
+
+    def encode(self, s_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        h = self.encoder(s_t)
+        return self.fc_mu(h), self.fc_logvar(h)
+
+    def decode(self, z: torch.Tensor) -> torch.Tensor:
+        return self.decoder(z)
+
+    def forward(
+        self,
+        s_t: torch.Tensor,
+        s0: torch.Tensor | None = None,
+        generator: torch.Generator | None = None,
+    ) -> dict[str, torch.Tensor]:
+        mu, logvar = self.encode(s_t)
+        return {
+            "recon": self.decode(reparameterize(mu, logvar, generator)),
+            "mu": mu,
+            "logvar": logvar,
+        }

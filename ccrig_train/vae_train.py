@@ -1,0 +1,400 @@
+"""`ccrig train-vae`: train the CC-VAE (or the RIG baseline VAE) on (s0, s_t) pairs of any dataset.
+
+One step: sample pair rows with a numpy Generator, gather both images from the uint8 memmap,
+convert on the device, apply `vae_loss`, one Adam update. Every random number comes from a
+checkpointed source (numpy Generator for batches, torch's global RNG for noise, dropout and
+jitter), and evaluation uses its own generator, so `--resume` equals an uninterrupted run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import time
+import warnings
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import load_config, read_json, save_config, write_atomic
+from ccrig_train.models import build_model
+from ccrig_train.models.blocks import CONV_CHANNELS, ENCODER_HIDDEN
+
+# Per-env defaults from the authors' scripts (original-settings.md), keyed by the dataset's
+# robot_type: (z_t, z_c) for the CC-VAE, the VAE latent size, Adam lr and weight decay.
+# Any other dataset (e.g. a user's real robot) gets the pusher's, the richer scene.
+ENV_DEFAULTS = {
+    "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 1e-4},
+    "ccrig_point_robot": {"z_dim": 2, "context_dim": 4, "vae_z_dim": 6, "lr": 1e-3, "wd": 1e-3},
+}
+FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
+
+
+@dataclass
+class VAETrainConfig:
+    """Everything a VAE run depends on; saved as RUN_DIR/config.json with defaults resolved."""
+
+    dataset: str = "datasets/pusher"
+    out: str = "runs/vae"
+    model: str = "ccvae"  # ccvae | vae
+    steps: int = 10_000
+    batch_size: int = 128
+    seed: int = 0
+    device: str = "auto"
+    image_key: str | None = None  # None: the dataset's only image/video feature
+    image_size: int = 48
+    z_dim: int | None = None  # None: per-env default (ENV_DEFAULTS), pusher's for unknown data
+    context_dim: int | None = None  # CC-VAE z_c size; 0 for the VAE
+    channels: list[int] = field(default_factory=lambda: list(CONV_CHANNELS))
+    hidden: list[int] = field(default_factory=lambda: list(ENCODER_HIDDEN))
+    context_dropout: float = 0.1
+    context_weight: float = 1.0  # w in -(log p(s_t|z) + w log p(s0|z_c))
+    beta_start: float = 1.0
+    beta_end: float = 50.0
+    beta_steps: int | None = None  # None: ramp over the whole run (authors: 1 -> 50 over 150k)
+    lr: float | None = None
+    weight_decay: float | None = None
+    val_fraction: float = 0.1  # of episodes
+    val_pairs: int = 1024  # fixed validation pairs evaluated every eval_every
+    color_jitter: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # b, c, s, h
+    eval_every: int = 1000
+    save_every: int = 1000
+    log_every: int = 50
+    cache_dir: str | None = None  # None: $CCRIG_CACHE or ~/.cache/ccrig/frames
+    threads: int = 0  # torch CPU threads while training; 0 keeps torch's default (see docs)
+
+
+def resolve_defaults(config: VAETrainConfig, root: Path) -> VAETrainConfig:
+    """Fill the None fields from the dataset's env and the run length."""
+    robot = read_json(root / "meta" / "info.json").get("robot_type")
+    env = ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
+    vae = config.model == "vae"
+    z_dim = config.z_dim or (env["vae_z_dim"] if vae else env["z_dim"])
+    context_dim = 0 if vae else (config.context_dim or env["context_dim"])
+    return dataclasses.replace(
+        config,
+        z_dim=z_dim,
+        context_dim=context_dim,
+        beta_steps=config.beta_steps or config.steps,
+        lr=config.lr if config.lr is not None else env["lr"],
+        weight_decay=config.weight_decay if config.weight_decay is not None else env["wd"],
+    )
+
+
+def validate(config: VAETrainConfig) -> None:
+    if config.model not in ("ccvae", "vae"):
+        raise CcrigError(f"--model must be ccvae or vae, got {config.model!r}")
+    for name in ("steps", "batch_size", "eval_every", "save_every", "log_every", "z_dim"):
+        if getattr(config, name) <= 0:
+            raise CcrigError(
+                f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}"
+            )
+    if config.model == "ccvae" and config.context_dim <= 0:
+        raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {config.context_dim}")
+    if config.image_size < 32:
+        raise CcrigError(f"--image-size must be at least 32, got {config.image_size}")
+
+
+def make_model(config: VAETrainConfig) -> nn.Module:
+    return build_model(
+        config.model,
+        config.image_size,
+        config.z_dim,
+        config.context_dim,
+        channels=config.channels,
+        hidden=config.hidden,
+        context_dropout=config.context_dropout,
+    )
+
+
+def beta_at(config: VAETrainConfig, step: int) -> float:
+    """Linear beta schedule from beta_start to beta_end over beta_steps updates."""
+    frac = min(1.0, step / max(1, config.beta_steps))
+    return config.beta_start + (config.beta_end - config.beta_start) * frac
+
+
+def vae_loss(
+    out: dict[str, torch.Tensor],
+    s_t: torch.Tensor,
+    s0: torch.Tensor,
+    beta: float,
+    context_weight: float,
+) -> dict[str, torch.Tensor]:
+    """-(log p(s_t|z_t,z_c) + w log p(s0|z_c)) + beta KL(q(z_t) || N(0, I)).
+
+    log p is -MSE averaged over pixels; the KL is summed over latent dims and averaged over the
+    batch (the authors' scaling). The VAE has no context term.
+    """
+    recon = F.mse_loss(out["recon"], s_t)
+    mu, logvar = out["mu"], out["logvar"]
+    kl = (-0.5 * (1 + logvar - mu.pow(2) - logvar.exp()).sum(dim=1)).mean()
+    loss = recon + beta * kl
+    terms = {"recon": recon, "kl": kl}
+    if "recon_context" in out:
+        terms["recon_context"] = F.mse_loss(out["recon_context"], s0)
+        loss = loss + context_weight * terms["recon_context"]
+    terms["loss"] = loss
+    return terms
+
+
+def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
+    """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1], converted on the device."""
+    return torch.from_numpy(images).to(device, non_blocking=True).permute(0, 3, 1, 2).float() / 255
+
+
+def jitter_pairs(
+    jitter: nn.Module, s_t: torch.Tensor, s0: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Colour jitter with one draw of parameters per pair, shared by s_t and its s0."""
+    pairs = torch.stack([s_t, s0], dim=1)  # (B, 2, 3, H, W)
+    pairs = torch.stack([jitter(p) for p in pairs])
+    return pairs[:, 0], pairs[:, 1]
+
+
+def image_grid(rows: list[np.ndarray], scale: int = 2) -> np.ndarray:
+    """Rows of (n, S, S, 3) uint8 images -> one RGB image with thin white gaps."""
+    gap = 2
+    s = rows[0].shape[1]
+    width = max(len(r) for r in rows)
+    grid = np.full((len(rows) * (s + gap) + gap, width * (s + gap) + gap, 3), 255, np.uint8)
+    for i, row in enumerate(rows):
+        for j, im in enumerate(row):
+            y, x = gap + i * (s + gap), gap + j * (s + gap)
+            grid[y : y + s, x : x + s] = im
+    return grid.repeat(scale, 0).repeat(scale, 1)
+
+
+def write_png(path: Path, rgb: np.ndarray) -> None:
+    import cv2
+
+    ok, data = cv2.imencode(".png", rgb[:, :, ::-1])
+    write_atomic(path, data.tobytes())
+
+
+def to_uint8(x: torch.Tensor) -> np.ndarray:
+    return (x.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
+
+
+def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> bool:
+    """Return True when resuming an existing run; refuse to mix runs otherwise."""
+    if run_dir.exists() and any(run_dir.iterdir()):
+        if resume:
+            if not (run_dir / "config.json").is_file():
+                raise CcrigError(f"{run_dir} has no config.json; it is not a VAE run to --resume")
+            return True
+        if not overwrite:
+            raise CcrigError(f"{run_dir} is not empty; pass --resume to continue it or --overwrite")
+        shutil.rmtree(run_dir)
+    run_dir.mkdir(parents=True, exist_ok=True)
+    return False
+
+
+class Evaluator:
+    """Validation loss and figures on fixed pairs, with its own RNG (never the training one)."""
+
+    def __init__(
+        self,
+        model: nn.Module,
+        frames,
+        rows: np.ndarray,
+        config: VAETrainConfig,
+        device: torch.device,
+    ) -> None:
+        self.model, self.frames, self.rows, self.config, self.device = (
+            model,
+            frames,
+            rows,
+            config,
+            device,
+        )
+        self.contexts = frames.first_frame[rows]
+
+    @torch.no_grad()
+    def __call__(self, step: int, run_dir: Path) -> dict[str, float]:
+        model, cfg, frames = self.model, self.config, self.frames
+        gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
+        model.eval()
+        sums: dict[str, float] = {}
+        for i in range(0, len(self.rows), 256):
+            rows, ctx = self.rows[i : i + 256], self.contexts[i : i + 256]
+            s_t, s0 = (
+                to_tensor(frames.images[rows], self.device),
+                to_tensor(frames.images[ctx], self.device),
+            )
+            terms = vae_loss(
+                model(s_t, s0, generator=gen), s_t, s0, beta_at(cfg, step), cfg.context_weight
+            )
+            for k, v in terms.items():
+                sums[k] = sums.get(k, 0.0) + v.item() * len(rows)
+        self._figures(run_dir, gen)
+        model.train()
+        return {k: v / len(self.rows) for k, v in sums.items()}
+
+    def _figures(self, run_dir: Path, gen: torch.Generator) -> None:
+        model, frames = self.model, self.frames
+        _, first = np.unique(frames.episode_index[self.rows], return_index=True)
+        rows = self.rows[first[:8]]  # one frame from each of up to 8 validation episodes
+        mid = self.rows[np.linspace(0, len(self.rows) - 1, 8).astype(int)]
+        s_t = to_tensor(frames.images[mid], self.device)
+        s0 = to_tensor(frames.images[frames.first_frame[mid]], self.device)
+        n_samples = 6
+        if model.kind == "ccvae":
+            z_c = model.encode_context(s0)
+            mu, _ = model.encode(s_t, z_c)
+            recon_rows = [
+                to_uint8(s_t),
+                to_uint8(model.decode(mu, z_c)),
+                to_uint8(s0),
+                to_uint8(model.context_decoder(z_c)),
+            ]
+            ctx = to_tensor(frames.images[frames.first_frame[rows]], self.device)
+            z_c = model.encode_context(ctx)
+            samples = [to_uint8(ctx)]
+            for _ in range(n_samples):
+                z = torch.randn(len(ctx), model.z_dim, device=self.device, generator=gen)
+                samples.append(to_uint8(model.decode(z, z_c)))
+        else:
+            mu, _ = model.encode(s_t)
+            recon_rows = [to_uint8(s_t), to_uint8(model.decode(mu))]
+            samples = [
+                to_uint8(
+                    model.decode(torch.randn(8, model.z_dim, device=self.device, generator=gen))
+                )
+                for _ in range(n_samples)
+            ]
+        write_png(run_dir / "figures" / "reconstructions.png", image_grid(recon_rows))
+        write_png(run_dir / "figures" / "samples.png", image_grid(samples))
+
+
+def train_vae(
+    config: VAETrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = False
+) -> Path:
+    """Train and return the run directory (config.json, checkpoints/, tb/, figures/)."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from ccrig_data.dataset import resolve_root
+    from ccrig_data.frames import dataset_fingerprint, load_frames, pair_rows, split_episodes
+    from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
+    from ccrig_train.device import resolve_device, seed_everything
+
+    run_dir = Path(config.out)
+    root = resolve_root(config.dataset)  # fail on a bad dataset before touching the run dir
+    resuming = _prepare_run_dir(run_dir, resume, overwrite)
+    if resuming:  # the saved run decides everything but its length and where it runs
+        saved = load_config(VAETrainConfig, run_dir / "config.json")
+        config = dataclasses.replace(
+            saved, steps=config.steps, device=config.device, out=config.out
+        )
+    else:
+        config = resolve_defaults(config, root)
+    validate(config)
+    device = resolve_device(config.device)
+    frames = load_frames(
+        root,
+        config.image_key,
+        config.image_size,
+        Path(config.cache_dir) if config.cache_dir else None,
+        progress=progress,
+    )
+    config = dataclasses.replace(config, image_key=frames.image_key)
+    save_config(config, run_dir)
+
+    seed_everything(config.seed)
+    model = make_model(config).to(device)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    rng = np.random.default_rng(config.seed)
+    train_eps, val_eps = split_episodes(frames.episode_index, config.val_fraction, config.seed)
+    train_rows = pair_rows(frames, train_eps)
+    short = np.setdiff1d(train_eps, frames.episode_index[train_rows])
+    if len(short):
+        warnings.warn(f"skipping {len(short)} episodes with fewer than 2 frames", stacklevel=2)
+    if len(train_rows) == 0:
+        raise CcrigError(
+            f"{root}: no training episode has 2 or more frames; a pair needs s0 and s_t"
+        )
+    val_rows = pair_rows(frames, val_eps)
+    val_rows = np.sort(np.random.default_rng(config.seed).permutation(val_rows)[: config.val_pairs])
+    evaluator = Evaluator(model, frames, val_rows, config, device) if len(val_rows) else None
+    jitter = None
+    if any(config.color_jitter):
+        from torchvision.transforms import v2
+
+        b, c, s, h = config.color_jitter
+        jitter = v2.ColorJitter(brightness=b, contrast=c, saturation=s, hue=h)
+
+    fingerprint = dataset_fingerprint(root)
+    start = 0
+    if resuming and latest_step(run_dir) is not None:
+        state = load_checkpoint(run_dir, {"model": model}, {"opt": opt}, rng, device=device)
+        start = state["step"]
+        if state.get("dataset_fingerprint") != fingerprint:
+            warnings.warn(
+                "the dataset changed since this run started; resuming on the new data", stacklevel=2
+            )
+        if device.type == "cuda" and state.get("cuda_rng"):
+            torch.cuda.set_rng_state(torch.tensor(state["cuda_rng"], dtype=torch.uint8))
+
+    def checkpoint(step: int) -> None:
+        extra = {"dataset_fingerprint": fingerprint}
+        if device.type == "cuda":
+            extra["cuda_rng"] = torch.cuda.get_rng_state().tolist()
+        save_checkpoint(run_dir, step, {"model": model}, {"opt": opt}, extra=extra, rng=rng)
+
+    writer = SummaryWriter(str(run_dir / "tb"), purge_step=start or None)
+    threads = torch.get_num_threads()
+    if config.threads > 0:  # on a busy CPU, 1 thread can be several times faster than 2
+        torch.set_num_threads(config.threads)
+    model.train()
+    bar = tqdm(
+        total=config.steps, initial=start, disable=not progress, unit="step", desc=config.model
+    )
+    t0, n0 = time.perf_counter(), start
+    try:
+        for step in range(start, config.steps):
+            rows = train_rows[rng.integers(0, len(train_rows), config.batch_size)]
+            s_t = to_tensor(frames.images[rows], device)
+            s0 = (
+                to_tensor(frames.images[frames.first_frame[rows]], device)
+                if model.kind == "ccvae"
+                else s_t
+            )
+            if jitter is not None:
+                s_t, s0 = jitter_pairs(jitter, s_t, s0)
+            beta = beta_at(config, step)
+            terms = vae_loss(model(s_t, s0), s_t, s0, beta, config.context_weight)
+            if not torch.isfinite(terms["loss"]):
+                kept = latest_step(run_dir)
+                raise CcrigError(
+                    f"loss became {terms['loss'].item()} at step {step}; "
+                    f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
+                    "lower --lr or --beta-end and --resume or --overwrite"
+                )
+            opt.zero_grad(set_to_none=True)
+            terms["loss"].backward()
+            opt.step()
+            done = step + 1
+            if done % config.log_every == 0 or done == config.steps:
+                for k, v in terms.items():
+                    writer.add_scalar(f"train/{k}", v.item(), done)
+                writer.add_scalar("train/beta", beta, done)
+                rate = (done - n0) / (time.perf_counter() - t0)
+                bar.set_postfix(
+                    loss=f"{terms['loss'].item():.4f}", img_s=f"{rate * config.batch_size:.0f}"
+                )
+            if evaluator is not None and (done % config.eval_every == 0 or done == config.steps):
+                for k, v in evaluator(done, run_dir).items():
+                    writer.add_scalar(f"val/{k}", v, done)
+            if done % config.save_every == 0 or done == config.steps:
+                checkpoint(done)
+            bar.update(1)
+    finally:
+        torch.set_num_threads(threads)
+        bar.close()
+        writer.close()
+    return run_dir

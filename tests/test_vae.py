@@ -1,0 +1,240 @@
+"""CC-VAE / VAE: shapes, learning, exact resume, bad input, the encoder API, the report, the CLI."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import shutil
+
+import numpy as np
+import pytest
+import torch
+from safetensors.torch import load_file
+
+from ccrig_data.collect import CollectConfig, collect
+from ccrig_data.errors import CcrigError
+from ccrig_train import vae_train
+from ccrig_train.checkpoint import latest_step
+from ccrig_train.encoder import load_encoder
+from ccrig_train.models import build_model
+from ccrig_train.vae_report import vae_report
+from ccrig_train.vae_train import VAETrainConfig, beta_at, train_vae
+
+
+@pytest.fixture(scope="module")
+def pusher(tmp_path_factory):
+    root = tmp_path_factory.mktemp("data") / "pusher"
+    collect(CollectConfig(env="pusher", episodes=8, horizon=10, out=str(root), seed=0, workers=1))
+    return root
+
+
+@pytest.fixture(autouse=True)
+def frame_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("CCRIG_CACHE", str(tmp_path_factory.getbasetemp() / "frames"))
+
+
+def tiny(pusher, out, **kw) -> VAETrainConfig:
+    """Narrow networks and small batches: the real code path at test speed."""
+    base = dict(
+        dataset=str(pusher),
+        out=str(out),
+        steps=20,
+        batch_size=8,
+        device="cpu",
+        channels=[8, 8, 16],
+        hidden=[32, 32, 16],
+        val_fraction=0.25,
+        eval_every=1000,
+        save_every=10,
+        log_every=5,
+        threads=1,
+    )
+    return VAETrainConfig(**{**base, **kw})
+
+
+@pytest.fixture(scope="module")
+def ccvae_run(pusher, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "ccvae"
+    return train_vae(tiny(pusher, out, steps=10, eval_every=10))
+
+
+@pytest.fixture(scope="module")
+def vae_run(pusher, tmp_path_factory):
+    out = tmp_path_factory.mktemp("runs") / "vae"
+    return train_vae(tiny(pusher, out, model="vae", steps=10, eval_every=10))
+
+
+@pytest.mark.parametrize("kind", ["ccvae", "vae"])
+@pytest.mark.parametrize("size", [48, 64, 84])
+def test_shapes(kind, size):
+    model = build_model(kind, size, z_dim=6, context_dim=4)
+    x = torch.rand(2, 3, size, size)
+    out = model(x, x)
+    assert out["recon"].shape == x.shape and out["mu"].shape == (2, 6)
+    assert ((out["recon"] >= 0) & (out["recon"] <= 1)).all()
+    if kind == "ccvae":
+        assert out["recon_context"].shape == x.shape and out["z_c"].shape == (2, 4)
+
+
+def test_original_network_at_48():
+    model = build_model("ccvae", 48, z_dim=6, context_dim=4)
+    assert model.encoder.fc[0].in_features == 576  # 3x3x64, as in the authors' code
+    assert model.decoder.deconv[-2].kernel_size == (6, 6)
+
+
+def test_beta_schedule_ramps_over_the_run():
+    config = VAETrainConfig(steps=100, beta_steps=100)
+    assert (
+        beta_at(config, 0) == 1.0 and beta_at(config, 50) == 25.5 and beta_at(config, 200) == 50.0
+    )
+
+
+def test_loss_falls(pusher, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    run = train_vae(
+        tiny(
+            pusher,
+            tmp_path / "run",
+            steps=80,
+            batch_size=16,
+            lr=3e-3,
+            beta_start=1e-3,
+            beta_end=1e-3,
+            log_every=1,
+            save_every=80,
+        )
+    )
+    events = EventAccumulator(str(run / "tb")).Reload()
+    recon = [e.value for e in events.Scalars("train/recon")]
+    context = [e.value for e in events.Scalars("train/recon_context")]
+    assert np.mean(recon[-5:]) < 0.5 * np.mean(recon[:3])
+    assert np.mean(context[-5:]) < 0.5 * np.mean(context[:3])
+    assert (run / "figures" / "samples.png").is_file()
+    assert (run / "figures" / "reconstructions.png").is_file()
+
+
+def test_resume_equals_uninterrupted_run(pusher, tmp_path):
+    config = tiny(pusher, tmp_path / "a", color_jitter=[0.2, 0.2, 0.2, 0.05])
+    train_vae(config)
+    interrupted = tmp_path / "b"
+    shutil.copytree(tmp_path / "a", interrupted)
+    shutil.rmtree(interrupted / "checkpoints" / "00000020")
+    (interrupted / "checkpoints" / "last").write_text("10\n")
+    train_vae(dataclasses.replace(config, out=str(interrupted)), resume=True)
+    a = load_file(str(tmp_path / "a" / "checkpoints" / "00000020" / "model.safetensors"))
+    b = load_file(str(interrupted / "checkpoints" / "00000020" / "model.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    fresh = tmp_path / "c"
+    train_vae(dataclasses.replace(config, out=str(fresh), seed=1, steps=2, save_every=2))
+    c = load_file(str(fresh / "checkpoints" / "00000002" / "model.safetensors"))
+    assert not torch.equal(a["model.fc_mu.weight"], c["model.fc_mu.weight"])
+
+
+def test_refuses_existing_run_dir(pusher, ccvae_run):
+    with pytest.raises(CcrigError, match="--resume.*--overwrite"):
+        train_vae(tiny(pusher, ccvae_run))
+
+
+def test_nan_loss_stops_and_keeps_last_checkpoint(pusher, tmp_path, monkeypatch):
+    real = vae_train.vae_loss
+    calls = {"n": 0}
+
+    def poisoned(*args, **kwargs):
+        terms = real(*args, **kwargs)
+        calls["n"] += 1
+        if calls["n"] > 13:
+            terms["loss"] = terms["loss"] * float("nan")
+        return terms
+
+    monkeypatch.setattr(vae_train, "vae_loss", poisoned)
+    with pytest.raises(CcrigError, match="loss became nan at step 13; checkpoint 10 kept"):
+        train_vae(tiny(pusher, tmp_path / "run"))
+    assert latest_step(tmp_path / "run") == 10
+
+
+def test_missing_image_key_and_short_episodes(pusher, tmp_path):
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    with pytest.raises(CcrigError, match="candidates: observation.image"):
+        train_vae(tiny(pusher, tmp_path / "run", image_key="cam"))
+    root = tmp_path / "singles"
+    features = {"cam": {"dtype": "image", "shape": (48, 48, 3), "names": ["h", "w", "c"]}}
+    ds = LeRobotDataset.create("local/singles", 10, features, root=root, use_videos=False)
+    for _ in range(3):
+        ds.add_frame({"cam": np.zeros((48, 48, 3), np.uint8), "task": "x"})
+        ds.save_episode()
+    ds.finalize()
+    with (
+        pytest.warns(UserWarning, match="fewer than 2"),
+        pytest.raises(CcrigError, match="2 or more"),
+    ):
+        train_vae(tiny(root, tmp_path / "run2"))
+
+
+def test_encoder_shapes_and_determinism(pusher, ccvae_run, vae_run):
+    from ccrig_data.frames import load_frames
+
+    f = load_frames(pusher)
+    images, contexts = f.images[:20], f.images[f.first_frame[:20]]
+    enc = load_encoder(ccvae_run, device="cpu")
+    assert (enc.kind, enc.z_dim, enc.context_dim, enc.latent_dim) == ("ccvae", 6, 4, 10)
+    zbar = enc.encode(images, contexts)
+    assert zbar.shape == (20, 10) and zbar.dtype == torch.float32
+    assert torch.equal(zbar, enc.encode(images, contexts))
+    torch.testing.assert_close(enc.encode(images[3], contexts[3])[0], zbar[3])  # N=1 at eval
+    big = np.stack([np.kron(im, np.ones((2, 2, 1), np.uint8)) for im in images[:2]])  # 96 px
+    assert enc.encode(big, contexts[:2]).shape == (2, 10)
+    assert enc.decode(zbar).shape == (20, 48, 48, 3)
+    with pytest.raises(CcrigError, match="context_images"):
+        enc.encode(images)
+    vae = load_encoder(vae_run, device="cpu")
+    assert (vae.kind, vae.latent_dim) == ("vae", 4)
+    assert vae.encode(images).shape == (20, 4)
+    assert vae.fingerprint != enc.fingerprint
+
+
+def test_report_on_pusher(pusher, ccvae_run, vae_run):
+    report = vae_report(ccvae_run, pusher, device="cpu")
+    saved = json.loads((ccvae_run / "report.json").read_text())
+    assert saved["probes"].keys() == {"context.color", "observation.state"}
+    assert saved["probes"]["context.color"].keys() == {"z_t", "z_c", "zbar"}
+    assert report["reconstruction"]["mse"] > 0 and "colour_error" in report["colour_fidelity"]
+    vae = vae_report(vae_run, pusher, device="cpu")
+    assert vae["probes"]["observation.state"].keys() == {"z"}
+
+
+def test_cli_train_and_report(pusher, tmp_path):
+    from typer.testing import CliRunner
+
+    import cli.main  # noqa: F401  (registers the commands)
+    from cli.app import app
+
+    runner = CliRunner()
+    out = tmp_path / "run"
+    args = [
+        "train-vae",
+        "--dataset",
+        str(pusher),
+        "--out",
+        str(out),
+        "--steps",
+        "2",
+        "--batch-size",
+        "4",
+        "--device",
+        "cpu",
+        "--threads",
+        "1",
+        "--quiet",
+    ]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "config.json").read_text())["z_dim"] == 6  # pusher default
+    result = runner.invoke(app, args)
+    assert result.exit_code == 2 and "--overwrite" in result.output
+    result = runner.invoke(
+        app, ["vae-report", str(out), "--dataset", str(pusher), "--device", "cpu"]
+    )
+    assert result.exit_code == 0 and "linear probe" in result.output, result.output
