@@ -38,10 +38,11 @@ def write_policy_file(run_dir: Path, method: str, vae: str | None) -> None:
 class GoalReachingPolicy:
     """A trained goal-conditioned policy: images (or states, oracle) in, actions out."""
 
-    def __init__(self, agent: TD3, observer: Observer) -> None:
+    def __init__(self, agent: TD3, observer: Observer, vae_dir: str | None = None) -> None:
         self.agent = agent
         self.observer = observer
         self.method = observer.method
+        self.vae_dir = vae_dir  # where the VAE run (and its latent cache) lives
 
     @classmethod
     def load(
@@ -63,7 +64,7 @@ class GoalReachingPolicy:
 
             encoder = load_encoder(spec["vae"], str(dev))
         agent, _ = TD3.load(run_dir, dev, step=step)
-        return cls(agent, Observer(spec["method"], encoder))
+        return cls(agent, Observer(spec["method"], encoder), spec["vae"])
 
     def act_latent(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Action for one observation and goal already in the method's space."""
@@ -258,7 +259,8 @@ def dataset_diagnostics(
     from ccrig_train.latents import dataset_latents
 
     root = resolve_root(dataset)
-    latents = dataset_latents(root, policy.method, policy.observer.encoder, None)
+    vae_dir = Path(policy.vae_dir) if policy.vae_dir else None
+    latents = dataset_latents(root, policy.method, policy.observer.encoder, vae_dir)
     split_path = Path(run_dir) / "split.json"
     heldout = None
     if split_path.is_file():

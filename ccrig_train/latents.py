@@ -93,17 +93,27 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-def _cache_path(encoder: Any, root: Path, vae_dir: Path, cache_dir: Path | None) -> Path:
+def _cache_path(encoder: Any, root: Path, vae_dir: Path | None, cache_dir: Path | None) -> Path:
+    """cache_dir, else $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents."""
     from ccrig_data.frames import dataset_fingerprint
 
     if cache_dir is None:
         env_dir = os.environ.get("CCRIG_CACHE")
-        cache_dir = Path(env_dir) / "latents" if env_dir else vae_dir / "latents"
+        if env_dir:
+            cache_dir = Path(env_dir) / "latents"
+        elif vae_dir is not None:
+            cache_dir = Path(vae_dir) / "latents"
+        else:
+            cache_dir = Path.home() / ".cache" / "ccrig" / "latents"
     return Path(cache_dir) / f"{encoder.fingerprint}-{dataset_fingerprint(root)}.npy"
 
 
 def encode_frames(
-    encoder: Any, root: Path, vae_dir: Path, cache_dir: Path | None = None, progress: bool = False
+    encoder: Any,
+    root: Path,
+    vae_dir: Path | None = None,
+    cache_dir: Path | None = None,
+    progress: bool = False,
 ) -> np.ndarray:
     """zbar of every frame of the dataset (dataset order), from the cache when it is there."""
     from tqdm import tqdm
@@ -177,7 +187,7 @@ def dataset_latents(
         obs = cols[STATE_KEY].astype(np.float32).reshape(len(cols[ACTION_KEY]), -1)
         context_dim, fingerprint = 0, None
     else:
-        obs = encode_frames(encoder, root, Path(vae_dir or "."), cache_dir, progress)
+        obs = encode_frames(encoder, root, vae_dir, cache_dir, progress)
         context_dim, fingerprint = encoder.context_dim, encoder.fingerprint
     episode = cols["episode_index"].astype(np.int64).reshape(-1)
     frame = cols["frame_index"].astype(np.int64).reshape(-1)

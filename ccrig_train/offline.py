@@ -241,7 +241,7 @@ def train_offline(
 
     tb = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
     eval_log = _EvalLog(out / "eval.csv", start)
-    policy = GoalReachingPolicy(agent, Observer(config.method, encoder))
+    policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae)
     baseline: dict[str, Any] | None = None
     sums: dict[str, torch.Tensor] = {}
     counts: dict[str, int] = {}

@@ -211,7 +211,7 @@ def test_resume_equals_uninterrupted(nav, tmp_path):
     assert state[0]["extra"] == state[1]["extra"]
 
 
-def test_ccrig_train_eval_video_goal_image_and_diagnostics(nav, ccvae, tmp_path):
+def test_ccrig_train_eval_video_goal_image_and_diagnostics(nav, ccvae, tmp_path, monkeypatch):
     import av
     import cv2
 
@@ -279,12 +279,17 @@ def test_ccrig_train_eval_video_goal_image_and_diagnostics(nav, ccvae, tmp_path)
     assert res.exit_code == 0, res.output
     assert (out / "eval_nav2d_goal_image.json").is_file()
 
+    monkeypatch.delenv("CCRIG_CACHE", raising=False)
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
     diag = json.loads(
         evaluate(EvalConfig(run=str(out), dataset=str(nav), device="cpu")).read_text()
     )
     split = json.loads((out / "split.json").read_text())
     assert diag["episodes"] == len(split["heldout_episodes"]) == 6
     assert {"td_error_abs", "q", "hindsight_return", "latent_distance_to_goal"} <= set(diag)
+    assert list((ccvae / "latents").glob("*.npy")) and not any(cwd.iterdir())  # VAE run's cache
 
 
 def test_cli_errors(nav, ccvae, tmp_path):
