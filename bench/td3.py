@@ -6,6 +6,13 @@ Both agents get the same sizes (MLP 400-300, latent obs + goal inputs, 2-D actio
 batches (pre-built on the device, so only the update is timed) and the same policy delay. The
 rounds alternate between the two so that load from other processes hits both alike; the best
 round of each is reported, then the ratio (target >= 1.5).
+
+Where the time goes: per update both do the same ~12 matmuls of the 400x300 layer (ours skips
+critic-1 weight gradients in the actor step, 11.5), so ours wins on everything around them:
+fused Adam instead of a per-parameter loop, one foreach lerp for the targets, one batched
+critic call per layer. On a GPU each of those ops is a kernel launch, which dominates at batch
+128; on a shared 2-core CPU the matmuls dominate and the ratio measured 1.29-1.41x (2026-12,
+1 thread, other jobs running). torch.compile did not pay there (70 s to compile on CPU).
 """
 
 from __future__ import annotations
