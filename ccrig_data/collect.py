@@ -82,26 +82,36 @@ class OUNoisePolicy:
         return np.clip(action, self.low, self.high).astype(np.float32)
 
 
+def episode_frames(
+    observations: list[dict], actions: list[np.ndarray], context: dict[str, np.ndarray]
+) -> dict[str, np.ndarray]:
+    """The dataset columns of one episode: observation t with the action taken at t, and the
+    episode's context descriptors repeated on every frame (schema: `dataset_features`)."""
+    n = len(actions)
+    episode = {
+        "observation.image": np.stack([o["image"] for o in observations[:n]]),
+        "observation.state": np.stack([o["state"] for o in observations[:n]]).astype(np.float32),
+        "action": np.stack(actions).astype(np.float32),
+    }
+    for name, value in context.items():
+        episode["context." + name] = np.repeat(np.asarray(value, np.float32)[None], n, axis=0)
+    return episode
+
+
 def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, np.ndarray]:
-    """One episode of frames: observation t and the action taken at t (lerobot's convention)."""
+    """One random-interaction episode of `env.horizon` frames, seeded from (seed, index)."""
     env_seed, policy_seed = np.random.SeedSequence([config.seed, index]).generate_state(2)
     space = env.action_space
     policy = OUNoisePolicy(
         space.low, space.high, config.ou_theta, config.ou_sigma, np.random.default_rng(policy_seed)
     )
     obs, info = env.reset(seed=int(env_seed))
-    horizon = env.unwrapped.horizon
-    frames: dict[str, list] = {"observation.image": [], "observation.state": [], "action": []}
-    for _ in range(horizon):
-        action = policy()
-        frames["observation.image"].append(obs["image"])
-        frames["observation.state"].append(obs["state"])
-        frames["action"].append(action)
-        obs, _, _, _, _ = env.step(action)
-    episode = {k: np.stack(v) for k, v in frames.items()}
-    for name, value in info["context"].items():
-        episode["context." + name] = np.repeat(np.asarray(value, np.float32)[None], horizon, axis=0)
-    return episode
+    observations, actions = [obs], []
+    for _ in range(env.unwrapped.horizon):
+        actions.append(policy())
+        obs, _, _, _, _ = env.step(actions[-1])
+        observations.append(obs)
+    return episode_frames(observations, actions, info["context"])
 
 
 _worker_env = None

@@ -12,6 +12,7 @@ numbers for a uniform-random policy on the same episodes (same seeds, same goals
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
@@ -241,6 +242,38 @@ def evaluate_env(
         return {"env": env_name, "episodes": episodes, "horizon": steps, "seed": seed, **results}
     finally:
         env.close()
+
+
+class EvalLog:
+    """Appends periodic evaluation rows to a CSV (offline eval.csv, finetune curve.csv), kept
+    across --resume."""
+
+    def __init__(self, path: Path, start: int) -> None:
+        """Rows after `start` (evaluated after the checkpoint a resume starts from) are dropped."""
+        self.path = path
+        if path.is_file():
+            with open(path, newline="") as f:
+                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start]
+            path.unlink()
+            for r in rows:
+                self._append(r)
+
+    def _append(self, row: dict[str, Any]) -> None:
+        new = not self.path.is_file()
+        with open(self.path, "a", newline="") as f:
+            writer = csv.DictWriter(f, fieldnames=list(row))
+            if new:
+                writer.writeheader()
+            writer.writerow(row)
+
+    def write(
+        self, step: int, result: dict[str, Any], extra: dict[str, Any] | None = None
+    ) -> dict[str, float]:
+        row = {"step": step, **(extra or {})}
+        for who in ("policy", "random"):
+            row.update({f"{who}/{k}": v["mean"] for k, v in result[who].items()})
+        self._append(row)
+        return row
 
 
 # --- held-out dataset diagnostics ------------------------------------------------------------

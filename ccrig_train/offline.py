@@ -10,7 +10,6 @@ evaluation consumes neither.
 
 from __future__ import annotations
 
-import csv
 import dataclasses
 import shutil
 from dataclasses import dataclass, field
@@ -140,35 +139,6 @@ def _env_action_bounds(env_name: str, action_dim: int) -> tuple[np.ndarray, np.n
         env.close()
 
 
-class _EvalLog:
-    """Appends periodic evaluation rows to RL_DIR/eval.csv (kept across --resume)."""
-
-    def __init__(self, path: Path, start: int) -> None:
-        """Rows after `start` (evaluated after the checkpoint a resume starts from) are dropped."""
-        self.path = path
-        if path.is_file():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start]
-            path.unlink()
-            for r in rows:
-                self._append(r)
-
-    def _append(self, row: dict[str, Any]) -> None:
-        new = not self.path.is_file()
-        with open(self.path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(row))
-            if new:
-                writer.writeheader()
-            writer.writerow(row)
-
-    def write(self, step: int, result: dict[str, Any]) -> dict[str, float]:
-        row = {"step": step}
-        for who in ("policy", "random"):
-            row.update({f"{who}/{k}": v["mean"] for k, v in result[who].items()})
-        self._append(row)
-        return row
-
-
 def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
@@ -179,7 +149,7 @@ def train_offline(
     from ccrig_data.dataset import resolve_root
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
-    from ccrig_train.evaluate import GoalReachingPolicy, evaluate_env, write_policy_file
+    from ccrig_train.evaluate import EvalLog, GoalReachingPolicy, evaluate_env, write_policy_file
     from ccrig_train.latents import Observer, action_bounds, dataset_latents
 
     config.validate()
@@ -240,7 +210,7 @@ def train_offline(
     write_policy_file(out, config.method, config.vae)
 
     tb = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
-    eval_log = _EvalLog(out / "eval.csv", start)
+    eval_log = EvalLog(out / "eval.csv", start)
     policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae)
     baseline: dict[str, Any] | None = None
     sums: dict[str, torch.Tensor] = {}

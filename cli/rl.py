@@ -1,4 +1,4 @@
-"""`ccrig offline-rl` and `ccrig eval` (heavy imports stay inside the commands: fast CLI start)."""
+"""`ccrig offline-rl`, `ccrig eval` and `ccrig finetune` (heavy imports stay inside the commands: fast CLI start)."""
 
 from __future__ import annotations
 
@@ -103,3 +103,44 @@ def eval_(
             line = ", ".join(f"{k} {v['mean']:.3f}±{v['std']:.3f}" for k, v in result[who].items())
             typer.echo(f"{who:>6}: {line}")
     typer.echo(f"metrics: {path}")
+
+
+@command("finetune")
+def finetune_(
+    run: Path = typer.Argument(..., help="the offline-rl run to start from"),
+    dataset: str = typer.Option(..., help="the dataset the rollouts are appended to"),
+    env: str = typer.Option(..., help="pusher, nav2d or a gymnasium id with the goal API"),
+    episodes: int = typer.Option(50, help="on-policy episodes in total"),
+    out: Path = typer.Option(..., help="finetune run directory to write"),
+    seed: int = typer.Option(0),
+    device: str = typer.Option("auto", help="auto, cpu or cuda"),
+    resume: bool = typer.Option(False, help="continue from the run's last checkpoint"),
+    overwrite: bool = typer.Option(False, help="replace an existing run at --out"),
+    updates_per_episode: int = typer.Option(-1, help="TD3 updates per episode (-1: horizon)"),
+    offline_fraction: float = typer.Option(0.5, help="share of each batch from offline data"),
+    eval_every: int = typer.Option(10, help="episodes between evaluations"),
+    eval_episodes: int = typer.Option(10),
+    save_every: int = typer.Option(5, help="episodes between dataset commits and checkpoints"),
+    threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
+    quiet: bool = typer.Option(False, help="no progress bar"),
+) -> None:
+    """Finetune a policy online; its rollouts are appended to the dataset as new episodes."""
+    from ccrig_train.finetune import CURVE_CSV, CURVE_PNG, FinetuneConfig, finetune
+
+    config = FinetuneConfig(
+        run=str(run),
+        dataset=dataset,
+        env=env,
+        out=str(out),
+        episodes=episodes,
+        seed=seed,
+        device=device,
+        updates_per_episode=None if updates_per_episode < 0 else updates_per_episode,
+        offline_fraction=offline_fraction,
+        eval_every=eval_every,
+        eval_episodes=eval_episodes,
+        save_every=save_every,
+        threads=threads,
+    )
+    out_dir = finetune(config, resume=resume, overwrite=overwrite, progress=not quiet)
+    typer.echo(f"{out_dir}: learning curve {out_dir / CURVE_CSV}, {out_dir / CURVE_PNG}")

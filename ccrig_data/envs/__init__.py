@@ -27,13 +27,18 @@ for _name, _env_id in ENV_IDS.items():
 
 
 def make_env(name: str, **kwargs) -> gym.Env:
-    """Build an env by short name ("pusher", "nav2d") or full id, e.g. `image_size=64`.
+    """Build an env by short name ("pusher", "nav2d") or any gymnasium id, e.g. `image_size=64`.
 
+    A user's own goal env plugs in by id, registered or importable (`"my_pkg:MyRobot-v0"`
+    imports my_pkg first, gymnasium's convention); it must offer the goal API of `protocol.py`.
     Returns the bare env (`.unwrapped`): gymnasium 1.x wrappers no longer forward attributes, and
     callers need the goal API (`sample_goal`, `set_goal`, `render_goal`) directly.
     """
     env_id = ENV_IDS.get(name, name)
-    if env_id not in ENV_IDS.values():
+    try:
+        return gym.make(env_id, **kwargs).unwrapped
+    except (gym.error.Error, ModuleNotFoundError) as exc:
         known = ", ".join([*ENV_IDS, *ENV_IDS.values()])
-        raise CcrigError(f"unknown environment {name!r}; known: {known}")
-    return gym.make(env_id, **kwargs).unwrapped
+        raise CcrigError(
+            f"unknown environment {name!r} ({exc}); known: {known}, or a registered gymnasium id"
+        ) from None

@@ -1,0 +1,353 @@
+"""`ccrig finetune`: online finetuning of an offline-rl policy; every rollout joins the dataset.
+
+The loop is the authors' online schedule at episode granularity: explore one episode, append it
+(to the LeRobot dataset *and* the replay buffer), take `updates_per_episode` TD3 steps, and
+evaluate every `eval_every` episodes. It reuses the offline stage's pieces unchanged: the same
+`ReplayBuffer` (built from the dataset by `offline.build_buffer`, then grown online) and the
+same `TD3` (loaded from the offline run with its critics, targets and optimizers).
+
+Exploration: each episode resets the env (new context), encodes s0, imagines a goal — ccrig:
+z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state —
+and acts with Gaussian noise plus epsilon-random actions. The episode is written with task
+`policy rollout` and a record in `meta/ccrig_episodes.jsonl` holding the goal it pursued, which
+the buffer uses as its rollout goal, now and when the dataset is loaded again.
+
+Crash safety: the dataset is committed, then the agent checkpointed, every `save_every`
+episodes. Progress is counted from the dataset's records (those tagged with this run), so a
+resume after kill -9 never duplicates an episode; the agent restarts from its last checkpoint.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json, save_config
+
+CURVE_CSV = "curve.csv"
+CURVE_PNG = "curve.png"
+DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # original-settings.md (TD3, exploration)
+RESUMABLE = {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
+
+
+@dataclass
+class FinetuneConfig:
+    """Everything a finetune run depends on; saved as FT_DIR/config.json."""
+
+    run: str  # the offline-rl run to start from
+    dataset: str  # the dataset the rollouts are appended to
+    env: str  # pusher | nav2d | any gymnasium id with the goal API (ccrig_data/envs/protocol.py)
+    out: str
+    episodes: int = 50  # on-policy episodes to collect in total
+    seed: int = 0
+    device: str = "auto"
+    updates_per_episode: int | None = None  # None: one TD3 update per env step (authors' 1:1)
+    offline_fraction: float = 0.5  # share of each batch from the offline (random) episodes
+    exploration_sigma: float = 0.3  # Gaussian action noise
+    epsilon: float | None = None  # random-action probability; None: 0.3 pusher, 0.2 otherwise
+    eval_every: int = 10  # episodes; 0 evaluates only at the start and the end
+    eval_episodes: int = 10
+    save_every: int = 5  # episodes between dataset commits + checkpoints
+    threads: int = 0
+
+    def validate(self) -> None:
+        if self.episodes <= 0 or self.eval_episodes <= 0 or self.save_every <= 0:
+            raise CcrigError("--episodes, --eval-episodes and --save-every must be positive")
+        if not 0.0 <= self.offline_fraction <= 1.0:
+            raise CcrigError(f"--offline-fraction must be in [0, 1], got {self.offline_fraction}")
+        if self.exploration_sigma < 0 or not 0.0 <= (self.epsilon or 0.0) <= 1.0:
+            raise CcrigError("need --exploration-sigma >= 0 and 0 <= --epsilon <= 1")
+        if self.eval_every < 0 or (self.updates_per_episode or 0) < 0:
+            raise CcrigError("--eval-every and --updates-per-episode must be >= 0")
+
+
+def _prepare_out(config: FinetuneConfig, resume: bool, overwrite: bool) -> Path:
+    import shutil
+
+    out = Path(config.out)
+    if resume:
+        if not (out / "config.json").is_file():
+            raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
+        saved = read_json(out / "config.json")
+        mine = dataclasses.asdict(config)
+        diff = sorted(k for k in mine if k not in RESUMABLE and saved.get(k) != mine[k])
+        if diff:
+            raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
+        return out
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _make_env(name: str, image_shape: tuple[int, ...]):
+    """The env, rendering at the dataset's image size, checked against the goal API."""
+    from ccrig_data.envs import ENV_IDS, make_env
+    from ccrig_data.envs.protocol import GoalEnv
+
+    ours = name in ENV_IDS or name in ENV_IDS.values()
+    env = make_env(name, image_size=image_shape[0]) if ours else make_env(name)
+    if not isinstance(env, GoalEnv):
+        env.close()
+        raise CcrigError(
+            f"env {name!r} lacks the goal API (sample_goal, set_goal, render_goal, metric_names, "
+            "context_names); see ccrig_data/envs/protocol.py"
+        )
+    return env
+
+
+def _check_features(env: Any, info: dict) -> None:
+    """The env must produce exactly the dataset's features, or lerobot would refuse the frames."""
+    from ccrig_data.dataset import dataset_features
+
+    mine = {k: list(v["shape"]) for k, v in dataset_features(env).items()}
+    theirs = {k: list(info["features"][k]["shape"]) for k in info["features"] if k in mine}
+    missing = sorted(
+        set(info["features"])
+        - set(mine)
+        - {"timestamp", "frame_index", "episode_index", "index", "task_index"}
+    )
+    if mine != theirs or missing:
+        raise CcrigError(
+            f"the env's frames {mine} do not match the dataset's features "
+            f"(missing {missing}, dataset {theirs}); finetune in the env the data came from"
+        )
+
+
+def _imagined_goal(
+    method: str, s0_obs: np.ndarray, context_dim: int, env: Any, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """(goal in the method's space, goal state or None) for one exploration episode."""
+    if method == "oracle":
+        state = env.sample_goal().astype(np.float32)
+        return state, state
+    goal = rng.standard_normal(len(s0_obs)).astype(np.float32)
+    if context_dim:
+        goal[-context_dim:] = s0_obs[-context_dim:]  # the episode's own z_c
+    return goal, None
+
+
+def explore_episode(
+    policy: Any,
+    env: Any,
+    method: str,
+    context_dim: int,
+    sigma: float,
+    epsilon: float,
+    seed_sequence: np.random.SeedSequence,
+) -> dict[str, Any]:
+    """One on-policy episode with an imagined goal: frames for the dataset, latents for the buffer."""
+    from ccrig_data.collect import episode_frames
+
+    env_seed, noise_seed = seed_sequence.generate_state(2)
+    rng = np.random.default_rng(noise_seed)
+    obs, info = env.reset(seed=int(env_seed))
+    policy.observer.reset(obs["image"])
+    latent = policy.observer.observe(obs["image"], obs["state"])
+    goal, goal_state = _imagined_goal(method, latent, context_dim, env, rng)
+    if goal_state is not None:
+        env.set_goal(goal_state)
+    low, high = env.action_space.low, env.action_space.high
+    observations, actions, latents = [obs], [], [latent]
+    for _ in range(env.horizon):
+        action = policy.act_latent(latent, goal)
+        action = action + sigma * (high - low) / 2 * rng.standard_normal(action.shape)
+        if rng.random() < epsilon:
+            action = rng.uniform(low, high)
+        actions.append(np.clip(action, low, high).astype(np.float32))
+        obs, _, _, _, info = env.step(actions[-1])
+        latent = policy.observer.observe(obs["image"], obs["state"])
+        observations.append(obs)
+        latents.append(latent)
+    n = len(actions)  # the final observation has no action: it is not a dataset frame
+    return {
+        "frames": episode_frames(observations, actions, info["context"]),
+        "obs": np.stack(latents[:n]),
+        "action": np.stack(actions),
+        "goal": goal,
+        "goal_state": goal_state,
+        "metrics": {name: float(info[name]) for name in env.metric_names},
+    }
+
+
+def plot_curve(csv_path: Path, png_path: Path) -> None:
+    """Eval metrics against env steps, the policy solid and the random baseline dashed."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    with open(csv_path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    names = [k.split("/", 1)[1] for k in rows[0] if k.startswith("policy/")]
+    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 2.8), squeeze=False)
+    steps = [float(r["step"]) for r in rows]  # env steps
+    for ax, name in zip(axes[0], names, strict=True):
+        ax.plot(steps, [float(r[f"policy/{name}"]) for r in rows], marker="o", label="policy")
+        if rows[0].get(f"random/{name}"):
+            ax.axhline(float(rows[0][f"random/{name}"]), ls="--", c="grey", label="random")
+        ax.set_title(name)
+        ax.set_xlabel("env steps")
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(png_path, dpi=100)
+    plt.close(fig)
+
+
+def finetune(
+    config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
+) -> Path:
+    """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
+    from torch.utils.tensorboard import SummaryWriter
+    from tqdm import tqdm
+
+    from ccrig_data.dataset import (
+        POLICY_TASK,
+        DatasetAppender,
+        check_version,
+        read_episode_records,
+        recover,
+        resolve_root,
+    )
+    from ccrig_train.device import resolve_device, seed_everything
+    from ccrig_train.evaluate import EvalLog, GoalReachingPolicy, evaluate_env, write_policy_file
+    from ccrig_train.latents import Observer, dataset_latents
+    from ccrig_train.offline import OfflineRLConfig, build_buffer
+    from ccrig_train.td3 import TD3
+
+    config.validate()
+    run = Path(config.run)
+    if not (run / "config.json").is_file() or not (run / "agent.json").is_file():
+        raise CcrigError(f"{run} is not an offline-rl run (no config.json / agent.json)")
+    offline = OfflineRLConfig.from_dict(read_json(run / "config.json"))
+    root = resolve_root(config.dataset)
+    recover(root)
+    info = check_version(root)
+    env = _make_env(config.env, tuple(info["features"]["observation.image"]["shape"]))
+    try:
+        _check_features(env, info)
+        device = resolve_device(config.device)
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        out = _prepare_out(config, resume, overwrite)
+        seed_everything(config.seed)
+        encoder = None
+        if offline.vae is not None:
+            from ccrig_train.encoder import load_encoder
+
+            encoder = load_encoder(offline.vae, str(device))
+        vae_dir = Path(offline.vae) if offline.vae else None
+        latents = dataset_latents(root, offline.method, encoder, vae_dir, progress=progress)
+        episodes = np.unique(latents.episode_index)
+        buffer = build_buffer(
+            latents, episodes, offline.method, offline.relabel, config.seed, device
+        )
+        run_id = str(out.resolve())
+        done = sum(r.get("finetune_run") == run_id for r in read_episode_records(root).values())
+        has_checkpoint = resume and (out / "agent.json").is_file()
+        agent, state = TD3.load(
+            out if has_checkpoint else run, device, rng=buffer.rng if has_checkpoint else None
+        )
+        env_steps = int(state.get("env_steps", 0)) if has_checkpoint else 0
+        save_config(config, out)
+        write_policy_file(out, offline.method, offline.vae)
+        policy = GoalReachingPolicy(agent, Observer(offline.method, encoder), offline.vae)
+        epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
+        updates = config.updates_per_episode
+        updates = env.horizon if updates is None else updates
+        online_fraction = 1.0 - config.offline_fraction
+        tb = SummaryWriter(str(out / "tb"), purge_step=env_steps or None)
+        curve = EvalLog(out / CURVE_CSV, env_steps)
+        baseline: dict[str, Any] | None = None
+
+        def evaluate_now() -> None:
+            nonlocal baseline
+            result = evaluate_env(
+                policy,
+                config.env,
+                config.eval_episodes,
+                config.seed + 10_000,
+                baseline=baseline is None,
+            )
+            baseline = result.setdefault("random", baseline)
+            row = curve.write(env_steps, result, {"episodes": done})
+            for key, value in row.items():
+                if key.startswith(("policy/", "random/")):
+                    tb.add_scalar(f"eval/{key}", value, env_steps)
+            plot_curve(out / CURVE_CSV, out / CURVE_PNG)
+
+        def checkpoint() -> None:
+            appender.flush()  # the dataset first: progress is counted from its records
+            agent.save(out, done, rng=buffer.rng, extra={"env_steps": env_steps})
+
+        bar = tqdm(
+            total=config.episodes,
+            initial=done,
+            unit="episode",
+            disable=not progress,
+            desc=f"finetune {offline.method}",
+        )
+        with DatasetAppender(root, flush_episodes=config.save_every) as appender:
+            if done == 0:
+                evaluate_now()  # the offline policy: the curve's first point
+            try:
+                while done < config.episodes:
+                    seeds = np.random.SeedSequence([config.seed, 7, done])
+                    ep = explore_episode(
+                        policy,
+                        env,
+                        offline.method,
+                        latents.context_dim,
+                        config.exploration_sigma,
+                        epsilon,
+                        seeds,
+                    )
+                    record = {
+                        "method": offline.method,
+                        "encoder": encoder.fingerprint if encoder else None,
+                        "goal_latent": ep["goal"].tolist(),
+                        "goal_state": None
+                        if ep["goal_state"] is None
+                        else ep["goal_state"].tolist(),
+                        "finetune_run": run_id,
+                        "finetune_episode": done,
+                    }
+                    appender.add_episode(ep["frames"], POLICY_TASK, record)
+                    buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
+                    done += 1
+                    env_steps += len(ep["action"])
+                    for key, value in ep["metrics"].items():
+                        tb.add_scalar(f"explore/{key}", value, env_steps)
+                    sums: dict[str, float] = {}
+                    for _ in range(updates):
+                        metrics = agent.update(
+                            buffer.sample(agent.config.batch_size, online_fraction)
+                        )
+                        sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
+                    for key, value in sums.items():
+                        tb.add_scalar(f"train/{key}", float(value) / max(updates, 1), env_steps)
+                    if done % config.save_every == 0 or done == config.episodes:
+                        checkpoint()
+                    if (config.eval_every and done % config.eval_every == 0) or (
+                        done == config.episodes
+                    ):
+                        evaluate_now()
+                    bar.update(1)
+            except KeyboardInterrupt:
+                checkpoint()
+                raise
+        bar.close()
+        tb.close()
+        return out
+    finally:
+        env.close()

@@ -1,0 +1,252 @@
+"""`ccrig finetune`: rollouts appended to the same dataset, old data intact, kill -9 + resume."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import numpy as np
+import pyarrow.parquet as pq
+import pytest
+import torch
+from conftest import collect_small
+
+from ccrig_data.dataset import POLICY_TASK, RANDOM_TASK, open_dataset, read_episode_records
+from ccrig_train.finetune import FinetuneConfig, finetune
+from ccrig_train.latents import dataset_latents
+from ccrig_train.offline import OfflineRLConfig, train_offline
+from ccrig_train.td3 import TD3Config
+
+CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def one_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def offline_run(tmp_path_factory):
+    """A random nav2d dataset and an oracle offline-rl run on it."""
+    base = tmp_path_factory.mktemp("ft")
+    data = collect_small(base / "nav", "nav2d", 30, 10)
+    config = OfflineRLConfig(
+        dataset=str(data),
+        out=str(base / "rl"),
+        method="oracle",
+        steps=300,
+        td3=TD3Config(hidden=[32, 32]),
+        save_every=300,
+    )
+    return data, train_offline(config, progress=False)
+
+
+def frame_rows(root):
+    rows = []
+    for path in sorted((root / "data").glob("*/*.parquet")):
+        table = pq.read_table(path, columns=["observation.image", "episode_index", "action"])
+        images = [img["bytes"] for img in table.column("observation.image").to_pylist()]
+        rows += list(zip(table.column("episode_index").to_pylist(), images, strict=True))
+    return rows
+
+
+def fresh_copy(data, tmp_path):
+    copy = tmp_path / "nav"
+    shutil.copytree(data, copy)
+    return copy
+
+
+def test_rollouts_are_appended_and_earlier_episodes_never_change(offline_run, tmp_path):
+    data, rl = offline_run
+    data = fresh_copy(data, tmp_path)
+    before = frame_rows(data)
+    out = finetune(
+        FinetuneConfig(
+            run=str(rl),
+            dataset=str(data),
+            env="nav2d",
+            out=str(tmp_path / "ft"),
+            episodes=4,
+            eval_every=2,
+            eval_episodes=3,
+            save_every=2,
+        ),
+        progress=False,
+    )
+    ds = open_dataset(data)  # lerobot opens the grown dataset
+    assert ds.num_episodes == 34 and ds.num_frames == 300 + 4 * 20  # nav2d horizon 20
+    assert frame_rows(data)[: len(before)] == before
+    tasks = [ds.meta.episodes[i]["tasks"] for i in range(34)]
+    assert tasks[:30] == [[RANDOM_TASK]] * 30 and tasks[30:] == [[POLICY_TASK]] * 4
+    records = read_episode_records(data)
+    assert sorted(records) == [30, 31, 32, 33]
+    assert all(r["method"] == "oracle" and len(r["goal_state"]) == 2 for r in records.values())
+    # the new episodes come back as online episodes with their rollout goals
+    latents = dataset_latents(data, "oracle")
+    assert latents.online == {30, 31, 32, 33}
+    np.testing.assert_allclose(latents.rollout_goals[31], records[31]["goal_state"])
+    # a learning curve, checkpoints, and a run dir that `ccrig eval` accepts
+    lines = (out / "curve.csv").read_text().splitlines()
+    assert lines[0].startswith("step,episodes,policy/distance")
+    assert [line.split(",")[1] for line in lines[1:]] == ["0", "2", "4"]
+    assert (out / "curve.png").stat().st_size > 1000
+    result = subprocess.run(
+        [*CCRIG, "eval", str(out), "--env", "nav2d", "--episodes", "2"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert result.returncode == 0, result.stderr
+    assert json.loads((out / "eval_nav2d.json").read_text())["policy"]["distance"]["mean"] >= 0
+
+
+def test_kill_minus_9_then_resume_keeps_every_episode_and_duplicates_none(offline_run, tmp_path):
+    data, rl = offline_run
+    data = fresh_copy(data, tmp_path)
+    before = frame_rows(data)
+    out = tmp_path / "ft"
+    args = [
+        "finetune",
+        str(rl),
+        "--dataset",
+        str(data),
+        "--env",
+        "nav2d",
+        "--out",
+        str(out),
+        "--eval-every",
+        "0",
+        "--eval-episodes",
+        "2",
+        "--save-every",
+        "2",
+        "--quiet",
+        "--threads",
+        "1",
+    ]
+    proc = subprocess.Popen([*CCRIG, *args, "--episodes", "200"], stderr=subprocess.PIPE)
+    deadline = time.time() + 180
+    while time.time() < deadline and proc.poll() is None:
+        if (out / "checkpoints" / "last").exists() and len(read_episode_records(data)) >= 4:
+            break
+        time.sleep(0.05)
+    assert proc.poll() is None, proc.stderr.read().decode()
+    os.kill(proc.pid, signal.SIGKILL)
+    proc.wait()
+    ds = open_dataset(data)  # every committed episode readable after kill -9
+    appended = ds.num_episodes - 30
+    assert appended >= 4 and frame_rows(data)[: len(before)] == before
+    target = appended + 3
+    resumed = subprocess.run(
+        [*CCRIG, *args, "--episodes", str(target), "--resume"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    records = read_episode_records(data)
+    assert open_dataset(data).num_episodes == 30 + target
+    assert sorted(r["finetune_episode"] for r in records.values()) == list(range(target))
+    assert frame_rows(data)[: len(before)] == before
+
+
+def test_mismatched_env_and_bad_input_are_refused_with_nothing_written(offline_run, tmp_path):
+    data, rl = offline_run
+    data = fresh_copy(data, tmp_path)
+    before = frame_rows(data)
+
+    def run(*args):
+        return subprocess.run(
+            [*CCRIG, "finetune", *args], capture_output=True, text=True, timeout=300
+        )
+
+    wrong_env = run(
+        str(rl), "--dataset", str(data), "--env", "pusher", "--out", str(tmp_path / "a")
+    )
+    assert wrong_env.returncode == 2 and "do not match the dataset" in wrong_env.stderr
+    not_a_run = run(
+        str(tmp_path), "--dataset", str(data), "--env", "nav2d", "--out", str(tmp_path / "b")
+    )
+    assert not_a_run.returncode == 2 and "not an offline-rl run" in not_a_run.stderr
+    bad = run(
+        str(rl),
+        "--dataset",
+        str(data),
+        "--env",
+        "nav2d",
+        "--out",
+        str(tmp_path / "c"),
+        "--offline-fraction",
+        "1.5",
+    )
+    assert bad.returncode == 2 and "--offline-fraction" in bad.stderr
+    assert frame_rows(data) == before and not (tmp_path / "a").exists()
+
+
+def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_path):
+    from ccrig_data.frames import load_frames
+    from ccrig_train.encoder import load_encoder
+    from ccrig_train.vae_train import VAETrainConfig, train_vae
+
+    data, _ = offline_run
+    data = fresh_copy(data, tmp_path)
+    vae = train_vae(
+        VAETrainConfig(
+            dataset=str(data),
+            out=str(tmp_path / "vae"),
+            model="ccvae",
+            steps=10,
+            batch_size=16,
+            eval_every=10,
+            save_every=10,
+            log_every=10,
+            cache_dir=str(tmp_path / "cache"),
+        ),
+        progress=False,
+    )
+    rl = train_offline(
+        OfflineRLConfig(
+            dataset=str(data),
+            out=str(tmp_path / "rl"),
+            method="ccrig",
+            vae=str(vae),
+            steps=20,
+            td3=TD3Config(hidden=[32, 32]),
+            save_every=20,
+            cache_dir=str(tmp_path / "cache"),
+        ),
+        progress=False,
+    )
+    finetune(
+        FinetuneConfig(
+            run=str(rl),
+            dataset=str(data),
+            env="nav2d",
+            out=str(tmp_path / "ft"),
+            episodes=2,
+            eval_every=0,
+            eval_episodes=1,
+            save_every=1,
+        ),
+        progress=False,
+    )
+    encoder = load_encoder(vae, "cpu")
+    frames = load_frames(data, cache_dir=tmp_path / "cache")
+    records = read_episode_records(data)
+    assert sorted(records) == [30, 31]
+    for episode, record in records.items():
+        assert record["encoder"] == encoder.fingerprint
+        s0 = frames.images[np.flatnonzero(frames.episode_index == episode)[0]]
+        z_c = encoder.encode(s0[None], s0[None])[0, -encoder.context_dim :].numpy()
+        goal = np.asarray(record["goal_latent"], np.float32)
+        np.testing.assert_allclose(goal[-encoder.context_dim :], z_c, atol=1e-5)
+        assert len(goal) == encoder.latent_dim
+    assert dataset_latents(data, "ccrig", encoder, vae, tmp_path / "cache").online == {30, 31}
