@@ -4,6 +4,19 @@ One step: sample pair rows with a numpy Generator, gather both images from the u
 convert on the device, apply `vae_loss`, one Adam update. Every random number comes from a
 checkpointed source (numpy Generator for batches, torch's global RNG for noise, dropout and
 jitter), and evaluation uses its own generator, so `--resume` equals an uninterrupted run.
+
+Defaults, and where they leave the authors' settings (original-settings.md), measured on
+300-episode pusher/nav2d datasets, 48 px, batch 64, 500-2000 steps on CPU:
+- Latent sizes follow the dataset's `robot_type`: pusher (z_t, z_c) = (6, 4), VAE 4; nav2d
+  (2, 4), VAE 6; any other dataset (a real robot) gets the pusher's. `--z-dim/--context-dim`
+  override them. Adam lr 1e-3 for both envs (the pusher's 1e-4 barely moves in short runs).
+- The loss keeps the authors' form: per-pixel mean MSE plus beta times the KL summed over dims.
+  With that scaling, their beta (1 -> 50) outweighs the reconstruction by orders of magnitude,
+  and so does their L2 weight decay (1e-4 / 1e-3): on the pusher, whose puck covers ~3% of the
+  image, both collapsed z_t to the mean image (KL 0, position R^2 ~ 0) even at beta 1e-5.
+  Defaults are therefore weight decay 0 and a constant beta of 1e-5 (beta_start = beta_end);
+  `--beta-start/--beta-end/--beta-steps` give the authors' linear ramp, which spans the whole
+  run by default (their 1 -> 50 spanned all of their 150k steps).
 """
 
 from __future__ import annotations
@@ -25,12 +38,12 @@ from ccrig_data.io import load_config, read_json, save_config, write_atomic
 from ccrig_train.models import build_model
 from ccrig_train.models.blocks import CONV_CHANNELS, ENCODER_HIDDEN
 
-# Per-env defaults from the authors' scripts (original-settings.md), keyed by the dataset's
-# robot_type: (z_t, z_c) for the CC-VAE, the VAE latent size, Adam lr and weight decay.
+# Per-env defaults keyed by the dataset's robot_type: (z_t, z_c) for the CC-VAE and the VAE
+# latent size from the authors' scripts; Adam lr and weight decay as measured (module docstring).
 # Any other dataset (e.g. a user's real robot) gets the pusher's, the richer scene.
 ENV_DEFAULTS = {
-    "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 1e-4},
-    "ccrig_point_robot": {"z_dim": 2, "context_dim": 4, "vae_z_dim": 6, "lr": 1e-3, "wd": 1e-3},
+    "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 0.0},
+    "ccrig_point_robot": {"z_dim": 2, "context_dim": 4, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
 }
 FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
 
@@ -54,8 +67,8 @@ class VAETrainConfig:
     hidden: list[int] = field(default_factory=lambda: list(ENCODER_HIDDEN))
     context_dropout: float = 0.1
     context_weight: float = 1.0  # w in -(log p(s_t|z) + w log p(s0|z_c))
-    beta_start: float = 1.0
-    beta_end: float = 50.0
+    beta_start: float = 1e-5  # authors: 1 -> 50, which collapses z_t here (module docstring)
+    beta_end: float = 1e-5
     beta_steps: int | None = None  # None: ramp over the whole run (authors: 1 -> 50 over 150k)
     lr: float | None = None
     weight_decay: float | None = None
@@ -145,6 +158,22 @@ def vae_loss(
 def to_tensor(images: np.ndarray, device: torch.device) -> torch.Tensor:
     """uint8 (B, H, W, 3) -> float (B, 3, H, W) in [0, 1], converted on the device."""
     return torch.from_numpy(images).to(device, non_blocking=True).permute(0, 3, 1, 2).float() / 255
+
+
+def sample_batch(
+    frames,
+    rows: np.ndarray,
+    rng: np.random.Generator,
+    batch_size: int,
+    device: torch.device,
+    kind: str,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """(s_t, s0) for `batch_size` random rows: one fancy-index gather each from the memmap."""
+    picked = rows[rng.integers(0, len(rows), batch_size)]
+    s_t = to_tensor(frames.images[picked], device)
+    if kind != "ccvae":
+        return s_t, s_t  # the VAE ignores s0: skip the second gather
+    return s_t, to_tensor(frames.images[frames.first_frame[picked]], device)
 
 
 def jitter_pairs(
@@ -357,13 +386,7 @@ def train_vae(
     t0, n0 = time.perf_counter(), start
     try:
         for step in range(start, config.steps):
-            rows = train_rows[rng.integers(0, len(train_rows), config.batch_size)]
-            s_t = to_tensor(frames.images[rows], device)
-            s0 = (
-                to_tensor(frames.images[frames.first_frame[rows]], device)
-                if model.kind == "ccvae"
-                else s_t
-            )
+            s_t, s0 = sample_batch(frames, train_rows, rng, config.batch_size, device, model.kind)
             if jitter is not None:
                 s_t, s0 = jitter_pairs(jitter, s_t, s0)
             beta = beta_at(config, step)

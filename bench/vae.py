@@ -1,0 +1,107 @@
+"""VAE data-path benchmark: is training compute-bound, and is bulk decoding worth it?
+
+1. Training images/s of the CC-VAE (default widths, batch 128) through the real data path
+   (`sample_batch` on the memmap) against the same model on in-memory random tensors, in
+   alternating blocks of the same run (target ratio >= 0.9).
+2. Bulk image loading (`load_frames`, cold cache) frames/s against a `LeRobotDataset` + torch
+   `DataLoader` reading the same frames (target >= 10x).
+
+Run: `.venv/bin/python bench/vae.py [--threads 1]` (about a minute on 2 cores).
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def bench_training(frames, threads: int, blocks: int, steps: int) -> tuple[float, float]:
+    from ccrig_data.frames import pair_rows
+    from ccrig_train.models import build_model
+    from ccrig_train.vae_train import sample_batch, vae_loss
+
+    torch.set_num_threads(threads)
+    device, batch = torch.device("cpu"), 128
+    model = build_model("ccvae", 48, z_dim=6, context_dim=4)
+    opt = torch.optim.Adam(model.parameters(), lr=1e-3)
+    rows = pair_rows(frames, np.unique(frames.episode_index))
+    rng = np.random.default_rng(0)
+    fake = (torch.rand(batch, 3, 48, 48), torch.rand(batch, 3, 48, 48))
+
+    def step(s_t: torch.Tensor, s0: torch.Tensor) -> None:
+        terms = vae_loss(model(s_t, s0), s_t, s0, beta=1.0, context_weight=1.0)
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        opt.step()
+
+    for _ in range(3):  # warm-up
+        step(*sample_batch(frames, rows, rng, batch, device, "ccvae"))
+    real = random = 0.0
+    for _ in range(blocks):  # alternate so a noisy neighbour hits both sides alike
+        t = time.perf_counter()
+        for _ in range(steps):
+            step(*sample_batch(frames, rows, rng, batch, device, "ccvae"))
+        real += time.perf_counter() - t
+        t = time.perf_counter()
+        for _ in range(steps):
+            step(*fake)
+        random += time.perf_counter() - t
+    n = blocks * steps * batch
+    return n / real, n / random
+
+
+def bench_loading(root: Path, cache: Path) -> tuple[float, float]:
+    from ccrig_data.dataset import open_dataset
+    from ccrig_data.frames import load_frames
+
+    t = time.perf_counter()
+    frames = load_frames(root, cache_dir=cache)
+    bulk = len(frames) / (time.perf_counter() - t)
+    ds = open_dataset(root)
+    loader = torch.utils.data.DataLoader(ds, batch_size=64, num_workers=0)
+    t = time.perf_counter()
+    n = sum(len(b["observation.image"]) for b in loader)
+    return bulk, n / (time.perf_counter() - t)
+
+
+def main() -> None:
+    from ccrig_data.collect import CollectConfig, collect
+    from ccrig_data.frames import load_frames
+
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument(
+        "--threads", type=int, default=1, help="torch threads (1: fair on a busy box)"
+    )
+    parser.add_argument("--blocks", type=int, default=4)
+    parser.add_argument("--steps", type=int, default=5, help="steps per block")
+    args = parser.parse_args()
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp) / "pusher"
+        collect(
+            CollectConfig(
+                env="pusher", episodes=args.episodes, horizon=10, out=str(root), seed=0, workers=1
+            ),
+            progress=False,
+        )
+        bulk, loader = bench_loading(root, Path(tmp) / "cache")
+        print(
+            f"loading: bulk decode {bulk:,.0f} frames/s, LeRobotDataset DataLoader "
+            f"{loader:,.0f} frames/s, ratio {bulk / loader:.1f}x (target >= 10x)"
+        )
+        frames = load_frames(root, cache_dir=Path(tmp) / "cache")
+        real, random = bench_training(frames, args.threads, args.blocks, args.steps)
+        print(
+            f"training (CC-VAE, batch 128, {args.threads} thread(s)): real data path "
+            f"{real:,.0f} images/s, random tensors {random:,.0f} images/s, ratio "
+            f"{real / random:.2f} (target >= 0.9)"
+        )
+
+
+if __name__ == "__main__":
+    main()
