@@ -16,7 +16,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/python -m cli.demo
+	$(BIN)/ccrig demo --out demo
 
 test: $(STAMP)
 	$(BIN)/ruff check .

@@ -60,3 +60,30 @@ def safe_join(root: Path, relative: str) -> Path:
     if Path(relative).is_absolute() or (candidate != root and root not in candidate.parents):
         raise CcrigError(f"path {relative!r} escapes {root}; refusing it")
     return candidate
+
+
+def prepare_run_dir(
+    out: Path, config: Any, resume: bool, overwrite: bool, resumable: frozenset[str] = frozenset()
+) -> Path:
+    """Make a stage's output directory, never clobbering earlier results unless asked.
+
+    `--resume` needs the run's config.json and the same settings (except `resumable` ones, such
+    as the step count); a non-empty directory is replaced only with `overwrite`.
+    """
+    import shutil
+
+    out = Path(out)
+    if resume:
+        if not (out / "config.json").is_file():
+            raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
+        saved, mine = read_json(out / "config.json"), dataclasses.asdict(config)
+        diff = sorted(k for k in mine if k not in resumable and saved.get(k) != mine[k])
+        if diff:
+            raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
+        return out
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
+        shutil.rmtree(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return out

@@ -19,7 +19,6 @@ resume after kill -9 never duplicates an episode; the agent restarts from its la
 
 from __future__ import annotations
 
-import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -28,12 +27,14 @@ import numpy as np
 import torch
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import read_json, save_config
+from ccrig_data.io import prepare_run_dir, read_json, save_config
 
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
 DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # original-settings.md (TD3, exploration)
-RESUMABLE = {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
+RESUMABLE = frozenset(
+    {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
+)
 
 
 @dataclass
@@ -65,27 +66,6 @@ class FinetuneConfig:
             raise CcrigError("need --exploration-sigma >= 0 and 0 <= --epsilon <= 1")
         if self.eval_every < 0 or (self.updates_per_episode or 0) < 0:
             raise CcrigError("--eval-every and --updates-per-episode must be >= 0")
-
-
-def _prepare_out(config: FinetuneConfig, resume: bool, overwrite: bool) -> Path:
-    import shutil
-
-    out = Path(config.out)
-    if resume:
-        if not (out / "config.json").is_file():
-            raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
-        saved = read_json(out / "config.json")
-        mine = dataclasses.asdict(config)
-        diff = sorted(k for k in mine if k not in RESUMABLE and saved.get(k) != mine[k])
-        if diff:
-            raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
-        return out
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    return out
 
 
 def _make_env(name: str, image_shape: tuple[int, ...]):
@@ -239,7 +219,7 @@ def finetune(
         device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
-        out = _prepare_out(config, resume, overwrite)
+        out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE)
         seed_everything(config.seed)
         encoder = None
         if offline.vae is not None:

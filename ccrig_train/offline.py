@@ -11,7 +11,6 @@ evaluation consumes neither.
 from __future__ import annotations
 
 import dataclasses
-import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,13 +19,15 @@ import numpy as np
 import torch
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import read_json, save_config, write_json
+from ccrig_data.io import prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import RelabelConfig, ReplayBuffer
 from ccrig_train.latents import DatasetLatents, check_method
 from ccrig_train.td3 import TD3, TD3Config
 
 # Settings that may differ between a run and its --resume (everything else must match).
-RESUMABLE = {"steps", "save_every", "log_every", "eval_every", "eval_episodes", "device", "threads"}
+RESUMABLE = frozenset(
+    {"steps", "save_every", "log_every", "eval_every", "eval_episodes", "device", "threads"}
+)
 
 
 @dataclass
@@ -72,25 +73,6 @@ class OfflineRLConfig:
         raw["td3"] = TD3Config(**raw.get("td3", {}))
         raw["relabel"] = RelabelConfig(**raw.get("relabel", {}))
         return cls(**raw)
-
-
-def _prepare_out(config: OfflineRLConfig, resume: bool, overwrite: bool) -> Path:
-    out = Path(config.out)
-    if resume:
-        if not (out / "config.json").is_file():
-            raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
-        saved = dataclasses.asdict(OfflineRLConfig.from_dict(read_json(out / "config.json")))
-        mine = dataclasses.asdict(config)
-        diff = sorted(k for k in mine if k not in RESUMABLE and saved.get(k) != mine[k])
-        if diff:
-            raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
-        return out
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
-        shutil.rmtree(out)
-    out.mkdir(parents=True, exist_ok=True)
-    return out
 
 
 def build_buffer(
@@ -163,7 +145,7 @@ def train_offline(
 
         encoder = load_encoder(config.vae, str(device))
     check_method(config.method, encoder)
-    out = _prepare_out(config, resume, overwrite)
+    out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE)
     seed_everything(config.seed)
 
     latents = dataset_latents(

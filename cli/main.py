@@ -1,9 +1,12 @@
 """Entry point of the `ccrig` console script: importing the command modules registers them."""
 
-from cli import data  # noqa: F401  (collect, info)
-from cli import hub  # noqa: F401  (push, pull)
-from cli import rl  # noqa: F401  (offline-rl, eval, finetune)
-from cli import vae  # noqa: F401  (train-vae, vae-report)
+from cli import (
+    data,  # noqa: F401  (collect, info)
+    demo,  # noqa: F401  (reproduce, demo)
+    hub,  # noqa: F401  (push, pull)
+    rl,  # noqa: F401  (offline-rl, eval, finetune)
+    vae,  # noqa: F401  (train-vae, vae-report)
+)
 from cli.app import app
 
 

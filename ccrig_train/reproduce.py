@@ -1,0 +1,350 @@
+"""`ccrig reproduce` / `ccrig demo`: does CC-RIG beat RIG here? The whole pipeline, one command.
+
+Per env: collect one random dataset; train a CC-VAE and a VAE on it (seed 0, shared by the RL
+seeds) and report their probes; for each method (ccrig, rig, oracle) and seed, run offline-rl
+with periodic evaluation (the learning curves), evaluate the final policy on goal images, and
+optionally finetune online. Results land in OUT/<env>/: table.md (mean ± std over seeds of each
+seed's mean over eval episodes; offline and finetuned), curves.png, samples.png (contexts /
+CC-VAE samples / VAE samples), vae_report.json and results.json. Every stage is skipped when its
+output is already complete, so an interrupted reproduction continues where it stopped.
+
+Scales: `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per env), `paper` (the
+authors' sizes: 1000 x 100 random samples, 150k VAE steps, 100k TD3 updates; for a GPU machine).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json, write_json
+
+METHODS = ("ccrig", "rig", "oracle")
+OBJECT_METRIC = {"pusher": "puck_distance", "nav2d": "distance"}
+
+
+@dataclass(frozen=True)
+class Scale:
+    episodes: int  # random episodes collected
+    horizon: int  # steps per random episode
+    vae_steps: int
+    rl_steps: int
+    eval_episodes: int
+    seeds: tuple[int, ...]
+    curve_points: int = 4  # evaluations during offline-rl
+    finetune_episodes: int = 0
+    hidden: tuple[int, ...] = (400, 300)
+    vae_batch: int = 128
+
+
+SCALES: dict[str, dict[str, Scale]] = {
+    "demo": {
+        "nav2d": Scale(200, 20, 1500, 3000, 20, (0,), curve_points=3, hidden=(256, 256)),
+        "pusher": Scale(60, 50, 1500, 3000, 10, (0,), curve_points=3, hidden=(256, 256)),
+    },
+    "small": {
+        "nav2d": Scale(1000, 20, 4000, 10000, 30, (0, 1), finetune_episodes=20),
+        "pusher": Scale(400, 50, 4000, 10000, 20, (0, 1), finetune_episodes=10),
+    },
+    "paper": {
+        "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),
+        "pusher": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000),
+    },
+}
+
+
+@dataclass
+class ReproduceConfig:
+    out: str = "results"
+    envs: tuple[str, ...] = ("nav2d", "pusher")
+    scale: str = "small"
+    methods: tuple[str, ...] = METHODS
+    seeds: tuple[int, ...] | None = None  # None: the scale's
+    finetune: bool = True  # run the scale's finetune episodes (if any)
+    device: str = "auto"
+    threads: int = 0  # torch CPU threads; 0 keeps torch's default
+    work: str | None = None  # datasets and runs (default OUT/<env>/work)
+
+    def validate(self) -> None:
+        if self.scale not in SCALES:
+            raise CcrigError(f"unknown --scale {self.scale!r}; choose one of {', '.join(SCALES)}")
+        for env in self.envs:
+            if env not in SCALES[self.scale]:
+                raise CcrigError(
+                    f"unknown env {env!r}; choose from {', '.join(SCALES[self.scale])}"
+                )
+        for method in self.methods:
+            if method not in METHODS:
+                raise CcrigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+
+
+def _log(message: str) -> None:
+    print(f"[reproduce] {message}", flush=True)
+
+
+def _collect(env: str, scale: Scale, work: Path) -> Path:
+    from ccrig_data.collect import COLLECT_CONFIG, CollectConfig, collect
+
+    root = work / f"{env}-random"
+    config = CollectConfig(env=env, episodes=scale.episodes, horizon=scale.horizon, out=str(root))
+    resume = (root / COLLECT_CONFIG).is_file()
+    _log(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}")
+    return collect(config, resume=resume, progress=False)
+
+
+def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
+    from ccrig_train.checkpoint import latest_step
+    from ccrig_train.vae_report import vae_report
+    from ccrig_train.vae_train import VAETrainConfig, train_vae
+
+    run = work / model
+    if latest_step(run) != scale.vae_steps:
+        _log(f"train-vae {model}: {scale.vae_steps} steps -> {run}")
+        config = VAETrainConfig(
+            dataset=str(data),
+            out=str(run),
+            model=model,
+            steps=scale.vae_steps,
+            batch_size=scale.vae_batch,
+            device=cfg.device,
+            eval_every=max(scale.vae_steps // 4, 1),
+            save_every=max(scale.vae_steps // 4, 1),
+            threads=cfg.threads,
+        )
+        train_vae(config, resume=(run / "config.json").is_file(), progress=False)
+    if not (run / "report.json").is_file():
+        vae_report(run, data, cfg.device)
+    return run
+
+
+def _offline(
+    method: str,
+    seed: int,
+    env: str,
+    data: Path,
+    vaes: dict,
+    scale: Scale,
+    work: Path,
+    cfg: ReproduceConfig,
+) -> Path:
+    from ccrig_train.checkpoint import latest_step
+    from ccrig_train.offline import OfflineRLConfig, train_offline
+    from ccrig_train.td3 import TD3Config
+
+    run = work / f"rl-{method}-s{seed}"
+    if latest_step(run) == scale.rl_steps:
+        return run
+    _log(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}")
+    vae = {"ccrig": vaes.get("ccvae"), "rig": vaes.get("vae")}.get(method)
+    config = OfflineRLConfig(
+        dataset=str(data),
+        out=str(run),
+        method=method,
+        vae=str(vae) if vae else None,
+        steps=scale.rl_steps,
+        seed=seed,
+        device=cfg.device,
+        td3=TD3Config(hidden=list(scale.hidden)),
+        save_every=max(scale.rl_steps // scale.curve_points, 1),
+        eval_env=env,
+        eval_every=max(scale.rl_steps // scale.curve_points, 1),
+        eval_episodes=max(scale.eval_episodes // 2, 5),
+        threads=cfg.threads,
+    )
+    return train_offline(config, resume=(run / "config.json").is_file(), progress=False)
+
+
+def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig) -> dict:
+    from ccrig_train.evaluate import EvalConfig, evaluate
+
+    path = run / f"eval_{env}.json"
+    if not path.is_file():
+        evaluate(
+            EvalConfig(
+                run=str(run),
+                env=env,
+                episodes=scale.eval_episodes,
+                seed=1000 + seed,
+                device=cfg.device,
+            )
+        )
+    return read_json(path)
+
+
+def _finetune(
+    run: Path, env: str, data: Path, scale: Scale, seed: int, work: Path, cfg: ReproduceConfig
+) -> Path:
+    from ccrig_train.finetune import FinetuneConfig, finetune
+
+    out = work / f"{run.name}-ft"
+    config = FinetuneConfig(
+        run=str(run),
+        dataset=str(data),
+        env=env,
+        out=str(out),
+        episodes=scale.finetune_episodes,
+        seed=seed,
+        device=cfg.device,
+        eval_every=max(scale.finetune_episodes // 2, 1),
+        eval_episodes=max(scale.eval_episodes // 2, 5),
+        threads=cfg.threads,
+    )
+    done = (
+        (out / "config.json").is_file()
+        and (out / "curve.csv").is_file()
+        and ((out / "curve.csv").read_text().splitlines()[-1].split(",")[1] == str(config.episodes))
+    )
+    if not done:
+        _log(f"finetune {run.name}: {scale.finetune_episodes} episodes -> {out}")
+        finetune(config, resume=(out / "config.json").is_file(), progress=False)
+    return out
+
+
+def _mean_std(values: list[float]) -> str:
+    return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
+
+
+def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int, ...]) -> str:
+    obj = OBJECT_METRIC[env]
+    columns = [obj, "success", "latent_distance"]
+    if env == "pusher":
+        columns.insert(1, "hand_distance")
+    lines = [
+        f"# {env}: goal reaching from images ({scale_name} scale, seeds {list(seeds)})",
+        "",
+        "Final-step metrics on env-sampled goal images, each seed's mean over its eval episodes,",
+        "then mean ± std over seeds. `latent_distance` is in each method's own space (not",
+        "comparable across methods). `random` is a uniform-random policy on the same episodes.",
+        "",
+        "| method | stage | " + " | ".join(columns) + " |",
+        "|---|---|" + "---|" * len(columns),
+    ]
+    for method, stages in results.items():
+        for stage, per_seed in stages.items():
+            cells = [_mean_std([r[c]["mean"] for r in per_seed]) for c in columns]
+            lines.append(f"| {method} | {stage} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def _curves(env: str, runs: dict[str, list[Path]], path: Path) -> None:
+    """Offline-rl evaluation curves of every method (mean over seeds) in one PNG."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = [OBJECT_METRIC[env], "success"]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3))
+    for method, method_runs in runs.items():
+        tables = []
+        for run in method_runs:
+            with open(run / "eval.csv", newline="") as f:
+                tables.append(list(csv.DictReader(f)))
+        steps = [int(r["step"]) for r in tables[0]]
+        for ax, name in zip(axes, names, strict=True):
+            values = np.array([[float(r[f"policy/{name}"]) for r in t] for t in tables])
+            ax.plot(steps, values.mean(0), marker="o", label=method)
+            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
+    for ax, name in zip(axes, names, strict=True):
+        first = next(iter(runs.values()))[0]
+        with open(first / "eval.csv", newline="") as f:
+            random_value = float(next(csv.DictReader(f))[f"random/{name}"])
+        ax.axhline(random_value, ls="--", c="grey", label="random")
+        ax.set_title(f"{env}: {name}")
+        ax.set_xlabel("offline TD3 updates")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -> None:
+    """The paper's figure: contexts s0 / CC-VAE samples with that z_c / VAE prior samples."""
+    import torch
+
+    from ccrig_data.frames import load_frames
+    from ccrig_train.encoder import load_encoder
+    from ccrig_train.vae_train import image_grid, write_png
+
+    ccvae = load_encoder(vaes["ccvae"], "cpu")
+    frames = load_frames(data, image_size=ccvae.image_size)
+    starts = np.unique(frames.first_frame)
+    pick = np.random.default_rng(0).choice(starts, size=min(contexts, len(starts)), replace=False)
+    s0 = np.array(frames.images[np.sort(pick)])
+    gen = torch.Generator().manual_seed(0)
+    z_c = ccvae.encode(s0, s0)[:, ccvae.z_dim :]
+    rows = [s0]
+    for _ in range(3):
+        z = torch.randn(len(s0), ccvae.z_dim, generator=gen)
+        rows.append(ccvae.decode(torch.cat([z, z_c], dim=1)))
+    if "vae" in vaes:
+        vae = load_encoder(vaes["vae"], "cpu")
+        for _ in range(3):
+            rows.append(vae.decode(torch.randn(len(s0), vae.latent_dim, generator=gen)))
+    write_png(path, image_grid(rows))
+
+
+def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
+    """Run (or finish) one env's reproduction and write its tables and figures."""
+    scale = SCALES[cfg.scale][env]
+    seeds = cfg.seeds or scale.seeds
+    out = Path(cfg.out) / env
+    work = Path(cfg.work) / env if cfg.work else out / "work"
+    work.mkdir(parents=True, exist_ok=True)
+    data = _collect(env, scale, work)
+    vaes = {}
+    if "ccrig" in cfg.methods:
+        vaes["ccvae"] = _train_vae("ccvae", data, scale, work, cfg)
+    if "rig" in cfg.methods:
+        vaes["vae"] = _train_vae("vae", data, scale, work, cfg)
+    results: dict[str, dict[str, list]] = {"random": {"-": []}}
+    runs: dict[str, list[Path]] = {}
+    for method in cfg.methods:
+        results[method] = {"offline": []}
+        for seed in seeds:
+            run = _offline(method, seed, env, data, vaes, scale, work, cfg)
+            runs.setdefault(method, []).append(run)
+            metrics = _evaluate(run, env, scale, seed, cfg)
+            results[method]["offline"].append(metrics["policy"])
+            if method == cfg.methods[0]:
+                results["random"]["-"].append(metrics["random"])
+    if cfg.finetune and scale.finetune_episodes:
+        # finetuning appends to a dataset: each run gets its own copy, so runs stay independent
+        import shutil
+
+        for method in cfg.methods:
+            results[method]["finetuned"] = []
+            for seed, run in zip(seeds, runs[method], strict=True):
+                copy = work / f"{env}-ft-{method}-s{seed}"
+                if not copy.exists():
+                    shutil.copytree(data, copy)
+                ft = _finetune(run, env, copy, scale, seed, work, cfg)
+                results[method]["finetuned"].append(_evaluate(ft, env, scale, seed, cfg)["policy"])
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
+    _curves(env, runs, out / "curves.png")
+    if "ccvae" in vaes:
+        _samples(data, vaes, out / "samples.png")
+    write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
+    write_json(out / "results.json", {"config": dataclasses.asdict(cfg), "results": results})
+    _log(f"{env}: wrote {out / 'table.md'}, curves.png, samples.png, vae_report.json")
+    return results
+
+
+def reproduce(cfg: ReproduceConfig) -> Path:
+    """Every env of `cfg`; returns the results directory."""
+    cfg.validate()
+    for env in cfg.envs:
+        reproduce_env(env, cfg)
+        print((Path(cfg.out) / env / "table.md").read_text())
+        reports = read_json(Path(cfg.out) / env / "vae_report.json")
+        print(json.dumps({k: v.get("probes") for k, v in reports.items()}, indent=1))
+    return Path(cfg.out)
