@@ -114,7 +114,10 @@ def _decode_image_feature(
                 b if b is not None else (root / p).read_bytes()
                 for b, p in zip(blobs, paths, strict=True)
             ]
-            out[row : row + len(blobs)] = list(pool.map(lambda b: _decode_png(b, size), blobs))
+            step = -(-len(blobs) // pool._max_workers)  # one slice per thread: no per-image futures
+            slices = [blobs[i : i + step] for i in range(0, len(blobs), step)]
+            decoded = pool.map(lambda part: [_decode_png(b, size) for b in part], slices)
+            out[row : row + len(blobs)] = np.stack([im for part in decoded for im in part])
             row += len(blobs)
             bar.update(len(blobs))
     if row != len(out):

@@ -23,7 +23,10 @@ from ccrig_data.frames import (
 @pytest.fixture(scope="module")
 def nav2d(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "nav2d"
-    collect(CollectConfig(env="nav2d", episodes=12, horizon=10, out=str(root), seed=0, workers=1))
+    collect(
+        CollectConfig(env="nav2d", episodes=12, horizon=10, out=str(root), seed=0, workers=1),
+        progress=False,
+    )
     return root
 
 
@@ -90,6 +93,7 @@ def test_cache_reused_and_invalidated_on_append(nav2d, tmp_path, monkeypatch):
     collect(
         CollectConfig(env="nav2d", episodes=13, horizon=10, out=str(root), seed=0, workers=1),
         resume=True,
+        progress=False,
     )
     assert dataset_fingerprint(root) != before
     f = load_frames(root, cache_dir=tmp_path / "cache")

@@ -24,7 +24,10 @@ from ccrig_train.vae_train import VAETrainConfig, beta_at, train_vae
 @pytest.fixture(scope="module")
 def pusher(tmp_path_factory):
     root = tmp_path_factory.mktemp("data") / "pusher"
-    collect(CollectConfig(env="pusher", episodes=8, horizon=10, out=str(root), seed=0, workers=1))
+    collect(
+        CollectConfig(env="pusher", episodes=8, horizon=10, out=str(root), seed=0, workers=1),
+        progress=False,
+    )
     return root
 
 
@@ -83,7 +86,7 @@ def test_original_network_at_48():
 
 
 def test_beta_schedule_ramps_over_the_run():
-    config = VAETrainConfig(steps=100, beta_steps=100)
+    config = VAETrainConfig(steps=100, beta_start=1.0, beta_end=50.0, beta_steps=100)
     assert (
         beta_at(config, 0) == 1.0 and beta_at(config, 50) == 25.5 and beta_at(config, 200) == 50.0
     )
