@@ -25,6 +25,7 @@ from ccrig_data.dataset import check_version, data_files, read_columns, recover,
 from ccrig_data.errors import CcrigError
 
 CHUNK = 1024  # rows decoded per batch: bounds memory while streaming into the memmap
+INDEX_COLUMNS = ["episode_index", "frame_index", "index"]
 
 
 @dataclass
@@ -99,22 +100,27 @@ def _decode_png(data: bytes, size: int) -> np.ndarray:
 
 
 def _decode_image_feature(
-    root: Path, key: str, out: np.ndarray, pool: ThreadPoolExecutor, bar
-) -> None:
+    root: Path, key: str, out: np.ndarray, pool: ThreadPoolExecutor, threads: int, bar
+) -> dict[str, np.ndarray]:
+    """Decode the PNG column into `out`; the index columns come along in the same pass."""
     import pyarrow.parquet as pq
 
     size = out.shape[1]
     row = 0
+    parts: dict[str, list[np.ndarray]] = {c: [] for c in INDEX_COLUMNS}
     for path in data_files(root):
-        for batch in pq.ParquetFile(path).iter_batches(batch_size=CHUNK, columns=[key]):
-            col = batch.column(0)
+        reader = pq.ParquetFile(path)
+        for batch in reader.iter_batches(batch_size=CHUNK, columns=[key, *INDEX_COLUMNS]):
+            for c in INDEX_COLUMNS:
+                parts[c].append(batch.column(c).to_numpy())
+            col = batch.column(key)
             blobs = col.field("bytes").to_pylist()
             paths = col.field("path").to_pylist()
             blobs = [
                 b if b is not None else (root / p).read_bytes()
                 for b, p in zip(blobs, paths, strict=True)
             ]
-            step = -(-len(blobs) // pool._max_workers)  # one slice per thread: no per-image futures
+            step = -(-len(blobs) // threads)  # one slice per thread: no per-image futures
             slices = [blobs[i : i + step] for i in range(0, len(blobs), step)]
             decoded = pool.map(lambda part: [_decode_png(b, size) for b in part], slices)
             out[row : row + len(blobs)] = np.stack([im for part in decoded for im in part])
@@ -122,6 +128,7 @@ def _decode_image_feature(
             bar.update(len(blobs))
     if row != len(out):
         raise CcrigError(f"{root}: read {row} images but info.json lists {len(out)} frames")
+    return {c: np.concatenate(v) for c, v in parts.items()}
 
 
 def _decode_video_feature(
@@ -198,36 +205,44 @@ def load_frames(
     recover(root)
     info = check_version(root)
     key = pick_image_key(info["features"], image_key)
-    cols = read_columns(root, ["episode_index", "frame_index", "index"])
-    episode_index = cols["episode_index"].astype(np.int64).reshape(-1)
-    frame_index = cols["frame_index"].astype(np.int64).reshape(-1)
-    n = len(episode_index)
+    n = int(info["total_frames"])
     cache_dir = Path(cache_dir) if cache_dir is not None else _default_cache_dir()
     cache_dir.mkdir(parents=True, exist_ok=True)
     safe_key = key.replace("/", "_")
     path = cache_dir / f"{dataset_fingerprint(root)}-{safe_key}-{image_size}.npy"
+    index_path = path.with_suffix(".index.npz")
     shape = (n, image_size, image_size, 3)
-    if not path.is_file():
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+    if not (path.is_file() and index_path.is_file()):
+        pid = os.getpid()
+        tmp = path.with_name(f".{path.name}.{pid}.tmp")
+        tmp_index = index_path.with_name(f".{index_path.stem}.{pid}.tmp.npz")
         out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=shape)
         try:
             with tqdm(total=n, desc=f"decoding {key}", unit="frame", disable=not progress) as bar:
                 if info["features"][key]["dtype"] == "video":
+                    cols = read_columns(root, INDEX_COLUMNS)
                     index = cols["index"].astype(np.int64).reshape(-1)
                     _decode_video_feature(root, key, info, index, out, bar)
                 else:
-                    with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
-                        _decode_image_feature(root, key, out, pool, bar)
+                    threads = os.cpu_count() or 1
+                    with ThreadPoolExecutor(threads) as pool:
+                        cols = _decode_image_feature(root, key, out, pool, threads, bar)
             out.flush()
             del out
+            np.savez(tmp_index, **cols)
+            os.replace(tmp_index, index_path)  # the images last: their presence marks completion
             os.replace(tmp, path)
         finally:
             tmp.unlink(missing_ok=True)
+            tmp_index.unlink(missing_ok=True)
     images = np.load(path, mmap_mode="r")
     if images.shape != shape:
         raise CcrigError(
             f"frame cache {path} has shape {images.shape}, expected {shape}; delete it"
         )
+    with np.load(index_path) as cols:
+        episode_index = cols["episode_index"].astype(np.int64).reshape(-1)
+        frame_index = cols["frame_index"].astype(np.int64).reshape(-1)
     return Frames(
         root, key, images, episode_index, frame_index, _first_frames(episode_index, frame_index)
     )
