@@ -55,18 +55,26 @@ def bench_training(frames, threads: int, blocks: int, steps: int) -> tuple[float
     return n / real, n / random
 
 
-def bench_loading(root: Path, cache: Path) -> tuple[float, float]:
+def bench_loading(root: Path, cache: Path) -> tuple[float, float, float]:
+    import pyarrow.parquet  # noqa: F401  (imports are not decoding: keep them out of the timing)
+    import tqdm  # noqa: F401
+
     from ccrig_data.dataset import open_dataset
     from ccrig_data.frames import load_frames
 
     t = time.perf_counter()
     frames = load_frames(root, cache_dir=cache)
     bulk = len(frames) / (time.perf_counter() - t)
+    t = time.perf_counter()  # every later epoch: a cache hit and random-order gathers
+    cached = load_frames(root, cache_dir=cache)
+    order = np.random.default_rng(0).permutation(len(cached))
+    n = sum(len(cached.images[order[i : i + 128]]) for i in range(0, len(order), 128))
+    hit = n / (time.perf_counter() - t)
     ds = open_dataset(root)
     loader = torch.utils.data.DataLoader(ds, batch_size=64, num_workers=0)
     t = time.perf_counter()
     n = sum(len(b["observation.image"]) for b in loader)
-    return bulk, n / (time.perf_counter() - t)
+    return bulk, hit, n / (time.perf_counter() - t)
 
 
 def main() -> None:
@@ -89,10 +97,11 @@ def main() -> None:
             ),
             progress=False,
         )
-        bulk, loader = bench_loading(root, Path(tmp) / "cache")
+        bulk, hit, loader = bench_loading(root, Path(tmp) / "cache")
         print(
             f"loading: bulk decode {bulk:,.0f} frames/s, LeRobotDataset DataLoader "
-            f"{loader:,.0f} frames/s, ratio {bulk / loader:.1f}x (target >= 10x)"
+            f"{loader:,.0f} frames/s, ratio {bulk / loader:.1f}x (target >= 10x); cached epochs "
+            f"{hit:,.0f} frames/s, ratio {hit / loader:.0f}x"
         )
         frames = load_frames(root, cache_dir=Path(tmp) / "cache")
         real, random = bench_training(frames, args.threads, args.blocks, args.steps)
