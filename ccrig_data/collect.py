@@ -190,11 +190,11 @@ def collect(
     config: CollectConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Collect `config.episodes` random episodes into `config.out`; returns the dataset root."""
+    config.validate()  # before importing lerobot (seconds): bad input fails fast
     from tqdm import tqdm
 
     from ccrig_data.dataset import RANDOM_TASK, DatasetAppender, dataset_features
 
-    config.validate()
     probe = _make_env(config)
     features = dataset_features(probe.unwrapped)
     robot_type = probe.unwrapped.robot_type

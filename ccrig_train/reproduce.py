@@ -45,12 +45,12 @@ class Scale:
 
 SCALES: dict[str, dict[str, Scale]] = {
     "demo": {
-        "nav2d": Scale(200, 20, 1500, 3000, 20, (0,), curve_points=3, hidden=(256, 256)),
-        "pusher": Scale(60, 50, 1500, 3000, 10, (0,), curve_points=3, hidden=(256, 256)),
+        "nav2d": Scale(200, 20, 800, 2000, 20, (0,), curve_points=2, hidden=(256, 256)),
+        "pusher": Scale(60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256)),
     },
     "small": {
-        "nav2d": Scale(1000, 20, 4000, 10000, 30, (0, 1), finetune_episodes=20),
-        "pusher": Scale(400, 50, 4000, 10000, 20, (0, 1), finetune_episodes=10),
+        "nav2d": Scale(1000, 20, 2500, 6000, 30, (0, 1), finetune_episodes=20),
+        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10),
     },
     "paper": {
         "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),

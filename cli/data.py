@@ -26,7 +26,6 @@ def collect(
     """Collect random-interaction episodes into a LeRobot v3 dataset."""
     from ccrig_data.collect import CollectConfig
     from ccrig_data.collect import collect as run_collect
-    from ccrig_data.info import dataset_summary
 
     config = CollectConfig(
         env=env,
@@ -38,6 +37,8 @@ def collect(
         image_size=image_size,
     )
     root = run_collect(config, resume=resume, overwrite=overwrite, progress=not quiet)
+    from ccrig_data.info import dataset_summary
+
     summary = dataset_summary(root)
     typer.echo(f"{root}: {summary['episodes']} episodes, {summary['frames']} frames")
 
