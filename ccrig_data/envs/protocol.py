@@ -11,7 +11,9 @@ A goal-reaching env is a gymnasium env whose
 - `sample_goal()` draws a goal state (np.float32, goal space);
 - `set_goal(goal)` makes it the desired goal (metrics are measured against it);
 - `render_goal(goal)` renders the scene at that goal with the current episode's context,
-  without changing the current state.
+  without changing the current state;
+- attributes `horizon` (steps per episode; the env truncates there), `fps`, `state_names` (one
+  per entry of `state`), `metric_names`, `context_names` and `robot_type` (stored in the dataset).
 
 Evaluation and finetuning use only this protocol, so a real-robot env that implements it works.
 """
@@ -25,6 +27,10 @@ import numpy as np
 
 @runtime_checkable
 class GoalEnv(Protocol):
+    horizon: int
+    fps: int
+    robot_type: str
+    state_names: list[str]
     metric_names: tuple[str, ...]
     context_names: tuple[str, ...]
 
