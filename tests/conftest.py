@@ -29,3 +29,14 @@ def nav2d_dataset(tmp_path_factory) -> Path:
 def pusher_dataset(tmp_path_factory) -> Path:
     """12 pusher episodes of 10 frames."""
     return collect_small(tmp_path_factory.mktemp("data") / "pusher", "pusher", 12, 10)
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """Small matmuls on a shared CPU: one thread is faster and avoids OpenMP stalls."""
+    import torch
+
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)

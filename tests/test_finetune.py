@@ -13,7 +13,6 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-import torch
 from conftest import collect_small
 
 from ccrig_data.dataset import POLICY_TASK, RANDOM_TASK, open_dataset, read_episode_records
@@ -25,12 +24,7 @@ from ccrig_train.td3 import TD3Config
 CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

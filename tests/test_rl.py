@@ -29,13 +29,7 @@ from cli.app import app
 SMALL = TD3Config(hidden=[64, 64])
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """Small matmuls on a shared CPU: one thread is faster and avoids OpenMP stalls."""
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
