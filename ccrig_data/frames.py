@@ -93,10 +93,15 @@ def _default_cache_dir() -> Path:
 
 
 def _decode_png(data: bytes, size: int) -> np.ndarray:
-    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
-    if bgr is None:
+    rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)  # no BGR->RGB pass
+    if rgb is None:
         raise CcrigError("an image in the dataset could not be decoded; the file may be corrupt")
-    return resize_images(cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)[None], size)[0]
+    return rgb if rgb.shape[:2] == (size, size) else resize_images(rgb[None], size)[0]
+
+
+def _decode_into(blobs: list[bytes], out: np.ndarray, size: int) -> None:
+    for i, data in enumerate(blobs):
+        out[i] = _decode_png(data, size)
 
 
 def _decode_image_feature(
@@ -115,15 +120,19 @@ def _decode_image_feature(
                 parts[c].append(batch.column(c).to_numpy())
             col = batch.column(key)
             blobs = col.field("bytes").to_pylist()
-            paths = col.field("path").to_pylist()
-            blobs = [
-                b if b is not None else (root / p).read_bytes()
-                for b, p in zip(blobs, paths, strict=True)
-            ]
+            if col.field("bytes").null_count:  # images stored as paths next to the data
+                paths = col.field("path").to_pylist()
+                blobs = [
+                    b if b is not None else (root / p).read_bytes()
+                    for b, p in zip(blobs, paths, strict=True)
+                ]
             step = -(-len(blobs) // threads)  # one slice per thread: no per-image futures
-            slices = [blobs[i : i + step] for i in range(0, len(blobs), step)]
-            decoded = pool.map(lambda part: [_decode_png(b, size) for b in part], slices)
-            out[row : row + len(blobs)] = np.stack([im for part in decoded for im in part])
+            chunk = np.empty((len(blobs), size, size, 3), np.uint8)
+            parts_in = [
+                (blobs[i : i + step], chunk[i : i + step]) for i in range(0, len(blobs), step)
+            ]
+            list(pool.map(lambda part: _decode_into(*part, size), parts_in))  # noqa: B023 (waited for here)
+            out[row : row + len(blobs)] = chunk  # one write per chunk into the memmap
             row += len(blobs)
             bar.update(len(blobs))
     if row != len(out):
