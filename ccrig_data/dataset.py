@@ -51,10 +51,10 @@ EPISODE_RECORDS = "meta/ccrig_episodes.jsonl"
 
 
 def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
-    """lerobot's `embed_images` with `batched=True`: identical bytes, ~20x less per-row overhead.
+    """lerobot's `embed_images` with `batched=True`: identical bytes, far less per-row overhead.
 
-    lerobot 0.6.1 maps `embed_table_storage` one row at a time, which costs ~1.7 ms per frame and
-    dominated collection time; the batched map produces the same table (tests/test_dataset.py).
+    lerobot 0.6.1 maps `embed_table_storage` one row at a time, ~1.7-1.9 ms per frame (cProfile) and
+    the largest cost of collection; batched, ~0.25 ms. Same table (tests/test_collect.py).
     """
     fmt = dataset.format
     dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=1000)
