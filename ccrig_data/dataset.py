@@ -194,7 +194,7 @@ def _stage_metadata(root: Path, staging: Path) -> None:
     """Give lerobot's `resume` what it reads, nothing more: copies of the small metadata files
     (lerobot rewrites info.json in place, so never a link) and a hard link of the newest
     episodes-metadata file (for the next episode's indices; lerobot never rewrites it).
-    Data files stay out, so a commit costs the same at episode 10 and at episode 10,000."""
+    Data files stay out, so the cost of a commit does not grow with the dataset."""
     meta = root / "meta"
     (staging / "meta").mkdir(parents=True)
     for path in meta.iterdir():  # info.json, stats.json, tasks.parquet, ccrig's own records
