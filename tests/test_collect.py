@@ -128,6 +128,7 @@ def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     assert ours.equals(theirs)
 
 
+@pytest.mark.slow
 def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -220,6 +221,7 @@ def test_bad_arguments_fail_with_one_line_and_touch_nothing(tmp_path, args, mess
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_existing_output_is_never_overwritten_without_asking(tmp_path, nav2d_dataset):
     root = tmp_path / "mine"
     collect_small(root, "nav2d", 3, 10)

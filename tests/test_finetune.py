@@ -102,6 +102,7 @@ def test_rollouts_are_appended_and_earlier_episodes_never_change(offline_run, tm
     assert json.loads((out / "eval_nav2d.json").read_text())["policy"]["distance"]["mean"] >= 0
 
 
+@pytest.mark.slow
 def test_kill_minus_9_then_resume_keeps_every_episode_and_duplicates_none(offline_run, tmp_path):
     data, rl = offline_run
     data = fresh_copy(data, tmp_path)
@@ -185,6 +186,7 @@ def test_mismatched_env_and_bad_input_are_refused_with_nothing_written(offline_r
     assert frame_rows(data) == before and not (tmp_path / "a").exists()
 
 
+@pytest.mark.slow
 def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_path):
     from ccrig_data.frames import load_frames
     from ccrig_train.encoder import load_encoder

@@ -151,6 +151,7 @@ def test_same_seed_same_batches(nav):
     assert not np.array_equal(x["goal"], z["goal"])
 
 
+@pytest.mark.slow
 def test_oracle_beats_random_on_nav2d(nav, tmp_path):
     config = OfflineRLConfig(
         dataset=str(nav),
