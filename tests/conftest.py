@@ -19,6 +19,24 @@ def collect_small(out: Path, env: str, episodes: int, horizon: int, seed: int = 
     return collect(config, progress=False)
 
 
+def train_tiny_ccvae(data: Path, root: Path) -> Path:
+    """A real CC-VAE run trained for a few steps: enough to give each episode its z_c."""
+    from ccrig_train.vae_train import VAETrainConfig, train_vae
+
+    config = VAETrainConfig(
+        dataset=str(data),
+        out=str(root / "ccvae"),
+        model="ccvae",
+        steps=10,
+        batch_size=16,
+        eval_every=10,
+        save_every=10,
+        log_every=10,
+        cache_dir=str(root / "cache"),
+    )
+    return train_vae(config, progress=False)
+
+
 @pytest.fixture(scope="session")
 def nav2d_dataset(tmp_path_factory) -> Path:
     """24 nav2d episodes of 10 frames."""

@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import collect_small
+from conftest import collect_small, train_tiny_ccvae
 
 from ccrig_data.dataset import POLICY_TASK, RANDOM_TASK, open_dataset, read_episode_records
 from ccrig_train.finetune import FinetuneConfig, finetune
@@ -190,24 +190,10 @@ def test_mismatched_env_and_bad_input_are_refused_with_nothing_written(offline_r
 def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_path):
     from ccrig_data.frames import load_frames
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.vae_train import VAETrainConfig, train_vae
 
     data, _ = offline_run
     data = fresh_copy(data, tmp_path)
-    vae = train_vae(
-        VAETrainConfig(
-            dataset=str(data),
-            out=str(tmp_path / "vae"),
-            model="ccvae",
-            steps=10,
-            batch_size=16,
-            eval_every=10,
-            save_every=10,
-            log_every=10,
-            cache_dir=str(tmp_path / "cache"),
-        ),
-        progress=False,
-    )
+    vae = train_tiny_ccvae(data, tmp_path)
     rl = train_offline(
         OfflineRLConfig(
             dataset=str(data),

@@ -13,6 +13,7 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from conftest import train_tiny_ccvae
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
@@ -44,21 +45,7 @@ def nav(tmp_path_factory):
 @pytest.fixture(scope="module")
 def ccvae(nav, tmp_path_factory):
     """A real CC-VAE run, trained for a few steps: enough to give z_c per episode."""
-    from ccrig_train.vae_train import VAETrainConfig, train_vae
-
-    root = tmp_path_factory.mktemp("vae")
-    config = VAETrainConfig(
-        dataset=str(nav),
-        out=str(root / "ccvae"),
-        model="ccvae",
-        steps=10,
-        batch_size=16,
-        eval_every=10,
-        save_every=10,
-        log_every=10,
-        cache_dir=str(root / "cache"),
-    )
-    return train_vae(config, progress=False)
+    return train_tiny_ccvae(nav, tmp_path_factory.mktemp("vae"))
 
 
 def _oracle_buffer(nav, **kwargs) -> tuple[ReplayBuffer, object]:
