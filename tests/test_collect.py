@@ -133,21 +133,12 @@ def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tm
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     root = tmp_path / "killed"
-    args = [
-        "collect",
-        "--env",
-        "nav2d",
-        "--episodes",
-        "400",
-        "--horizon",
-        "10",
-        "--out",
-        str(root),
-        "--workers",
-        "1",
-        "--quiet",
-    ]
-    proc = subprocess.Popen([*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+
+    def args(episodes: int) -> list[str]:
+        return ["collect", "--env", "nav2d", "--episodes", str(episodes), "--horizon", "10",
+                "--out", str(root), "--workers", "1", "--quiet"]  # fmt: skip
+
+    proc = subprocess.Popen([*CCRIG, *args(400)], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     info = root / "meta" / "info.json"
     deadline = time.time() + 120
     while time.time() < deadline and proc.poll() is None:
@@ -163,21 +154,7 @@ def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tm
     assert len(ds.hf_dataset) == ds.num_frames
     before = image_bytes(root)
     target = committed + 5
-    resumed = run_cli(
-        "collect",
-        "--env",
-        "nav2d",
-        "--episodes",
-        str(target),
-        "--horizon",
-        "10",
-        "--out",
-        str(root),
-        "--workers",
-        "1",
-        "--quiet",
-        "--resume",
-    )
+    resumed = run_cli(*args(target), "--resume")
     assert resumed.returncode == 0, resumed.stderr
     ds = LeRobotDataset("local/killed", root=root)
     assert ds.num_episodes == target
