@@ -245,14 +245,6 @@ class DatasetAppender:
         elif features is None:
             raise CcrigError(f"{self.root} does not exist and no features were given to create it")
 
-    @property
-    def num_episodes(self) -> int:
-        """Committed episodes plus those waiting for the next commit."""
-        committed = (
-            read_json(self.root / "meta/info.json")["total_episodes"] if self.root.exists() else 0
-        )
-        return committed + self._pending
-
     def __enter__(self) -> DatasetAppender:
         return self
 
