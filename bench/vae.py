@@ -6,7 +6,8 @@
 2. Bulk image loading (`load_frames`, cold cache) frames/s against a `LeRobotDataset` + torch
    `DataLoader` reading the same frames (target >= 10x).
 
-Run: `.venv/bin/python bench/vae.py [--threads 1]` (about a minute on 2 cores).
+Run: `.venv/bin/python bench/vae.py [--threads 1]` (about a minute on 2 cores; a 200 x 50 pusher
+dataset, so per-frame costs dominate, not set-up).
 """
 
 from __future__ import annotations
@@ -55,26 +56,32 @@ def bench_training(frames, threads: int, blocks: int, steps: int) -> tuple[float
     return n / real, n / random
 
 
-def bench_loading(root: Path, cache: Path) -> tuple[float, float, float]:
+def bench_loading(root: Path, cache: Path, rounds: int) -> tuple[float, float, float]:
+    """Best-of-`rounds` frames/s: cold bulk decode, cached epochs, and a LeRobotDataset loader.
+
+    The rounds alternate cold decodes (each into an empty cache) with loader passes, so load
+    from other processes hits both alike.
+    """
     import pyarrow.parquet  # noqa: F401  (imports are not decoding: keep them out of the timing)
     import tqdm  # noqa: F401
 
     from ccrig_data.dataset import open_dataset
     from ccrig_data.frames import load_frames
 
-    t = time.perf_counter()
-    frames = load_frames(root, cache_dir=cache)
-    bulk = len(frames) / (time.perf_counter() - t)
+    bulk = loader_rate = 0.0
+    for i in range(rounds):
+        t = time.perf_counter()
+        frames = load_frames(root, cache_dir=cache / str(i))
+        bulk = max(bulk, len(frames) / (time.perf_counter() - t))
+        t = time.perf_counter()  # both sides include opening the dataset
+        loader = torch.utils.data.DataLoader(open_dataset(root), batch_size=64, num_workers=0)
+        n = sum(len(b["observation.image"]) for b in loader)
+        loader_rate = max(loader_rate, n / (time.perf_counter() - t))
     t = time.perf_counter()  # every later epoch: a cache hit and random-order gathers
-    cached = load_frames(root, cache_dir=cache)
+    cached = load_frames(root, cache_dir=cache / "0")
     order = np.random.default_rng(0).permutation(len(cached))
     n = sum(len(cached.images[order[i : i + 128]]) for i in range(0, len(order), 128))
-    hit = n / (time.perf_counter() - t)
-    ds = open_dataset(root)
-    loader = torch.utils.data.DataLoader(ds, batch_size=64, num_workers=0)
-    t = time.perf_counter()
-    n = sum(len(b["observation.image"]) for b in loader)
-    return bulk, hit, n / (time.perf_counter() - t)
+    return bulk, n / (time.perf_counter() - t), loader_rate
 
 
 def main() -> None:
@@ -82,28 +89,37 @@ def main() -> None:
     from ccrig_data.frames import load_frames
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=200)
+    parser.add_argument(
+        "--horizon", type=int, default=50, help="10k frames: per-frame costs, not set-up"
+    )
     parser.add_argument(
         "--threads", type=int, default=1, help="torch threads (1: fair on a busy box)"
     )
     parser.add_argument("--blocks", type=int, default=4)
+    parser.add_argument("--rounds", type=int, default=3, help="loading rounds (best is kept)")
     parser.add_argument("--steps", type=int, default=5, help="steps per block")
     args = parser.parse_args()
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp) / "pusher"
         collect(
             CollectConfig(
-                env="pusher", episodes=args.episodes, horizon=10, out=str(root), seed=0, workers=1
+                env="pusher",
+                episodes=args.episodes,
+                horizon=args.horizon,
+                out=str(root),
+                seed=0,
+                workers=2,
             ),
             progress=False,
         )
-        bulk, hit, loader = bench_loading(root, Path(tmp) / "cache")
+        bulk, hit, loader = bench_loading(root, Path(tmp) / "cache", args.rounds)
         print(
             f"loading: bulk decode {bulk:,.0f} frames/s, LeRobotDataset DataLoader "
             f"{loader:,.0f} frames/s, ratio {bulk / loader:.1f}x (target >= 10x); cached epochs "
             f"{hit:,.0f} frames/s, ratio {hit / loader:.0f}x"
         )
-        frames = load_frames(root, cache_dir=Path(tmp) / "cache")
+        frames = load_frames(root, cache_dir=Path(tmp) / "cache" / "0")
         real, random = bench_training(frames, args.threads, args.blocks, args.steps)
         print(
             f"training (CC-VAE, batch 128, {args.threads} thread(s)): real data path "

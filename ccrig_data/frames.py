@@ -92,52 +92,96 @@ def _default_cache_dir() -> Path:
     return Path(os.environ.get("CCRIG_CACHE", Path.home() / ".cache" / "ccrig" / "frames"))
 
 
-def _decode_png(data: bytes, size: int) -> np.ndarray:
-    rgb = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR_RGB)  # no BGR->RGB pass
+def _decode_png(data: np.ndarray, size: int) -> np.ndarray:
+    rgb = cv2.imdecode(data, cv2.IMREAD_COLOR_RGB)  # no BGR->RGB pass
     if rgb is None:
         raise CcrigError("an image in the dataset could not be decoded; the file may be corrupt")
     return rgb if rgb.shape[:2] == (size, size) else resize_images(rgb[None], size)[0]
 
 
-def _decode_into(blobs: list[bytes], out: np.ndarray, size: int) -> None:
-    for i, data in enumerate(blobs):
-        out[i] = _decode_png(data, size)
+def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
+    """Decode PNG i = data[offsets[i]:offsets[i + 1]] into out[i] (cv2 releases the GIL)."""
+    size = out.shape[1]
+    bounds = offsets.tolist()  # Python ints: the per-image slicing stays cheap
+    for i, (start, end) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
+        out[i] = _decode_png(data[start:end], size)
+
+
+def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
+    """The PNG bytes of an image struct column as one uint8 buffer plus offsets, zero-copy.
+
+    Rows stored as paths next to the data (no embedded bytes) are read from disk instead.
+    """
+    import pyarrow as pa
+
+    blobs = col.field("bytes")
+    if blobs.null_count:
+        paths = col.field("path").to_pylist()
+        blobs = pa.array(
+            [
+                b if b is not None else (root / p).read_bytes()
+                for b, p in zip(blobs.to_pylist(), paths, strict=True)
+            ],
+            pa.large_binary(),
+        )
+    kind = np.int64 if pa.types.is_large_binary(blobs.type) else np.int32
+    _, offsets_buf, data_buf = blobs.buffers()
+    offsets = np.frombuffer(offsets_buf, kind, len(blobs) + 1, blobs.offset * kind().itemsize)
+    return np.frombuffer(data_buf, np.uint8), offsets
+
+
+def _row_group_tasks(files: list[Path]) -> tuple[list[tuple[Path, list[int], int]], int]:
+    """Split the data files into (file, row groups, first row) tasks of about CHUNK rows.
+
+    Row counts come from the parquet footers, so every task knows where its rows go in the
+    output before anything is decoded, and the tasks can run in any order, in parallel.
+    Returns the tasks and the total row count.
+    """
+    import pyarrow.parquet as pq
+
+    tasks, row = [], 0
+    for path in files:
+        meta = pq.ParquetFile(path).metadata
+        group, start = [], row
+        for rg in range(meta.num_row_groups):
+            group.append(rg)
+            row += meta.row_group(rg).num_rows
+            if row - start >= CHUNK or rg == meta.num_row_groups - 1:
+                tasks.append((path, group, start))
+                group, start = [], row
+    return tasks, row
 
 
 def _decode_image_feature(
-    root: Path, key: str, out: np.ndarray, pool: ThreadPoolExecutor, threads: int, bar
+    root: Path, key: str, out: np.ndarray, threads: int, bar
 ) -> dict[str, np.ndarray]:
-    """Decode the PNG column into `out`; the index columns come along in the same pass."""
+    """Decode the PNG column straight into `out`; the index columns come along in the same pass.
+
+    Each thread reads and decodes whole row-group tasks (pyarrow and cv2 release the GIL), so
+    reading overlaps decoding and there is one hand-off per ~CHUNK rows, not per image.
+    """
     import pyarrow.parquet as pq
 
-    size = out.shape[1]
-    row = 0
-    parts: dict[str, list[np.ndarray]] = {c: [] for c in INDEX_COLUMNS}
-    for path in data_files(root):
+    plain = out.view(np.ndarray)  # same pages; skips np.memmap's per-slice bookkeeping
+    tasks, total = _row_group_tasks(data_files(root))
+    if total != len(out):
+        raise CcrigError(f"{root}: the data files hold {total} rows but info.json lists {len(out)}")
+
+    def run(task: tuple[Path, list[int], int]) -> list[dict[str, np.ndarray]]:
+        path, groups, row = task
         reader = pq.ParquetFile(path)
-        for batch in reader.iter_batches(batch_size=CHUNK, columns=[key, *INDEX_COLUMNS]):
-            for c in INDEX_COLUMNS:
-                parts[c].append(batch.column(c).to_numpy())
-            col = batch.column(key)
-            blobs = col.field("bytes").to_pylist()
-            if col.field("bytes").null_count:  # images stored as paths next to the data
-                paths = col.field("path").to_pylist()
-                blobs = [
-                    b if b is not None else (root / p).read_bytes()
-                    for b, p in zip(blobs, paths, strict=True)
-                ]
-            step = -(-len(blobs) // threads)  # one slice per thread: no per-image futures
-            chunk = np.empty((len(blobs), size, size, 3), np.uint8)
-            parts_in = [
-                (blobs[i : i + step], chunk[i : i + step]) for i in range(0, len(blobs), step)
-            ]
-            list(pool.map(lambda part: _decode_into(*part, size), parts_in))  # noqa: B023 (waited for here)
-            out[row : row + len(blobs)] = chunk  # one write per chunk into the memmap
-            row += len(blobs)
-            bar.update(len(blobs))
-    if row != len(out):
-        raise CcrigError(f"{root}: read {row} images but info.json lists {len(out)} frames")
-    return {c: np.concatenate(v) for c, v in parts.items()}
+        parts = []
+        for batch in reader.iter_batches(CHUNK, groups, columns=[key, *INDEX_COLUMNS]):
+            data, offsets = _png_buffer(batch.column(key), root)
+            _decode_into(data, offsets, plain[row : row + batch.num_rows])
+            parts.append({c: batch.column(c).to_numpy() for c in INDEX_COLUMNS})
+            row += batch.num_rows
+            bar.update(batch.num_rows)
+        return parts
+
+    with ThreadPoolExecutor(threads) as pool:
+        parts = [p for task_parts in pool.map(run, tasks) for p in task_parts]
+    return {c: np.concatenate([p[c] for p in parts]) for c in INDEX_COLUMNS}
 
 
 def _decode_video_feature(
@@ -233,9 +277,7 @@ def load_frames(
                     index = cols["index"].astype(np.int64).reshape(-1)
                     _decode_video_feature(root, key, info, index, out, bar)
                 else:
-                    threads = os.cpu_count() or 1
-                    with ThreadPoolExecutor(threads) as pool:
-                        cols = _decode_image_feature(root, key, out, pool, threads, bar)
+                    cols = _decode_image_feature(root, key, out, os.cpu_count() or 1, bar)
             out.flush()
             del out
             np.savez(tmp_index, **cols)

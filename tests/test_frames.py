@@ -61,11 +61,44 @@ def test_images_match_lerobot_and_pairs_index(nav2d, tmp_path):
     assert f.images.shape == (120, 48, 48, 3) and f.images.dtype == np.uint8
     assert isinstance(f.images, np.memmap)
     ds = open_dataset(nav2d)
-    for i in (0, 37, 119):
+    for i in range(len(ds)):  # every frame, across both data files
         ref = (ds[i]["observation.image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         np.testing.assert_array_equal(f.images[i], ref)
     assert (f.episode_index[f.first_frame] == f.episode_index).all()
     assert (f.frame_index[f.first_frame] == 0).all()
+
+
+def test_parallel_tasks_place_every_row(nav2d, tmp_path, monkeypatch):
+    """Small tasks (several per file, decoded in any order) still land every row in place."""
+    from ccrig_data.dataset import data_files, read_columns
+
+    whole = load_frames(nav2d, cache_dir=tmp_path / "whole")
+    monkeypatch.setattr(frames_mod, "CHUNK", 7)  # tasks of 1-2 episodes, files split up
+    tasks, total = frames_mod._row_group_tasks(data_files(nav2d))
+    assert total == 120 and len(tasks) > len(data_files(nav2d))
+    small = load_frames(nav2d, cache_dir=tmp_path / "small")
+    np.testing.assert_array_equal(small.images, whole.images)
+    cols = read_columns(nav2d, ["episode_index", "frame_index"])
+    np.testing.assert_array_equal(small.episode_index, cols["episode_index"].reshape(-1))
+    np.testing.assert_array_equal(small.frame_index, cols["frame_index"].reshape(-1))
+
+
+def test_png_rows_stored_as_paths_are_read_from_disk(tmp_path):
+    import cv2
+    import pyarrow as pa
+
+    ims = [np.full((4, 4, 3), v, np.uint8) for v in (10, 200)]
+    pngs = [cv2.imencode(".png", im)[1].tobytes() for im in ims]
+    (tmp_path / "images").mkdir()
+    (tmp_path / "images" / "b.png").write_bytes(pngs[1])
+    col = pa.StructArray.from_arrays(
+        [pa.array([pngs[0], None], pa.binary()), pa.array([None, "images/b.png"])],
+        ["bytes", "path"],
+    )
+    data, offsets = frames_mod._png_buffer(col, tmp_path)
+    out = np.zeros((2, 4, 4, 3), np.uint8)
+    frames_mod._decode_into(data, offsets, out)
+    np.testing.assert_array_equal(out, np.stack(ims))
 
 
 def test_pairs_never_cross_episodes_and_split_by_episode(nav2d, tmp_path):
