@@ -55,7 +55,7 @@ def main() -> None:
     parser.add_argument("--big-mb", type=int, default=48)
     parser.add_argument("--small", type=int, default=128)
     parser.add_argument("--small-kb", type=int, default=128)
-    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--rounds", type=int, default=5)
     args = parser.parse_args()
 
     work = Path(tempfile.mkdtemp(prefix="ccrig-bench-hub-"))

@@ -15,8 +15,8 @@ import os
 import shutil
 import tempfile
 import threading
-from collections.abc import Callable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -77,7 +77,7 @@ class Store(Protocol):
 
     def check(self) -> None: ...
     def sizes(self, folder: str) -> dict[str, int]: ...
-    def put_files(self, pairs: list[tuple[Path, str]]) -> None: ...
+    def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None: ...
     def put_bytes(self, key: str, data: bytes) -> None: ...
     def get_bytes(self, key: str) -> bytes | None: ...
     def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None: ...
@@ -104,7 +104,8 @@ class LocalStore:
             return {}
         return {p.name: p.stat().st_size for p in path.iterdir() if not p.name.startswith(".")}
 
-    def put_files(self, pairs: list[tuple[Path, str]]) -> None:
+    def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None:
+        """Copy the pairs as they arrive (e.g. as they are hashed), LOCAL_WORKERS at a time."""
         with ThreadPoolExecutor(LOCAL_WORKERS) as pool:
             list(pool.map(lambda pair: self._put_file(*pair), pairs))
 
@@ -224,17 +225,35 @@ class S3Store:
                 return {}
         return {i["name"].rsplit("/", 1)[-1]: int(i["size"]) for i in found if i["type"] == "file"}
 
-    def put_files(self, pairs: list[tuple[Path, str]]) -> None:
-        if not pairs:
-            return
+    def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None:
+        """Upload the pairs as they arrive (e.g. as they are hashed), S3_BATCH in flight.
+
+        One continuous stream on s3fs's event loop: no batch waits for its slowest file
+        before the next starts. The first failure stops the stream and is raised.
+        """
+        gate = threading.BoundedSemaphore(S3_BATCH)
+        pending: list[Future] = []
         with self._errors():
-            self.fs.put(
-                [str(local) for local, _ in pairs],
-                [self._full(key) for _, key in pairs],
-                batch_size=S3_BATCH,
-                chunksize=PART_SIZE,
-                max_concurrency=PART_CONCURRENCY,
-            )
+            try:
+                for local, key in pairs:
+                    gate.acquire()
+                    for future in [f for f in pending if f.done()]:
+                        future.result()  # raises the first failure
+                        pending.remove(future)
+                    upload = self.fs._put_file(
+                        str(local),
+                        self._full(key),
+                        chunksize=PART_SIZE,
+                        max_concurrency=PART_CONCURRENCY,
+                    )
+                    future = asyncio.run_coroutine_threadsafe(upload, self.fs.loop)
+                    future.add_done_callback(lambda _: gate.release())
+                    pending.append(future)
+                for future in pending:
+                    future.result()
+            finally:
+                for future in pending:
+                    future.cancel()
 
     def put_bytes(self, key: str, data: bytes) -> None:
         with self._errors():

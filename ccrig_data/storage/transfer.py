@@ -14,7 +14,7 @@ import shutil
 import sys
 import tempfile
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -34,10 +34,8 @@ from ccrig_data.storage.manifest import (
     verify_file,
 )
 
-# A push uploads in groups (one batched store call each) while threads hash the next group, so
-# hashing and transfer overlap; a group is also the unit an interrupted push resumes from.
-GROUP_FILES = 64
-GROUP_BYTES = 256 * 2**20
+# A push hashes in HASH_WORKERS threads and streams each file to the store as soon as its hash
+# is known, so hashing overlaps the transfer; every object stored is one a resume can skip.
 HASH_WORKERS = 2
 # Test hook: the push stalls once this many objects are uploaded, so a test can kill it mid-way.
 PAUSE_ENV = "CCRIG_TEST_PUSH_PAUSE_AFTER"
@@ -87,29 +85,15 @@ def push_revision(
     store.check()
     stored = store.sizes("objects")
     pause_after = int(os.environ.get(PAUSE_ENV, "0") or 0)
-    group_files = pause_after or GROUP_FILES
 
     entries: list[FileEntry] = []
     queued: set[str] = set()
-    group: list[tuple[str, Path, os.stat_result, FileEntry]] = []
-    uploaded = bytes_uploaded = skipped = 0
+    sent: list[tuple[str, Path, os.stat_result, FileEntry]] = []
+    skipped = 0
 
-    def flush() -> None:
-        nonlocal uploaded, bytes_uploaded
-        store.put_files([(local, object_key(entry.sha256)) for _, local, _, entry in group])
-        for rel, local, before, _ in group:
-            after = local.stat()
-            if (after.st_size, after.st_mtime_ns) != (before.st_size, before.st_mtime_ns):
-                raise CcrigError(f"{rel} changed while it was pushed; push again when it is done")
-        uploaded += len(group)
-        bytes_uploaded += sum(entry.size for *_, entry in group)
-        group.clear()
-        if pause_after and uploaded >= pause_after:
-            print(f"ccrig: {PAUSE_ENV}={pause_after} reached; pausing", file=sys.stderr, flush=True)
-            time.sleep(3600)
-
-    # Hashing runs ahead in threads while this thread uploads the groups already hashed.
-    with ThreadPoolExecutor(max_workers=HASH_WORKERS) as hasher:
+    def uploads() -> Iterator[tuple[Path, str]]:
+        """Objects to send, in hash order; duplicates and stored objects are left out."""
+        nonlocal skipped
         for rel, local, before, (size, digest) in hasher.map(_stat_and_hash, files):
             entry = FileEntry(rel, size, digest)
             entries.append(entry)
@@ -119,11 +103,20 @@ def push_revision(
             if stored.get(digest) == size:
                 skipped += 1
                 continue
-            group.append((rel, local, before, entry))
-            if len(group) >= group_files or sum(e.size for *_, e in group) >= GROUP_BYTES:
-                flush()
-        if group:
-            flush()
+            sent.append((rel, local, before, entry))
+            yield local, object_key(digest)
+            if pause_after and len(sent) >= pause_after:
+                return
+
+    with ThreadPoolExecutor(max_workers=HASH_WORKERS) as hasher:
+        store.put_files(uploads())
+    for rel, local, before, _ in sent:
+        after = local.stat()
+        if (after.st_size, after.st_mtime_ns) != (before.st_size, before.st_mtime_ns):
+            raise CcrigError(f"{rel} changed while it was pushed; push again when it is done")
+    if pause_after and len(sent) >= pause_after:
+        print(f"ccrig: {PAUSE_ENV}={pause_after} reached; pausing", file=sys.stderr, flush=True)
+        time.sleep(3600)
 
     revision, manifest = encode_manifest(entries, source_kind, codebase_version)
     store.put_bytes(revision_key(revision), manifest)
@@ -133,9 +126,9 @@ def push_revision(
         revision=revision,
         refs=refs,
         files=len(files),
-        uploaded=uploaded,
+        uploaded=len(sent),
         skipped=skipped,
-        bytes_uploaded=bytes_uploaded,
+        bytes_uploaded=sum(entry.size for *_, entry in sent),
         total_bytes=sum(e.size for e in entries),
     )
 
