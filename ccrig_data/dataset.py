@@ -30,6 +30,7 @@ from ccrig_data.io import read_json, write_json
 # datasets never decode video, so keep that out of users' terminals.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+import lerobot.datasets.compute_stats as _lerobot_stats  # noqa: E402
 import lerobot.datasets.dataset_writer as _lerobot_writer  # noqa: E402
 from datasets.table import embed_table_storage  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
@@ -62,6 +63,49 @@ def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
 
 
 _lerobot_writer.embed_images = _embed_images_batched
+
+_lerobot_stats_update = _lerobot_stats.RunningQuantileStats.update
+
+
+def _stats_update_by_pixel_value(self: Any, batch: np.ndarray) -> None:
+    """lerobot's first stats update of a uint8 image batch, from per-channel value counts.
+
+    lerobot 0.6.1 reduces every pixel of the episode several times over a strided axis and
+    bins them with `np.histogram` against 5000 explicit edges (a sort per channel): ~30 ms of
+    the ~50 ms that a 100-frame 48x48 episode's stats cost. A uint8 channel holds at most 256
+    distinct values, so one `bincount` per channel gives everything: min and max exactly, the
+    histogram exactly (the distinct values binned against lerobot's own edges, weighted by their
+    counts), and mean / mean of squares summed exactly in float64 (lerobot's float32 sums
+    drift: on a narrow channel its std can be ~20% off). Any other batch takes lerobot's path.
+    tests/test_collect.py compares.
+    """
+    flat = batch.reshape(-1, batch.shape[-1])
+    if self._count or flat.dtype != np.uint8 or len(flat) < 2:
+        _lerobot_stats_update(self, batch)
+        return
+    counts = np.stack([np.bincount(flat[:, i], minlength=256) for i in range(flat.shape[1])])
+    values = np.arange(256, dtype=np.float64)
+    present = counts > 0
+    self._count = len(flat)
+    self._mean = (counts @ values / len(flat)).astype(np.float32)
+    self._mean_of_squares = (counts @ values**2 / len(flat)).astype(np.float32)
+    self._min = np.argmax(present, axis=1).astype(np.float32)
+    self._max = (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float32)
+    bins = self._num_quantile_bins
+    self._bin_edges = [
+        np.linspace(lo - 1e-10, hi + 1e-10, bins + 1)
+        for lo, hi in zip(self._min, self._max, strict=True)
+    ]
+    self._histograms = []
+    for channel, edges in zip(counts, self._bin_edges, strict=True):
+        present_values = np.flatnonzero(channel)
+        hist, _ = np.histogram(
+            present_values.astype(np.float32), bins=edges, weights=channel[present_values]
+        )
+        self._histograms.append(hist.astype(np.float64))  # lerobot's dtype
+
+
+_lerobot_stats.RunningQuantileStats.update = _stats_update_by_pixel_value
 
 
 def dataset_features(env: Any) -> dict[str, dict]:

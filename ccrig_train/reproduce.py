@@ -8,8 +8,9 @@ seed's mean over eval episodes; offline and finetuned), curves.png, samples.png 
 CC-VAE samples / VAE samples), vae_report.json and results.json. Every stage is skipped when its
 output is already complete, so an interrupted reproduction continues where it stopped.
 
-Scales: `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per env), `paper` (the
-authors' sizes: 1000 x 100 random samples, 150k VAE steps, 100k TD3 updates; for a GPU machine).
+Scales: `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per env), `medium`
+(small with 3x the VAE steps and no finetune), `paper` (the authors' sizes: 1000 x 100 random
+samples, 150k VAE steps, 100k TD3 updates; for a GPU machine).
 """
 
 from __future__ import annotations
@@ -51,6 +52,12 @@ SCALES: dict[str, dict[str, Scale]] = {
     "small": {
         "nav2d": Scale(1000, 20, 2500, 6000, 30, (0, 1), finetune_episodes=20),
         "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10),
+    },
+    # small's data and RL with 3x the VAE training: does a better representation separate the
+    # methods? (nav2d: ~1 h of VAE training here, reusing small's dataset and VAE runs)
+    "medium": {
+        "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
+        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1)),
     },
     "paper": {
         "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),

@@ -17,7 +17,10 @@ def _names(text: str) -> tuple[str, ...]:
 def reproduce(
     out: Path = typer.Option(Path("results"), help="tables and figures land in OUT/<env>/"),
     env: str = typer.Option("nav2d,pusher", help="comma-separated envs"),
-    scale: str = typer.Option("small", help="demo, small (this 2-core machine) or paper (GPU)"),
+    scale: str = typer.Option(
+        "small",
+        help="demo, small (this 2-core machine), medium (small, 3x VAE steps) or paper (GPU)",
+    ),
     methods: str = typer.Option("ccrig,rig,oracle"),
     seeds: str = typer.Option("", help="comma-separated seeds (default: the scale's)"),
     finetune: bool = typer.Option(True, help="also finetune online (scale's episode count)"),

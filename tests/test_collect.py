@@ -128,6 +128,35 @@ def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     assert ours.equals(theirs)
 
 
+def test_image_stats_match_lerobots_own(monkeypatch):
+    """Stats from per-channel pixel counts equal lerobot's: min, max, count and the histogram
+    quantiles exactly. Mean and std are exact float64 sums, checked against numpy in float64;
+    lerobot's float32 running sums are not compared: on a narrow channel of 230k pixels its
+    std is ~19% off (mean of squares minus squared mean, in float32)."""
+    import lerobot.datasets.compute_stats as cs
+
+    from ccrig_data import dataset as ds_mod
+
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (100, 3, 48, 48), dtype=np.uint8)
+    images[:, 1] = rng.integers(90, 101, (100, 48, 48))  # a narrow channel: edges inside
+    images[::7, 2] = 255
+    fractional = rng.normal(size=(5000, 2)).astype(np.float32)  # not pixels: lerobot's path
+    cases = [(images, (0, 2, 3), True), (images[:1], (0, 2, 3), True), (fractional, 0, False)]
+    ours = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
+    monkeypatch.setattr(cs.RunningQuantileStats, "update", ds_mod._lerobot_stats_update)
+    theirs = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
+    exact = images.astype(np.float64)
+    for key, value in (("mean", exact.mean((0, 2, 3))), ("std", exact.std((0, 2, 3)))):
+        np.testing.assert_allclose(ours[0][key].reshape(-1), value, rtol=1e-5, err_msg=key)
+    for mine, ref in zip(ours, theirs, strict=True):
+        assert mine.keys() == ref.keys()
+        for key in ref:
+            assert mine[key].shape == ref[key].shape and mine[key].dtype == ref[key].dtype, key
+            if key not in ("mean", "std") or mine is not ours[0]:
+                np.testing.assert_array_equal(mine[key], ref[key], err_msg=key)
+
+
 @pytest.mark.slow
 def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
