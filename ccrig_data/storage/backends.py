@@ -15,7 +15,7 @@ import os
 import shutil
 import tempfile
 import threading
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,11 +33,12 @@ RETRIES = 2
 # Objects at least twice PART_SIZE go up as multipart, PART_CONCURRENCY parts at a time; smaller
 # ones in one PUT, which s3fs reads whole. With S3_BATCH transfers in flight that bounds the
 # memory a push holds to about S3_BATCH * 2 * PART_SIZE (16 * 32 MiB), whatever the file sizes.
-# Downloads stream in 64 KiB reads, so more of them can be in flight.
+# Downloads stream in CHUNK_BYTES reads (hashed as they arrive), so more can be in flight.
 PART_SIZE = 16 * 2**20
 PART_CONCURRENCY = 4
 S3_BATCH = 16
 S3_GET_BATCH = 128
+CHUNK_BYTES = 2**20  # read size of downloads, hashed as they arrive
 LOCAL_WORKERS = 4
 
 
@@ -80,7 +81,7 @@ class Store(Protocol):
     def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None: ...
     def put_bytes(self, key: str, data: bytes) -> None: ...
     def get_bytes(self, key: str) -> bytes | None: ...
-    def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None: ...
+    def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]: ...
     def list(self, folder: str) -> list[str]: ...
 
 
@@ -128,19 +129,22 @@ class LocalStore:
         path = self._path(key)
         return path.read_bytes() if path.is_file() else None
 
-    def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None:
-        def get(index: int) -> None:
-            self._get_file(*pairs[index])
-            done(index)
-
+    def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]:
+        """Copy each object to its path; returns each copy's (size, sha256), hashed in passing."""
         with ThreadPoolExecutor(LOCAL_WORKERS) as pool:
-            list(pool.map(get, range(len(pairs))))
+            return list(pool.map(lambda pair: self._get_file(*pair), pairs))
 
-    def _get_file(self, key: str, local: Path) -> None:
+    def _get_file(self, key: str, local: Path) -> tuple[int, str]:
         source = self._path(key)
         if not source.is_file():
             raise CcrigError(f"object {key} is missing from {self.url}; push the revision again")
-        shutil.copyfile(source, local)
+        digest, size = hashlib.sha256(), 0
+        with open(source, "rb") as src, open(local, "wb") as dst:
+            while chunk := src.read(CHUNK_BYTES):
+                digest.update(chunk)
+                dst.write(chunk)
+                size += len(chunk)
+        return size, digest.hexdigest()
 
     def list(self, prefix: str) -> list[str]:
         folder = self._path(prefix)
@@ -266,31 +270,61 @@ class S3Store:
             except FileNotFoundError:
                 return None
 
-    def get_files(self, pairs: list[tuple[str, Path]], done: Callable[[int], None]) -> None:
-        """Download with up to S3_GET_BATCH in flight, calling `done(i)` as each one lands."""
+    def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]:
+        """Download with up to S3_GET_BATCH in flight; returns each file's (size, sha256).
+
+        The hash is taken from the bytes as they arrive, so checking a pull costs no second
+        read of the files and no wait after the last byte.
+        """
         from fsspec.asyn import sync
 
-        async def one(index: int, gate: asyncio.Semaphore) -> None:
-            key, local = pairs[index]
-            async with gate:
-                await self.fs._get_file(self._full(key), str(local))
-            done(index)
-
-        async def every() -> None:
+        async def every() -> list[tuple[int, str]]:
             gate = asyncio.Semaphore(S3_GET_BATCH)
-            jobs = [one(i, gate) for i in range(len(pairs))]
-            for result in await asyncio.gather(*jobs, return_exceptions=True):
+
+            async def one(key: str, local: Path) -> tuple[int, str]:
+                async with gate:
+                    return await self._get_hashed(self._full(key), local)
+
+            results = await asyncio.gather(*(one(*pair) for pair in pairs), return_exceptions=True)
+            for result in results:
                 if isinstance(result, BaseException):
                     raise result
+            return results
 
         with self._errors():
             try:
-                sync(self.fs.loop, every)
+                return sync(self.fs.loop, every)
             except FileNotFoundError as exc:
                 raise CcrigError(
                     f"an object is missing from {self.url} ({_one_line(exc)}); "
                     "push the revision again"
                 ) from None
+
+    async def _get_hashed(self, path: str, local: Path) -> tuple[int, str]:
+        """Stream one object to `local`, hashing it; a dropped connection resumes at its offset
+        (as s3fs's own `_get_file` does), up to RETRIES times."""
+        from s3fs.core import S3_RETRYABLE_ERRORS
+
+        bucket, key, _ = self.fs.split_path(path)
+        digest, size, failures = hashlib.sha256(), 0, 0
+        with open(local, "wb") as f:
+            while True:
+                extra = {"Range": f"bytes={size}-"} if size else {}
+                resp = await self.fs._call_s3("get_object", Bucket=bucket, Key=key, **extra)
+                body = resp["Body"]
+                try:
+                    while chunk := await body.read(CHUNK_BYTES):
+                        digest.update(chunk)
+                        f.write(chunk)
+                        size += len(chunk)
+                    return size, digest.hexdigest()
+                except S3_RETRYABLE_ERRORS:
+                    failures += 1
+                    if failures > RETRIES:
+                        raise
+                    await asyncio.sleep(min(1.7**failures * 0.1, 15))
+                finally:
+                    body.close()
 
     def list(self, folder: str) -> list[str]:
         return sorted(self.sizes(folder))

@@ -55,7 +55,11 @@ def hash_file(path: Path) -> tuple[int, str]:
 
 def verify_file(path: Path, entry: FileEntry) -> None:
     """Refuse a downloaded file whose size or sha256 differs from the manifest's."""
-    size, digest = hash_file(path)
+    check_content(entry, *hash_file(path))
+
+
+def check_content(entry: FileEntry, size: int, digest: str) -> None:
+    """Refuse downloaded content (its size and sha256) that differs from the manifest's entry."""
     if size != entry.size or digest != entry.sha256:
         raise CcrigError(
             f"{entry.path}: downloaded content does not match the manifest "

@@ -25,13 +25,13 @@ from ccrig_data.storage.backends import Store, open_store, parse_url
 from ccrig_data.storage.manifest import (
     FileEntry,
     Manifest,
+    check_content,
     check_ref,
     decode_manifest,
     describe_tree,
     encode_manifest,
     hash_file,
     scan_tree,
-    verify_file,
 )
 
 # A push hashes in HASH_WORKERS threads and streams each file to the store as soon as its hash
@@ -193,20 +193,14 @@ def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
 
 
 def download(store: Store, manifest: Manifest, staging: Path) -> None:
-    """Fetch every file of `manifest` under `staging`; each is verified as soon as it lands."""
+    """Fetch every file of `manifest` under `staging`, checking each one's size and sha256."""
     targets = [safe_join(staging, entry.path) for entry in manifest.files]
     for target in targets:
         target.parent.mkdir(parents=True, exist_ok=True)
-    with ThreadPoolExecutor(max_workers=HASH_WORKERS) as verifier:
-        checks = []
-
-        def landed(index: int) -> None:
-            checks.append(verifier.submit(verify_file, targets[index], manifest.files[index]))
-
-        keys = [object_key(entry.sha256) for entry in manifest.files]
-        store.get_files(list(zip(keys, targets, strict=True)), landed)
-        for check in checks:
-            check.result()
+    keys = [object_key(entry.sha256) for entry in manifest.files]
+    contents = store.get_files(list(zip(keys, targets, strict=True)))
+    for entry, (size, digest) in zip(manifest.files, contents, strict=True):
+        check_content(entry, size, digest)
 
 
 def pull(
