@@ -7,6 +7,7 @@ import shutil
 
 import numpy as np
 import pytest
+from conftest import collect_small
 
 from ccrig_data import frames as frames_mod
 from ccrig_data.collect import CollectConfig, collect
@@ -22,12 +23,7 @@ from ccrig_data.frames import (
 
 @pytest.fixture(scope="module")
 def nav2d(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data") / "nav2d"
-    collect(
-        CollectConfig(env="nav2d", episodes=12, horizon=10, out=str(root), seed=0, workers=1),
-        progress=False,
-    )
-    return root
+    return collect_small(tmp_path_factory.mktemp("data") / "nav2d", "nav2d", 12, 10)
 
 
 @pytest.fixture(scope="module")
@@ -123,11 +119,8 @@ def test_cache_reused_and_invalidated_on_append(nav2d, tmp_path, monkeypatch):
     assert len(load_frames(root, cache_dir=tmp_path / "cache")) == 120
     monkeypatch.undo()
     before = dataset_fingerprint(root)
-    collect(
-        CollectConfig(env="nav2d", episodes=13, horizon=10, out=str(root), seed=0, workers=1),
-        resume=True,
-        progress=False,
-    )
+    config = CollectConfig(env="nav2d", episodes=13, horizon=10, out=str(root), workers=1)
+    collect(config, resume=True, progress=False)
     assert dataset_fingerprint(root) != before
     f = load_frames(root, cache_dir=tmp_path / "cache")
     assert len(f) == 130 and len(list((tmp_path / "cache").glob("*.npy"))) == 2

@@ -13,12 +13,11 @@ import shutil
 import numpy as np
 import pytest
 import torch
-from conftest import train_tiny_ccvae
+from conftest import collect_small, train_tiny_ccvae
 from safetensors.torch import load_file
 from typer.testing import CliRunner
 
 import cli.rl  # noqa: F401  (registers offline-rl and eval)
-from ccrig_data.collect import CollectConfig, collect
 from ccrig_data.errors import CcrigError
 from ccrig_train.buffer import RelabelConfig, ReplayBuffer
 from ccrig_train.evaluate import EvalConfig, GoalReachingPolicy, evaluate, evaluate_env
@@ -35,11 +34,9 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 @pytest.fixture(scope="module")
 def nav(tmp_path_factory):
-    out = tmp_path_factory.mktemp("data") / "nav2d"
-    config = CollectConfig(
-        env="nav2d", episodes=60, horizon=20, out=str(out), seed=0, workers=1, flush_episodes=100
+    return collect_small(
+        tmp_path_factory.mktemp("data") / "nav2d", "nav2d", 60, 20, flush_episodes=100
     )
-    return collect(config, progress=False)
 
 
 @pytest.fixture(scope="module")

@@ -9,9 +9,9 @@ import shutil
 import numpy as np
 import pytest
 import torch
+from conftest import collect_small
 from safetensors.torch import load_file
 
-from ccrig_data.collect import CollectConfig, collect
 from ccrig_data.errors import CcrigError
 from ccrig_train import vae_train
 from ccrig_train.checkpoint import latest_step
@@ -23,12 +23,7 @@ from ccrig_train.vae_train import VAETrainConfig, beta_at, train_vae
 
 @pytest.fixture(scope="module")
 def pusher(tmp_path_factory):
-    root = tmp_path_factory.mktemp("data") / "pusher"
-    collect(
-        CollectConfig(env="pusher", episodes=8, horizon=10, out=str(root), seed=0, workers=1),
-        progress=False,
-    )
-    return root
+    return collect_small(tmp_path_factory.mktemp("data") / "pusher", "pusher", 8, 10)
 
 
 @pytest.fixture(autouse=True)
