@@ -7,6 +7,9 @@ collection in <= 3 minutes on the 2-core machine.
 
     .venv/bin/python bench/collect.py                      # 1000 x 100 pusher, workers = cores
     .venv/bin/python bench/collect.py --episodes 200       # quicker
+
+It also prints where the writer's time goes: recorded episodes written again through
+`DatasetAppender` in this process alone, with lerobot's calls timed (ms per frame).
 """
 
 from __future__ import annotations
@@ -19,7 +22,14 @@ import tempfile
 import time
 from pathlib import Path
 
-from ccrig_data.collect import CollectConfig, _init_worker, _worker_rollout, collect
+from ccrig_data.collect import (
+    CollectConfig,
+    _init_worker,
+    _make_env,
+    _worker_rollout,
+    collect,
+    rollout_random_episode,
+)
 
 
 def raw_frames_per_second(config: CollectConfig, workers: int, episodes: int) -> float:
@@ -33,6 +43,58 @@ def raw_frames_per_second(config: CollectConfig, workers: int, episodes: int) ->
     return episodes * config.horizon / elapsed
 
 
+def writer_breakdown(config: CollectConfig, episodes: int) -> dict[str, float]:
+    """ms per frame of the writer alone and of the lerobot calls inside it (nested: stats
+    are part of save_episode)."""
+    import lerobot.datasets.dataset_writer as writer_mod
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender, dataset_features
+
+    env = _make_env(config)
+    recorded = [rollout_random_episode(env, i, config) for i in range(min(episodes, 10))]
+    features, robot_type = dataset_features(env.unwrapped), env.unwrapped.robot_type
+    env.close()
+    spent = {"add_frame": 0.0, "save_episode": 0.0, "episode stats": 0.0, "resume": 0.0}
+    timed = [
+        (LeRobotDataset, "add_frame", "add_frame"),
+        (LeRobotDataset, "save_episode", "save_episode"),
+        (writer_mod, "compute_episode_stats", "episode stats"),
+        (LeRobotDataset, "resume", "resume"),
+    ]
+    originals = [(owner, name, getattr(owner, name)) for owner, name, _ in timed]
+
+    def timer(fn, key):
+        def wrapped(*args, **kwargs):
+            start = time.perf_counter()
+            try:
+                return fn(*args, **kwargs)
+            finally:
+                spent[key] += time.perf_counter() - start
+
+        return wrapped
+
+    for (owner, name, key), (_, _, fn) in zip(timed, originals, strict=True):
+        setattr(
+            owner,
+            name,
+            classmethod(timer(fn.__func__, key)) if name == "resume" else timer(fn, key),
+        )
+    out = Path(tempfile.mkdtemp(prefix="ccrig-bench-writer-")) / "ds"
+    try:
+        start = time.perf_counter()
+        with DatasetAppender(out, features, robot_type) as appender:
+            for i in range(episodes):
+                appender.add_episode(recorded[i % len(recorded)], RANDOM_TASK)
+        spent = {"writer in all": time.perf_counter() - start, **spent}
+    finally:
+        for owner, name, fn in originals:
+            setattr(owner, name, fn)
+        shutil.rmtree(out.parent)
+    frames = episodes * config.horizon
+    return {k: v / frames * 1e3 for k, v in spent.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="pusher")
@@ -40,6 +102,7 @@ def main() -> None:
     parser.add_argument("--horizon", type=int, default=100)
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--raw-episodes", type=int, default=100)
+    parser.add_argument("--writer-episodes", type=int, default=100, help="0: no breakdown")
     args = parser.parse_args()
 
     out = Path(tempfile.mkdtemp(prefix="ccrig-bench-collect-")) / "ds"
@@ -63,6 +126,10 @@ def main() -> None:
     print(f"ratio collect/raw {ours / raw:8.2f}  (target >= 0.9)")
     if (args.env, args.episodes, args.horizon) == ("pusher", 1000, 100):
         print(f"1000 x 100 pusher wall time {wall:.0f} s (target <= 180 s)")
+    if args.writer_episodes:
+        parts = writer_breakdown(config, args.writer_episodes)
+        print(f"writer alone, ms per frame ({args.writer_episodes} episodes, one process):")
+        print("  " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
 
 
 if __name__ == "__main__":

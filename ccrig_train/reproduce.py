@@ -54,7 +54,7 @@ SCALES: dict[str, dict[str, Scale]] = {
         "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10),
     },
     # small's data and RL with 3x the VAE training: does a better representation separate the
-    # methods? (nav2d: ~1 h of VAE training here, reusing small's dataset and VAE runs)
+    # methods? (copying small's work dir in first resumes its VAE runs instead of starting over)
     "medium": {
         "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
         "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1)),

@@ -38,7 +38,7 @@ PART_SIZE = 16 * 2**20
 PART_CONCURRENCY = 4
 S3_BATCH = 16
 S3_GET_BATCH = 128
-CHUNK_BYTES = 2**20  # read size of downloads, hashed as they arrive
+CHUNK_BYTES = 2**20
 LOCAL_WORKERS = 4
 
 
