@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -92,19 +93,20 @@ def _default_cache_dir() -> Path:
     return Path(os.environ.get("CCRIG_CACHE", Path.home() / ".cache" / "ccrig" / "frames"))
 
 
-def _decode_png(data: np.ndarray, size: int) -> np.ndarray:
-    rgb = cv2.imdecode(data, cv2.IMREAD_COLOR_RGB)  # no BGR->RGB pass
-    if rgb is None:
-        raise CcrigError("an image in the dataset could not be decoded; the file may be corrupt")
-    return rgb if rgb.shape[:2] == (size, size) else resize_images(rgb[None], size)[0]
-
-
 def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
-    """Decode PNG i = data[offsets[i]:offsets[i + 1]] into out[i] (cv2 releases the GIL)."""
-    size = out.shape[1]
+    """Decode PNG i = data[offsets[i]:offsets[i + 1]] into out[i], resized to out's size.
+
+    cv2 releases the GIL while it decodes, so threads decoding different rows overlap.
+    """
     bounds = offsets.tolist()  # Python ints: the per-image slicing stays cheap
+    shape = out.shape[1:]
     for i, (start, end) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        out[i] = _decode_png(data[start:end], size)
+        rgb = cv2.imdecode(data[start:end], cv2.IMREAD_COLOR_RGB)  # no BGR->RGB pass
+        if rgb is None:
+            raise CcrigError(
+                "an image in the dataset could not be decoded; the file may be corrupt"
+            )
+        out[i] = rgb if rgb.shape == shape else resize_images(rgb[None], shape[0])[0]
 
 
 def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -152,35 +154,55 @@ def _row_group_tasks(files: list[Path]) -> tuple[list[tuple[Path, list[int], int
     return tasks, row
 
 
-def _decode_image_feature(
-    root: Path, key: str, out: np.ndarray, threads: int, bar
-) -> dict[str, np.ndarray]:
-    """Decode the PNG column straight into `out`; the index columns come along in the same pass.
+def _write_all(fd: int, data: np.ndarray, offset: int) -> None:
+    """pwrite the whole C-contiguous array at `offset` (pwrite may write less than asked)."""
+    view = memoryview(data).cast("B")
+    while view:
+        written = os.pwrite(fd, view, offset)
+        view, offset = view[written:], offset + written
 
-    Each thread reads and decodes whole row-group tasks (pyarrow and cv2 release the GIL), so
-    reading overlaps decoding and there is one hand-off per ~CHUNK rows, not per image.
+
+def _decode_image_feature(
+    root: Path, key: str, target: Path, data_offset: int, shape: tuple, threads: int, bar
+) -> dict[str, np.ndarray]:
+    """Decode the PNG column into the .npy file `target`; the index columns come in the same pass.
+
+    Each thread reads and decodes whole row-group tasks (pyarrow and cv2 release the GIL) into
+    its own reused buffer and `pwrite`s it at the rows' place in the file. Writing through a
+    fresh memmap instead costs a page fault per 4 KiB plus an msync (10k 48x48 frames, 20
+    alternating rounds here: median 23.7k frames/s through a memmap, 24.7k with pwrite).
     """
     import pyarrow.parquet as pq
 
-    plain = out.view(np.ndarray)  # same pages; skips np.memmap's per-slice bookkeeping
     tasks, total = _row_group_tasks(data_files(root))
-    if total != len(out):
-        raise CcrigError(f"{root}: the data files hold {total} rows but info.json lists {len(out)}")
+    if total != shape[0]:
+        raise CcrigError(f"{root}: the data files hold {total} rows but info.json lists {shape[0]}")
+    frame_bytes = int(np.prod(shape[1:]))
+    buffers = threading.local()
 
     def run(task: tuple[Path, list[int], int]) -> list[dict[str, np.ndarray]]:
         path, groups, row = task
-        reader = pq.ParquetFile(path)
+        if not hasattr(buffers, "images"):
+            buffers.images = np.empty((CHUNK, *shape[1:]), np.uint8)
         parts = []
-        for batch in reader.iter_batches(CHUNK, groups, columns=[key, *INDEX_COLUMNS]):
+        for batch in pq.ParquetFile(path).iter_batches(
+            CHUNK, groups, columns=[key, *INDEX_COLUMNS]
+        ):
             data, offsets = _png_buffer(batch.column(key), root)
-            _decode_into(data, offsets, plain[row : row + batch.num_rows])
+            images = buffers.images[: batch.num_rows]
+            _decode_into(data, offsets, images)
+            _write_all(fd, images, data_offset + row * frame_bytes)
             parts.append({c: batch.column(c).to_numpy() for c in INDEX_COLUMNS})
             row += batch.num_rows
             bar.update(batch.num_rows)
         return parts
 
-    with ThreadPoolExecutor(threads) as pool:
-        parts = [p for task_parts in pool.map(run, tasks) for p in task_parts]
+    fd = os.open(target, os.O_WRONLY)
+    try:
+        with ThreadPoolExecutor(threads) as pool:
+            parts = [p for task_parts in pool.map(run, tasks) for p in task_parts]
+    finally:
+        os.close(fd)
     return {c: np.concatenate([p[c] for p in parts]) for c in INDEX_COLUMNS}
 
 
@@ -276,10 +298,13 @@ def load_frames(
                     cols = read_columns(root, INDEX_COLUMNS)
                     index = cols["index"].astype(np.int64).reshape(-1)
                     _decode_video_feature(root, key, info, index, out, bar)
-                else:
-                    cols = _decode_image_feature(root, key, out, os.cpu_count() or 1, bar)
-            out.flush()
-            del out
+                    out.flush()
+                    del out
+                else:  # only the header and the file's size come from the memmap
+                    offset = out.offset
+                    del out
+                    threads = os.cpu_count() or 1
+                    cols = _decode_image_feature(root, key, tmp, offset, shape, threads, bar)
             np.savez(tmp_index, **cols)
             os.replace(tmp_index, index_path)  # the images last: their presence marks completion
             os.replace(tmp, path)

@@ -128,19 +128,22 @@ def test_cache_reused_and_invalidated_on_append(nav2d, tmp_path, monkeypatch):
 
 
 def test_interrupted_decode_leaves_no_cache(nav2d, tmp_path, monkeypatch):
-    calls = {"n": 0}
-    real = frames_mod._decode_png
+    real = frames_mod._write_all
 
-    def flaky(data, size):
-        calls["n"] += 1
-        if calls["n"] > 50:
-            raise KeyboardInterrupt
-        return real(data, size)
+    def interrupted(fd, data, offset):
+        real(fd, data, offset)  # some frames are in the file, then Ctrl-C
+        raise KeyboardInterrupt
 
-    monkeypatch.setattr(frames_mod, "_decode_png", flaky)
+    monkeypatch.setattr(frames_mod, "_write_all", interrupted)
     with pytest.raises(KeyboardInterrupt):
         load_frames(nav2d, cache_dir=tmp_path)
     assert list(tmp_path.iterdir()) == []
+
+
+def test_undecodable_image_is_a_clear_error(tmp_path):
+    data = np.frombuffer(b"\x89PNG not really", np.uint8)
+    with pytest.raises(CcrigError, match="could not be decoded"):
+        frames_mod._decode_into(data, np.array([0, len(data)]), np.zeros((1, 4, 4, 3), np.uint8))
 
 
 def test_resize_to_64(nav2d, tmp_path):
