@@ -9,9 +9,11 @@ readable at every moment.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import multiprocessing as mp
 import os
 import shutil
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,6 +23,7 @@ import numpy as np
 from ccrig_data.errors import CcrigError
 
 COLLECT_CONFIG = "meta/ccrig_collect.json"
+IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker process
 
 
 @dataclass
@@ -138,19 +141,25 @@ def _worker_rollout(index: int) -> dict[str, np.ndarray]:
 
 
 def _episodes(config: CollectConfig, start: int, workers: int) -> Iterator[dict[str, np.ndarray]]:
-    """Episodes start..N-1 in order, from `workers` processes (in-process when 1)."""
-    indices = range(start, config.episodes)
-    if workers == 1:
-        env = _make_env(config)
-        try:
-            for i in indices:
-                yield rollout_random_episode(env, i, config)
-        finally:
-            env.close()
-        return
+    """Episodes start..N-1 in order, stepped and rendered in `workers` processes.
+
+    Even one worker is its own process, so stepping overlaps the writer in this one (in-process,
+    env and writer would take turns: 300 against 437 frames/s for one pusher process here). At
+    most `IN_FLIGHT_PER_WORKER` episodes per worker are ahead of the writer, so a writer slower
+    than the envs holds a few episodes in memory, not the whole collection.
+    """
     ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
+    indices = iter(range(start, config.episodes))
     with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
-        yield from pool.imap(_worker_rollout, indices, chunksize=1)
+        ahead = deque(
+            pool.apply_async(_worker_rollout, (i,))
+            for i in itertools.islice(indices, IN_FLIGHT_PER_WORKER * workers)
+        )
+        while ahead:
+            episode = ahead.popleft().get()
+            for i in itertools.islice(indices, 1):
+                ahead.append(pool.apply_async(_worker_rollout, (i,)))
+            yield episode
 
 
 def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
