@@ -111,6 +111,30 @@ def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):
     assert image_bytes(root) == image_bytes(nav2d_dataset)
 
 
+def test_workers_run_at_most_a_few_episodes_ahead_of_the_writer(monkeypatch):
+    from multiprocessing.pool import Pool
+
+    from ccrig_data import collect as collect_mod
+
+    submitted = []
+    real = Pool.apply_async
+
+    def counting(self, func, args=(), *rest, **kw):
+        submitted.append(args[0])
+        return real(self, func, args, *rest, **kw)
+
+    monkeypatch.setattr(Pool, "apply_async", counting)
+    config = CollectConfig(env="nav2d", episodes=8, horizon=5, out="unused", workers=1)
+    here = collect_mod._make_env(config)
+    episodes = collect_mod._episodes(config, start=0, workers=1)
+    for taken in range(1, 9):
+        episode = next(episodes)  # the writer takes one; the pool may refill, not race ahead
+        assert len(submitted) <= taken + collect_mod.IN_FLIGHT_PER_WORKER
+        expected = rollout_random_episode(here, taken - 1, config)
+        np.testing.assert_array_equal(episode["action"], expected["action"])
+    assert submitted == list(range(8))
+
+
 def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     import lerobot.datasets.io_utils as io_utils
 
