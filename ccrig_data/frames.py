@@ -3,11 +3,13 @@
 Training a conv VAE reads every frame hundreds of times; decoding PNGs (or video) per sample
 through `LeRobotDataset.__getitem__` would cost far more than the model. So the images of a
 dataset are decoded once, straight from the data parquet files (or the mp4 files for video
-features), resized to the model size, and streamed into an `np.memmap` file under the cache
-directory (`$CCRIG_CACHE` or `~/.cache/ccrig/frames`). The file name carries the dataset
-fingerprint, image key and size; it is written under a temporary name and renamed when complete,
-so an interrupted decode never leaves a cache that looks valid. Datasets larger than RAM work:
-nothing but one chunk of images is held in memory while decoding, and training reads the memmap.
+features), resized to the model size, and written into a `.npy` file under the cache directory
+(`$CCRIG_CACHE` or `~/.cache/ccrig/frames`) that training reads memory-mapped. The file name
+carries the dataset fingerprint, image key and size; it is written under a temporary name and
+renamed when complete, so an interrupted decode (Ctrl-C, kill -9) never leaves a cache that
+looks valid. It is not fsynced: it is a cache, and after a power loss deleting it is the fix.
+Datasets larger than RAM work: nothing but one chunk of images per thread is held in memory
+while decoding.
 """
 
 from __future__ import annotations
@@ -298,7 +300,6 @@ def load_frames(
                     cols = read_columns(root, INDEX_COLUMNS)
                     index = cols["index"].astype(np.int64).reshape(-1)
                     _decode_video_feature(root, key, info, index, out, bar)
-                    out.flush()
                     del out
                 else:  # only the header and the file's size come from the memmap
                     offset = out.offset
