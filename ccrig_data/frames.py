@@ -171,8 +171,8 @@ def _decode_image_feature(
 
     Each thread reads and decodes whole row-group tasks (pyarrow and cv2 release the GIL) into
     its own reused buffer and `pwrite`s it at the rows' place in the file. Writing through a
-    fresh memmap instead costs a page fault per 4 KiB plus an msync (10k 48x48 frames, 20
-    alternating rounds here: median 23.7k frames/s through a memmap, 24.7k with pwrite).
+    fresh memmap instead costs a page fault per 4 KiB plus an msync (a one-off A/B timing, 10k
+    48x48 frames in 20 alternating rounds: median 23.7k frames/s via memmap, 24.7k via pwrite).
     """
     import pyarrow.parquet as pq
 
