@@ -14,9 +14,11 @@ while decoding.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 import threading
+import warnings
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -95,20 +97,60 @@ def _default_cache_dir() -> Path:
     return Path(os.environ.get("CCRIG_CACHE", Path.home() / ".cache" / "ccrig" / "frames"))
 
 
-def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
-    """Decode PNG i = data[offsets[i]:offsets[i + 1]] into out[i], resized to out's size.
+@functools.cache
+def _decode_run():
+    """TorchScript loop over torchvision's image decoders: `(data, offsets, out, start)`.
 
-    cv2 releases the GIL while it decodes, so threads decoding different rows overlap.
+    It decodes image i = data[offsets[i]:offsets[i + 1]] (PNG, JPEG, ...; grey, palette and
+    16-bit images become 8-bit RGB, as cv2.imdecode makes them) into out[i] for i >= start,
+    and returns `(i, image)` at the first image of another size than out's frames, or
+    `(len(out), empty)`. Being TorchScript, the whole loop runs in C++ with the GIL released,
+    so decode threads scale and no Python runs per image. For the 48x48 PNGs of bench/vae.py
+    that made bulk loading 1.45x faster than a cv2.imdecode loop in threads (a one-off A/B, 10
+    alternating rounds: median 27.6k -> 40.2k frames/s). torch.jit.script is deprecated as of
+    torch 2.11, which says so in a warning, but every torch that lerobot 0.6.1 accepts
+    (2.7-2.11) has it.
     """
-    bounds = offsets.tolist()  # Python ints: the per-image slicing stays cheap
-    shape = out.shape[1:]
-    for i, (start, end) in enumerate(zip(bounds[:-1], bounds[1:], strict=True)):
-        rgb = cv2.imdecode(data[start:end], cv2.IMREAD_COLOR_RGB)  # no BGR->RGB pass
-        if rgb is None:
+    import torch
+    from torchvision.io import ImageReadMode, decode_image
+
+    def decode_run(
+        data: torch.Tensor, offsets: list[int], out: torch.Tensor, start: int
+    ) -> tuple[int, torch.Tensor]:
+        for i in range(start, len(offsets) - 1):
+            img = decode_image(data[offsets[i] : offsets[i + 1]], ImageReadMode.RGB)
+            img = img.permute(1, 2, 0)
+            if img.dtype != torch.uint8:  # 16-bit: keep the high byte
+                img = (img.to(torch.int32) >> 8).to(torch.uint8)
+            if img.shape != out.shape[1:]:
+                return i, img
+            out[i].copy_(img)
+        return len(offsets) - 1, torch.empty(0, dtype=torch.uint8)
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", DeprecationWarning)
+        return torch.jit.script(decode_run)
+
+
+def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
+    """Decode image i = data[offsets[i]:offsets[i + 1]] into out[i], resized to out's size."""
+    import torch
+
+    low = int(offsets[0])
+    blob = torch.from_numpy(data[low : int(offsets[-1])].copy())  # writable: torch warns if not
+    bounds = (offsets - low).tolist()
+    out_t, size = torch.from_numpy(out), out.shape[1]
+    i = 0
+    while i < len(out):
+        try:
+            i, other = _decode_run()(blob, bounds, out_t, i)
+        except RuntimeError:
             raise CcrigError(
                 "an image in the dataset could not be decoded; the file may be corrupt"
-            )
-        out[i] = rgb if rgb.shape == shape else resize_images(rgb[None], shape[0])[0]
+            ) from None
+        if i < len(out):  # stored at another size than the model's: resize this one
+            out[i] = resize_images(np.ascontiguousarray(other.numpy())[None], size)[0]
+            i += 1
 
 
 def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -169,10 +211,11 @@ def _decode_image_feature(
 ) -> dict[str, np.ndarray]:
     """Decode the PNG column into the .npy file `target`; the index columns come in the same pass.
 
-    Each thread reads and decodes whole row-group tasks (pyarrow and cv2 release the GIL) into
-    its own reused buffer and `pwrite`s it at the rows' place in the file. Writing through a
-    fresh memmap instead costs a page fault per 4 KiB plus an msync (a one-off A/B timing, 10k
-    48x48 frames in 20 alternating rounds: median 23.7k frames/s via memmap, 24.7k via pwrite).
+    Each thread reads and decodes whole row-group tasks (pyarrow and the TorchScript decoder
+    release the GIL) into its own reused buffer and `pwrite`s it at the rows' place in the
+    file. Writing through a fresh memmap instead costs a page fault per 4 KiB plus an msync (a
+    one-off A/B timing, 10k 48x48 frames in 20 alternating rounds: median 23.7k frames/s via
+    memmap, 24.7k via pwrite).
     """
     import pyarrow.parquet as pq
 
@@ -199,6 +242,7 @@ def _decode_image_feature(
             bar.update(batch.num_rows)
         return parts
 
+    _decode_run()  # compiled once, here: threads must not race to compile it
     fd = os.open(target, os.O_WRONLY)
     try:
         with ThreadPoolExecutor(threads) as pool:

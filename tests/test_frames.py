@@ -147,7 +147,35 @@ def test_undecodable_image_is_a_clear_error(tmp_path):
 
 
 def test_resize_to_64(nav2d, tmp_path):
-    assert load_frames(nav2d, image_size=64, cache_dir=tmp_path).images.shape == (120, 64, 64, 3)
+    native = load_frames(nav2d, cache_dir=tmp_path)
+    resized = load_frames(nav2d, image_size=64, cache_dir=tmp_path)
+    assert resized.images.shape == (120, 64, 64, 3)
+    np.testing.assert_array_equal(resized.images, frames_mod.resize_images(native.images, 64))
+
+
+def test_decoder_reads_what_cv2_reads_at_any_size(tmp_path):
+    """PNG (RGB, grey, 16-bit) and JPEG bytes, some at other sizes, in one batch: each frame
+    equals cv2's decode, resized like the encoder resizes."""
+    import cv2
+
+    rng = np.random.default_rng(0)
+    rgb = rng.integers(0, 256, (6, 8, 8, 3), dtype=np.uint8)
+    blobs = [
+        cv2.imencode(".png", rgb[0])[1],
+        cv2.imencode(".png", rgb[1][:, :, 0])[1],  # grey
+        cv2.imencode(".png", rgb[2].astype(np.uint16) * 256 + 7)[1],  # 16-bit
+        cv2.imencode(".jpg", rgb[3])[1],
+        cv2.imencode(".png", cv2.resize(rgb[4], (12, 10)))[1],  # another size, mid-batch
+        cv2.imencode(".png", rgb[5])[1],
+    ]
+    data = np.concatenate(blobs)
+    offsets = np.r_[0, np.cumsum([len(b) for b in blobs])]
+    out = np.zeros((6, 8, 8, 3), np.uint8)
+    frames_mod._decode_into(data, offsets, out)
+    for i, blob in enumerate(blobs):
+        expected = frames_mod.resize_images(cv2.imdecode(blob, cv2.IMREAD_COLOR_RGB)[None], 8)
+        tolerance = 1 if i == 3 else 0  # JPEG decoders may round differently
+        assert np.abs(out[i].astype(int) - expected[0]).max() <= tolerance, i
 
 
 def test_video_feature_loads_resized(video_dataset, tmp_path):
