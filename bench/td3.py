@@ -13,7 +13,7 @@ fused Adam instead of a per-parameter loop, one foreach lerp for the targets, on
 critic call per layer. On a GPU each of those ops is a kernel launch, which dominates at batch
 128; on a shared 2-core CPU the matmuls and the memory traffic both updates need (Adam's four
 arrays per parameter, the target lerp; an actor forward takes ~350 us with its weights in cache
-and ~450 us after 16 MB of other traffic) dominate, and the ratio measured 1.21-1.41x over runs
+and ~450 us after 16 MB of other traffic) dominate, and the ratio measured 1.20-1.41x over runs
 (2026-12, 1 thread). torch.compile did not pay there (70 s to compile on CPU).
 """
 
