@@ -106,8 +106,8 @@ def _decode_run():
     and returns `(i, image)` at the first image of another size than out's frames, or
     `(len(out), empty)`. Being TorchScript, the whole loop runs in C++ with the GIL released,
     so decode threads scale and no Python runs per image. For the 48x48 PNGs of bench/vae.py
-    that made bulk loading 1.45x faster than a cv2.imdecode loop in threads (a one-off A/B, 10
-    alternating rounds: median 27.6k -> 40.2k frames/s). torch.jit.script is deprecated as of
+    that made bulk loading 1.39x faster than a cv2.imdecode loop in threads (a one-off A/B, 10
+    alternating rounds: median 28.5k -> 39.5k frames/s). torch.jit.script is deprecated as of
     torch 2.11, which says so in a warning, but every torch that lerobot 0.6.1 accepts
     (2.7-2.11) has it.
     """
