@@ -153,7 +153,7 @@ def test_resize_to_64(nav2d, tmp_path):
     np.testing.assert_array_equal(resized.images, frames_mod.resize_images(native.images, 64))
 
 
-def test_decoder_reads_what_cv2_reads_at_any_size(tmp_path):
+def test_decoder_reads_what_cv2_reads_at_any_size():
     """PNG (RGB, grey, 16-bit) and JPEG bytes, some at other sizes, in one batch: each frame
     equals cv2's decode, resized like the encoder resizes."""
     import cv2
