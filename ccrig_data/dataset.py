@@ -24,7 +24,8 @@ from typing import Any
 import numpy as np
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import read_json, write_json
+from ccrig_data.io import read_json, safe_join, write_json
+from ccrig_data.storage.manifest import PENDING_JOURNAL
 
 # lerobot logs a long torchcodec traceback at import when FFmpeg libs are absent; image
 # datasets never decode video, so keep that out of users' terminals.
@@ -47,7 +48,7 @@ CONTEXT_PREFIX = "context."
 RANDOM_TASK = "random interaction"
 POLICY_TASK = "policy rollout"
 CODEBASE_VERSION = "v3.0"
-COMMIT_JOURNAL = "meta/ccrig_commit.json"
+COMMIT_JOURNAL = PENDING_JOURNAL  # ccrig_data.storage.manifest: never pushed or pulled
 EPISODE_RECORDS = "meta/ccrig_episodes.jsonl"
 
 
@@ -151,19 +152,63 @@ def check_version(root: Path) -> dict:
 
 
 def recover(root: Path) -> None:
-    """Finish a commit that a crash interrupted (roll forward from the staging copy)."""
+    """Finish a commit that a crash interrupted (roll forward from the staging copy).
+
+    The journal is a file inside the dataset, so it arrives with anything that copies the
+    dataset (push / pull, rsync, a download): it is trusted for nothing. The staging directory
+    is always this dataset's own (`_staging_dir(root)`; a journal naming another is refused), and
+    every listed path must be a plain relative path that stays inside both the staging copy
+    and the root. Anything else is refused before a single file moves.
+    """
     root = Path(root)
     journal_path = root / COMMIT_JOURNAL
     if not journal_path.is_file():
         return
-    journal = read_json(journal_path)
-    staging = Path(journal["staging"])
-    for rel in journal["files"]:
-        src = staging / rel
+    staging = _staging_dir(root)
+    moves = _journal_moves(root, staging, journal_path)
+    for src, dst in moves:
         if src.exists():
-            (root / rel).parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, root / rel)
+            dst.parent.mkdir(parents=True, exist_ok=True)
+            os.replace(src, dst)
     journal_path.unlink()
+
+
+def _journal_moves(root: Path, staging: Path, journal_path: Path) -> list[tuple[Path, Path]]:
+    """The (staging file, dataset file) pairs a journal asks for, each checked; see `recover`."""
+
+    def refuse(why: str) -> CcrigError:
+        return CcrigError(
+            f"{journal_path} is not a commit journal ccrig wrote ({why}); nothing was moved. "
+            f"If this dataset came from elsewhere, delete that file and open the dataset again"
+        )
+
+    try:
+        journal = read_json(journal_path)
+    except (OSError, ValueError) as exc:
+        raise refuse(f"unreadable: {exc}") from None
+    if not isinstance(journal, dict) or not isinstance(journal.get("files"), list):
+        raise refuse("no list of files")
+    named = journal.get("staging")  # written by earlier versions; never used, only checked
+    if named is not None and Path(str(named).replace("\0", "")).resolve() != staging.resolve():
+        raise refuse(f"it names staging {str(named)!r}, not this dataset's {staging}")
+    if staging.is_symlink():
+        raise refuse(f"{staging} is a symbolic link")
+    moves = []
+    for rel in journal["files"]:
+        if (
+            not isinstance(rel, str)
+            or not rel
+            or "\0" in rel
+            or "\\" in rel
+            or Path(rel).is_absolute()
+            or ".." in Path(rel).parts
+        ):
+            raise refuse(f"bad path {rel!r}")
+        try:
+            moves.append((safe_join(staging, rel), safe_join(root, rel)))
+        except CcrigError:
+            raise refuse(f"path {rel!r} leaves the dataset") from None
+    return moves
 
 
 def resolve_root(path_or_repo_id: str | Path) -> Path:
@@ -372,7 +417,7 @@ class DatasetAppender:
                     changed.append(str(rel))
         # parquet payloads first, info.json (the episode count readers trust) last
         changed.sort(key=lambda r: (r == "meta/info.json", not r.startswith("data/"), r))
-        write_json(self.root / COMMIT_JOURNAL, {"staging": str(self.staging), "files": changed})
+        write_json(self.root / COMMIT_JOURNAL, {"files": changed})
 
     def _close(self) -> None:
         if self._writer is not None:

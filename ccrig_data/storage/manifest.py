@@ -9,10 +9,12 @@ path or hash in it.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
 import re
+import sys
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path, PurePosixPath
@@ -23,6 +25,8 @@ from ccrig_data.io import safe_join
 FORMAT = "ccrig-revision/1"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _REF = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
+# A dataset's commit journal (ccrig_data.dataset.COMMIT_JOURNAL): never pushed, never pulled.
+PENDING_JOURNAL = "meta/ccrig_commit.json"
 
 
 @dataclass(frozen=True)
@@ -73,12 +77,24 @@ def scan_tree(root: Path) -> list[tuple[str, Path]]:
     root = Path(root)
     if not root.is_dir():
         raise CcrigError(f"{root} is not a directory; push takes a dataset or run directory")
+    if (root / PENDING_JOURNAL).exists():
+        raise CcrigError(
+            f"{root} has an unfinished commit ({PENDING_JOURNAL}): open it once "
+            f"(`ccrig info {root}`) to finish the commit, then push"
+        )
+    real_root = root.resolve()
     found = []
-    for dirpath, _dirs, names in os.walk(root):
-        for name in names:
+    for dirpath, dirs, names in os.walk(root):
+        for name in names + [d for d in dirs if (Path(dirpath) / d).is_symlink()]:
             full = Path(dirpath) / name
+            rel = full.relative_to(root).as_posix()
+            if full.is_symlink() and not full.resolve().is_relative_to(real_root):
+                raise CcrigError(
+                    f"{rel} in {root} is a link to {full.resolve()}, outside the directory; "
+                    "push only reads inside it (copy the files in, e.g. `cp -rL`)"
+                )
             if full.is_file():
-                found.append((full.relative_to(root).as_posix(), full))
+                found.append((rel, full))
     if not found:
         raise CcrigError(f"{root} has no files to push")
     return sorted(found)
@@ -140,7 +156,21 @@ def decode_manifest(revision: str, data: bytes, where: str) -> Manifest:
             f"revision {revision} at {where} has an unreadable manifest: {exc}"
         ) from None
     check_paths(manifest, where)
-    return manifest
+    return _without_journal(manifest, where)
+
+
+def _without_journal(manifest: Manifest, where: str) -> Manifest:
+    """A pulled dataset is a committed one: a commit journal in a revision is never delivered
+    (an older ccrig could push one), since opening a dataset acts on it."""
+    probe = Path("/ccrig-destination")
+    kept = tuple(f for f in manifest.files if safe_join(probe, f.path) != probe / PENDING_JOURNAL)
+    if len(kept) < len(manifest.files):
+        print(
+            f"ccrig: revision {manifest.revision} at {where} holds a pending commit journal "
+            f"({PENDING_JOURNAL}); not delivering it",
+            file=sys.stderr,
+        )
+    return dataclasses.replace(manifest, files=kept)
 
 
 def check_paths(manifest: Manifest, where: str) -> None:
@@ -150,8 +180,9 @@ def check_paths(manifest: Manifest, where: str) -> None:
     for entry in manifest.files:
         if not _SHA256.fullmatch(entry.sha256) or entry.size < 0:
             raise CcrigError(f"revision {manifest.revision} at {where}: bad entry {entry}")
-        target = safe_join(probe, entry.path)
-        if target == probe or "\\" in entry.path:
+        plain = "\0" not in entry.path and "\\" not in entry.path
+        target = safe_join(probe, entry.path) if plain else probe
+        if target == probe:
             raise CcrigError(
                 f"path {entry.path!r} in revision {manifest.revision} is not a file path"
             )
