@@ -108,7 +108,7 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
     policy = OUNoisePolicy(
         space.low, space.high, config.ou_theta, config.ou_sigma, np.random.default_rng(policy_seed)
     )
-    obs, info = env.reset(seed=int(env_seed))
+    obs, info = env.reset(seed=int(env_seed), options={"random_start": True})
     observations, actions = [obs], []
     for _ in range(env.unwrapped.horizon):
         actions.append(policy())

@@ -249,11 +249,12 @@ class EvalLog:
     across --resume."""
 
     def __init__(self, path: Path, start: int) -> None:
-        """Rows after `start` (evaluated after the checkpoint a resume starts from) are dropped."""
+        """Rows after `start` (evaluated after the checkpoint a resume starts from) are dropped,
+        and all of them for a run that starts again from step 0 (it evaluates step 0 again)."""
         self.path = path
         if path.is_file():
             with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if int(r["step"]) <= start]
+                rows = [r for r in csv.DictReader(f) if start and int(r["step"]) <= start]
             path.unlink()
             for r in rows:
                 self._append(r)

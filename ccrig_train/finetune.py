@@ -188,9 +188,6 @@ def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
     from ccrig_data.dataset import (
         POLICY_TASK,
         DatasetAppender,
@@ -202,6 +199,7 @@ def finetune(
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.evaluate import EvalLog, GoalReachingPolicy, evaluate_env, write_policy_file
     from ccrig_train.latents import Observer, dataset_latents
+    from ccrig_train.loop import Cadence, TrainingLoop
     from ccrig_train.offline import OfflineRLConfig, build_buffer
     from ccrig_train.td3 import TD3
 
@@ -246,11 +244,10 @@ def finetune(
         updates = config.updates_per_episode
         updates = env.horizon if updates is None else updates
         online_fraction = 1.0 - config.offline_fraction
-        tb = SummaryWriter(str(out / "tb"), purge_step=env_steps or None)
         curve = EvalLog(out / CURVE_CSV, env_steps)
         baseline: dict[str, Any] | None = None
 
-        def evaluate_now() -> None:
+        def evaluate(_: int) -> dict[str, float]:
             nonlocal baseline
             result = evaluate_env(
                 policy,
@@ -261,73 +258,57 @@ def finetune(
             )
             baseline = result.setdefault("random", baseline)
             row = curve.write(env_steps, result, {"episodes": done})
-            for key, value in row.items():
-                if key.startswith(("policy/", "random/")):
-                    tb.add_scalar(f"eval/{key}", value, env_steps)
             plot_curve(out / CURVE_CSV, out / CURVE_PNG)
+            return {k: v for k, v in row.items() if k.startswith(("policy/", "random/"))}
 
-        def checkpoint() -> None:
+        def episode(_: int) -> dict[str, Any]:
+            nonlocal done, env_steps
+            seeds = np.random.SeedSequence([config.seed, 7, done])
+            ep = explore_episode(
+                policy,
+                env,
+                offline.method,
+                latents.context_dim,
+                config.exploration_sigma,
+                epsilon,
+                seeds,
+            )
+            record = {
+                "method": offline.method,
+                "encoder": encoder.fingerprint if encoder else None,
+                "goal_latent": ep["goal"].tolist(),
+                "goal_state": None if ep["goal_state"] is None else ep["goal_state"].tolist(),
+                "finetune_run": run_id,
+                "finetune_episode": done,
+            }
+            appender.add_episode(ep["frames"], POLICY_TASK, record)
+            buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
+            done += 1
+            env_steps += len(ep["action"])
+            loop.log("explore", ep["metrics"])
+            sums: dict[str, Any] = {}
+            for _ in range(updates):
+                metrics = agent.update(buffer.sample(agent.config.batch_size, online_fraction))
+                sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
+            return {k: v / max(updates, 1) for k, v in sums.items()}
+
+        def save(_: int) -> None:
             appender.flush()  # the dataset first: progress is counted from its records
             agent.save(out, done, rng=buffer.rng, extra={"env_steps": env_steps})
 
-        bar = tqdm(
-            total=config.episodes,
-            initial=done,
+        loop = TrainingLoop(
+            out,
+            config,
+            config.episodes,
+            done,
+            Cadence(1, config.save_every, config.eval_every, eval_at_start=True, eval_at_end=True),
             unit="episode",
-            disable=not progress,
             desc=f"finetune {offline.method}",
+            progress=progress,
+            x_axis=lambda: env_steps,
         )
         with DatasetAppender(root, flush_episodes=config.save_every) as appender:
-            if done == 0:
-                evaluate_now()  # the offline policy: the curve's first point
-            try:
-                while done < config.episodes:
-                    seeds = np.random.SeedSequence([config.seed, 7, done])
-                    ep = explore_episode(
-                        policy,
-                        env,
-                        offline.method,
-                        latents.context_dim,
-                        config.exploration_sigma,
-                        epsilon,
-                        seeds,
-                    )
-                    record = {
-                        "method": offline.method,
-                        "encoder": encoder.fingerprint if encoder else None,
-                        "goal_latent": ep["goal"].tolist(),
-                        "goal_state": None
-                        if ep["goal_state"] is None
-                        else ep["goal_state"].tolist(),
-                        "finetune_run": run_id,
-                        "finetune_episode": done,
-                    }
-                    appender.add_episode(ep["frames"], POLICY_TASK, record)
-                    buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
-                    done += 1
-                    env_steps += len(ep["action"])
-                    for key, value in ep["metrics"].items():
-                        tb.add_scalar(f"explore/{key}", value, env_steps)
-                    sums: dict[str, float] = {}
-                    for _ in range(updates):
-                        metrics = agent.update(
-                            buffer.sample(agent.config.batch_size, online_fraction)
-                        )
-                        sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
-                    for key, value in sums.items():
-                        tb.add_scalar(f"train/{key}", float(value) / max(updates, 1), env_steps)
-                    if done % config.save_every == 0 or done == config.episodes:
-                        checkpoint()
-                    if (config.eval_every and done % config.eval_every == 0) or (
-                        done == config.episodes
-                    ):
-                        evaluate_now()
-                    bar.update(1)
-            except KeyboardInterrupt:
-                checkpoint()
-                raise
-        bar.close()
-        tb.close()
+            loop.fit(episode, save, evaluate)
         return out
     finally:
         env.close()

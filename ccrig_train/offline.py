@@ -22,6 +22,7 @@ from ccrig_data.errors import CcrigError
 from ccrig_data.io import prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import RelabelConfig, ReplayBuffer
 from ccrig_train.latents import DatasetLatents, check_method
+from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.td3 import TD3, TD3Config
 
 # Settings that may differ between a run and its --resume (everything else must match).
@@ -125,9 +126,6 @@ def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Train (or resume) an offline-rl run; returns RL_DIR."""
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
     from ccrig_data.dataset import resolve_root
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
@@ -191,47 +189,32 @@ def train_offline(
     )
     write_policy_file(out, config.method, config.vae)
 
-    tb = SummaryWriter(str(out / "tb"), purge_step=start if start else None)
     eval_log = EvalLog(out / "eval.csv", start)
     policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae)
     baseline: dict[str, Any] | None = None
-    sums: dict[str, torch.Tensor] = {}
-    counts: dict[str, int] = {}
-    bar = tqdm(
-        total=config.steps,
-        initial=start,
+
+    def evaluate(step: int) -> dict[str, float]:
+        nonlocal baseline  # the random policy's numbers do not change: computed once
+        result = evaluate_env(
+            policy, config.eval_env, config.eval_episodes, config.seed, baseline=baseline is None
+        )
+        baseline = result.setdefault("random", baseline)
+        return {k: v for k, v in eval_log.write(step, result).items() if k != "step"}
+
+    loop = TrainingLoop(
+        out,
+        config,
+        config.steps,
+        start,
+        Cadence(config.log_every, config.save_every, config.eval_every),
         unit="update",
-        disable=not progress,
         desc=f"offline-rl {config.method}",
+        progress=progress,
     )
-    try:
-        for step in range(start + 1, config.steps + 1):
-            metrics = agent.update(buffer.sample(config.td3.batch_size))
-            for key, value in metrics.items():  # stays on the device until the log step
-                sums[key] = sums[key] + value if key in sums else value
-                counts[key] = counts.get(key, 0) + 1
-            if step % config.log_every == 0:
-                logged = {k: float(v) / counts[k] for k, v in sums.items()}
-                for key, value in logged.items():
-                    tb.add_scalar(f"train/{key}", value, step)
-                bar.set_postfix(critic=f"{logged['critic_loss']:.3g}", q=f"{logged['q']:.3g}")
-                sums, counts = {}, {}
-            if config.eval_every and step % config.eval_every == 0:
-                result = evaluate_env(
-                    policy,
-                    config.eval_env,
-                    config.eval_episodes,
-                    config.seed,
-                    baseline=baseline is None,
-                )  # the random policy's numbers do not change: computed at the first eval only
-                baseline = result.setdefault("random", baseline)
-                for key, value in eval_log.write(step, result).items():
-                    if key != "step":
-                        tb.add_scalar(f"eval/{key}", value, step)
-            if step % config.save_every == 0 or step == config.steps:
-                agent.save(out, step, rng=buffer.rng)
-            bar.update(1)
-    finally:
-        bar.close()
-        tb.close()
+    loop.fit(
+        step=lambda _: agent.update(buffer.sample(config.td3.batch_size)),
+        save=lambda step: agent.save(out, step, rng=buffer.rng),
+        evaluate=evaluate if config.eval_every else None,
+        postfix=("critic_loss", "q"),
+    )
     return out

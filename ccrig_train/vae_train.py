@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import shutil
-import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,6 +34,7 @@ from torch import nn
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import load_config, read_json, save_config, write_atomic
+from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.models import build_model
 from ccrig_train.models.blocks import CONV_CHANNELS, ENCODER_HIDDEN
 
@@ -304,9 +304,6 @@ def train_vae(
     config: VAETrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = False
 ) -> Path:
     """Train and return the run directory (config.json, checkpoints/, tb/, figures/)."""
-    from torch.utils.tensorboard import SummaryWriter
-    from tqdm import tqdm
-
     from ccrig_data.dataset import resolve_root
     from ccrig_data.frames import dataset_fingerprint, load_frames, pair_rows, split_episodes
     from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
@@ -375,49 +372,46 @@ def train_vae(
             extra["cuda_rng"] = torch.cuda.get_rng_state().tolist()
         save_checkpoint(run_dir, step, {"model": model}, {"opt": opt}, extra=extra, rng=rng)
 
-    writer = SummaryWriter(str(run_dir / "tb"), purge_step=start or None)
     threads = torch.get_num_threads()
     if config.threads > 0:  # on a busy CPU, 1 thread can be several times faster than 2
         torch.set_num_threads(config.threads)
     model.train()
-    bar = tqdm(
-        total=config.steps, initial=start, disable=not progress, unit="step", desc=config.model
+
+    def step(done: int) -> dict[str, torch.Tensor | float]:
+        s_t, s0 = sample_batch(frames, train_rows, rng, config.batch_size, device, model.kind)
+        if jitter is not None:
+            s_t, s0 = jitter_pairs(jitter, s_t, s0)
+        beta = beta_at(config, done - 1)
+        terms = vae_loss(model(s_t, s0), s_t, s0, beta, config.context_weight)
+        if not torch.isfinite(terms["loss"]):
+            kept = latest_step(run_dir)
+            raise CcrigError(
+                f"loss became {terms['loss'].item()} at step {done - 1}; "
+                f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
+                "lower --lr or --beta-end and --resume or --overwrite"
+            )
+        opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()
+        opt.step()
+        return {**{k: v.detach() for k, v in terms.items()}, "beta": beta}
+
+    loop = TrainingLoop(
+        run_dir,
+        config,
+        config.steps,
+        start,
+        Cadence(config.log_every, config.save_every, config.eval_every, eval_at_end=True),
+        unit="step",
+        desc=config.model,
+        progress=progress,
     )
-    t0, n0 = time.perf_counter(), start
     try:
-        for step in range(start, config.steps):
-            s_t, s0 = sample_batch(frames, train_rows, rng, config.batch_size, device, model.kind)
-            if jitter is not None:
-                s_t, s0 = jitter_pairs(jitter, s_t, s0)
-            beta = beta_at(config, step)
-            terms = vae_loss(model(s_t, s0), s_t, s0, beta, config.context_weight)
-            if not torch.isfinite(terms["loss"]):
-                kept = latest_step(run_dir)
-                raise CcrigError(
-                    f"loss became {terms['loss'].item()} at step {step}; "
-                    f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
-                    "lower --lr or --beta-end and --resume or --overwrite"
-                )
-            opt.zero_grad(set_to_none=True)
-            terms["loss"].backward()
-            opt.step()
-            done = step + 1
-            if done % config.log_every == 0 or done == config.steps:
-                for k, v in terms.items():
-                    writer.add_scalar(f"train/{k}", v.item(), done)
-                writer.add_scalar("train/beta", beta, done)
-                rate = (done - n0) / (time.perf_counter() - t0)
-                bar.set_postfix(
-                    loss=f"{terms['loss'].item():.4f}", img_s=f"{rate * config.batch_size:.0f}"
-                )
-            if evaluator is not None and (done % config.eval_every == 0 or done == config.steps):
-                for k, v in evaluator(done, run_dir).items():
-                    writer.add_scalar(f"val/{k}", v, done)
-            if done % config.save_every == 0 or done == config.steps:
-                checkpoint(done)
-            bar.update(1)
+        loop.fit(
+            step,
+            save=checkpoint,
+            evaluate=(lambda done: evaluator(done, run_dir)) if evaluator is not None else None,
+            postfix=("loss",),
+        )
     finally:
         torch.set_num_threads(threads)
-        bar.close()
-        writer.close()
     return run_dir

@@ -236,3 +236,23 @@ def test_cli_train_and_report(pusher, tmp_path):
         app, ["vae-report", str(out), "--dataset", str(pusher), "--device", "cpu"]
     )
     assert result.exit_code == 0 and "linear probe" in result.output, result.output
+
+
+def test_ctrl_c_before_the_first_checkpoint_keeps_the_progress(pusher, tmp_path, monkeypatch):
+    real = vae_train.vae_loss
+    calls = {"n": 0}
+
+    def interrupted(*args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise KeyboardInterrupt
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(vae_train, "vae_loss", interrupted)
+    config = tiny(pusher, tmp_path / "run")
+    with pytest.raises(KeyboardInterrupt):
+        train_vae(config)
+    assert latest_step(tmp_path / "run") == 3  # save_every is 10: saved on the interrupt
+    monkeypatch.setattr(vae_train, "vae_loss", real)
+    train_vae(config, resume=True)
+    assert latest_step(tmp_path / "run") == 20

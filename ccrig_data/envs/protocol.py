@@ -5,6 +5,8 @@ A goal-reaching env is a gymnasium env whose
 - observation is a dict with `image` (H x W x 3 uint8), `state` (float32 true state),
   `achieved_goal` and `desired_goal` (float32, in goal space, a slice of the state);
 - `reset(seed=...)` draws a new context (object colour, walls, ...) and is deterministic per seed;
+  `reset(options={"random_start": True})` may start anywhere (random-interaction collection
+  asks for it; a plain reset starts a task, as evaluation and finetuning do);
 - `info` (from reset and step) carries `context` (a dict of float32 arrays, the per-episode
   descriptors that are stored in the dataset as `context.<name>`) and the true-state metrics
   named by `metric_names` (distances, `success`), measured against the current desired goal;

@@ -26,6 +26,14 @@ HAND_LOW = np.array([-0.1, 0.5])
 HAND_HIGH = np.array([0.1, 0.7])
 PUCK_LOW = np.array([-0.19, 0.51])
 PUCK_HIGH = np.array([0.19, 0.69])
+# Tasks (reset without `random_start`, as evaluation and finetuning do): the authors' start, the
+# puck at (0, 0.6) and the hand below it, and puck goals the hand can push the puck to. The hand
+# (|x| <= 0.1, radius 0.015) touches a puck of radius 0.05 only while the puck's centre is
+# within |x| <= 0.165, so the authors' goal range |x| <= 0.19 made ~24% of tasks unsolvable.
+PUCK_START = np.array([0.0, 0.6])
+HAND_START = np.array([0.0, 0.5])
+PUCK_GOAL_LOW = np.array([-0.15, 0.51])
+PUCK_GOAL_HIGH = np.array([0.15, 0.69])
 HAND_GOAL_LOW = np.array([-0.05, 0.55])
 HAND_GOAL_HIGH = np.array([0.05, 0.65])
 TABLE_LOW = np.array([-1.2, -0.6])
@@ -68,7 +76,12 @@ _XML = f"""
 
 
 class MultiColorPusherEnv(gym.Env):
-    """Push a random-colour puck; goals are hand and puck positions, the context is the colour."""
+    """Push a random-colour puck; goals are hand and puck positions, the context is the colour.
+
+    `reset()` starts a task from the authors' fixed start; `reset(options={"random_start":
+    True})` puts hand and puck anywhere (random-interaction collection: the data then covers
+    every puck position a goal can ask for).
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     metric_names = ("hand_distance", "puck_distance", "hand_puck_distance", "success")
@@ -115,10 +128,12 @@ class MultiColorPusherEnv(gym.Env):
         mujoco.mj_resetData(self.model, self.data)
         self._color = rng.uniform(0.0, 1.0, 3).astype(np.float32)
         self.model.geom_rgba[self._puck_geom, :3] = self._color
-        hand = rng.uniform(HAND_LOW, HAND_HIGH)
-        puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
-        while np.linalg.norm(puck - hand) < PUCK_RADIUS + HAND_RADIUS + 0.01:
+        hand, puck = HAND_START, PUCK_START
+        if (options or {}).get("random_start"):
+            hand = rng.uniform(HAND_LOW, HAND_HIGH)
             puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
+            while np.linalg.norm(puck - hand) < PUCK_RADIUS + HAND_RADIUS + 0.01:
+                puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
         self._place(hand, puck)
         mujoco.mj_step(self.model, self.data, nstep=SETTLE_SUBSTEPS)
         self._goal = self.sample_goal()
@@ -152,7 +167,7 @@ class MultiColorPusherEnv(gym.Env):
     # --- goal API (ccrig_data.envs.protocol.GoalEnv) -------------------------------------
     def sample_goal(self) -> np.ndarray:
         hand = self.np_random.uniform(HAND_GOAL_LOW, HAND_GOAL_HIGH)
-        puck = self.np_random.uniform(PUCK_LOW, PUCK_HIGH)
+        puck = self.np_random.uniform(PUCK_GOAL_LOW, PUCK_GOAL_HIGH)
         return np.concatenate([hand, puck]).astype(np.float32)
 
     def set_goal(self, goal: np.ndarray) -> None:

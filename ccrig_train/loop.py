@@ -1,0 +1,147 @@
+"""The one run skeleton of train-vae, offline-rl and finetune: a stage supplies only its step.
+
+`TrainingLoop.fit(step, save, evaluate)` runs steps `start+1 .. total` and owns everything
+around them, in one order for every stage (LeRobot's `train()` around `update_policy()`):
+
+1. `step(i)` does one unit of work (a VAE update, a TD3 update, one finetune episode) and
+   returns its scalars (tensors stay on the device; they are summed there);
+2. every `log_every` steps (and at the last) the means go to TensorBoard as `train/*`, with
+   `train/<unit>s_per_s` (throughput) and the progress bar's postfix; a non-finite mean stops
+   the run with a one-line error, before anything is saved, so the last checkpoint stays good;
+3. every `eval_every` steps (and at the last; `eval_at_start` also at the start) `evaluate(i)`
+   returns scalars logged as `eval/*`;
+4. every `save_every` steps (and at the last) `save(i)` checkpoints. Evaluation comes first, so
+   a kill between the two re-evaluates after resume instead of leaving a hole in the curve.
+
+Ctrl-C saves the last completed step before it propagates, so no finished work is lost.
+TensorBoard's `purge_step` drops only the events after the checkpoint a resume starts from.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from ccrig_data.errors import CcrigError
+
+Scalars = Mapping[str, "torch.Tensor | float"]
+
+
+@dataclass
+class Cadence:
+    """How often the loop logs, evaluates (0: never, except as `eval_at_start`) and saves."""
+
+    log_every: int
+    save_every: int
+    eval_every: int = 0
+    eval_at_start: bool = False
+    eval_at_end: bool = False
+
+
+class TrainingLoop:
+    """Progress bar, TensorBoard, cadence and interrupt handling around a stage's step."""
+
+    def __init__(
+        self,
+        out: Path,
+        config: Any,
+        total: int,
+        start: int,
+        cadence: Cadence,
+        unit: str,
+        desc: str,
+        progress: bool,
+        x_axis: Callable[[], int] | None = None,
+    ) -> None:
+        """`x_axis` gives the TensorBoard step (default: the loop's step; finetune: env steps)."""
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.total, self.start, self.cadence, self.unit = total, start, cadence, unit
+        self.step = start
+        self._x = x_axis
+        self.tb = SummaryWriter(str(Path(out) / "tb"), purge_step=self.x() + 1 if start else None)
+        if not start:
+            text = json.dumps(_as_dict(config), indent=2, default=str)
+            self.tb.add_text("config", f"```\n{text}\n```", 0)
+        self.progress, self.desc = progress, desc
+        self.bar = None
+
+    def x(self) -> int:
+        return self._x() if self._x is not None else self.step
+
+    def log(self, prefix: str, scalars: Mapping[str, float]) -> None:
+        for key, value in scalars.items():
+            self.tb.add_scalar(f"{prefix}/{key}", value, self.x())
+
+    def fit(
+        self,
+        step: Callable[[int], Scalars],
+        save: Callable[[int], None],
+        evaluate: Callable[[int], Mapping[str, float]] | None = None,
+        postfix: tuple[str, ...] = (),
+    ) -> None:
+        from tqdm import tqdm
+
+        c = self.cadence
+        sums: dict[str, Any] = {}
+        counts: dict[str, int] = {}
+        saved = self.start
+        t0, n0 = time.perf_counter(), self.start
+        self.bar = tqdm(
+            total=self.total,
+            initial=self.start,
+            unit=self.unit,
+            disable=not self.progress,
+            desc=self.desc,
+        )
+        try:
+            if evaluate is not None and c.eval_at_start and self.start == 0:
+                self.log("eval", evaluate(0))
+            for i in range(self.start + 1, self.total + 1):
+                for key, value in step(i).items():
+                    sums[key] = sums[key] + value if key in sums else value
+                    counts[key] = counts.get(key, 0) + 1
+                self.step = i
+                last = i == self.total
+                saving = i % c.save_every == 0 or last
+                if i % c.log_every == 0 or last or saving:
+                    means = {k: float(v) / counts[k] for k, v in sums.items()}
+                    bad = sorted(k for k, v in means.items() if not math.isfinite(v))
+                    if bad:
+                        raise CcrigError(
+                            f"{', '.join(bad)} became {means[bad[0]]} by {self.unit} {i}; "
+                            f"checkpoint {saved or 'none'} kept (the last before it); lower the "
+                            "learning rate or check the data (`ccrig info`), then --resume"
+                        )
+                    if i % c.log_every == 0 or last:
+                        rate = (i - n0) / max(time.perf_counter() - t0, 1e-9)
+                        self.log("train", {**means, f"{self.unit}s_per_s": rate})
+                        self.bar.set_postfix({k: f"{means[k]:.3g}" for k in postfix if k in means})
+                        sums, counts = {}, {}
+                due = c.eval_every and i % c.eval_every == 0
+                if evaluate is not None and (due or (last and c.eval_at_end)):
+                    self.log("eval", evaluate(i))
+                if saving:
+                    save(i)
+                    saved = i
+                self.bar.update(1)
+        except KeyboardInterrupt:
+            if self.step > saved:
+                save(self.step)  # finished work is kept; --resume continues from here
+            raise
+        finally:
+            self.bar.close()
+            self.tb.close()
+
+
+def _as_dict(config: Any) -> Any:
+    import dataclasses
+
+    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
