@@ -200,19 +200,28 @@ def collect(
 ) -> Path:
     """Collect `config.episodes` random episodes into `config.out`; returns the dataset root."""
     config.validate()  # before importing lerobot (seconds): bad input fails fast
-    from tqdm import tqdm
-
-    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender, dataset_features
+    from ccrig_data.dataset import dataset_features, writer_lock
 
     probe = _make_env(config)
     features = dataset_features(probe.unwrapped)
     robot_type = probe.unwrapped.robot_type
     config = dataclasses.replace(config, horizon=probe.unwrapped.horizon)
     probe.close()
-    start = _prepare_out(config, resume, overwrite)
     root = Path(config.out)
-    if start >= config.episodes:
-        return root
+    with writer_lock(root):  # before anything is checked or replaced: one writer at a time
+        start = _prepare_out(config, resume, overwrite)
+        if start < config.episodes:
+            _append_episodes(config, root, start, features, robot_type, progress)
+    return root
+
+
+def _append_episodes(
+    config: CollectConfig, root: Path, start: int, features: dict, robot_type: str, progress: bool
+) -> None:
+    from tqdm import tqdm
+
+    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender
+
     workers = min(config.workers or os.cpu_count() or 1, config.episodes - start)
     bar = tqdm(
         total=config.episodes * config.horizon,
@@ -234,4 +243,3 @@ def collect(
             appender.add_episode(episode, RANDOM_TASK)
             bar.update(config.horizon)
     bar.close()
-    return root

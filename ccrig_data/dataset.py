@@ -12,12 +12,14 @@ a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forwar
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
 import json
 import logging
 import os
 import shutil
 import time
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -151,6 +153,56 @@ def check_version(root: Path) -> dict:
     return info
 
 
+_held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant), by lock path
+
+
+def _lock_path(root: Path) -> Path:
+    root = Path(root).absolute()
+    return root.parent / f".{root.name}.ccrig-lock"
+
+
+@contextlib.contextmanager
+def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
+    """Hold the dataset's one-writer lock (collect, finetune, anything that appends or replaces).
+
+    An `fcntl.flock` on `.<name>.ccrig-lock` beside the dataset (inside it, push would carry it):
+    the kernel drops it when the process ends, kill -9 included, so a crash never leaves it
+    stuck. Re-entrant within a process. A second writer gets a one-line error naming the pid
+    that holds it; with `wait=True` nothing is raised and the context yields whether it got it.
+    """
+    path = _lock_path(root)
+    if path in _held_locks:
+        _held_locks[path] += 1
+        try:
+            yield True
+        finally:
+            _held_locks[path] -= 1
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            if wait:
+                yield False
+                return
+            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            raise CcrigError(
+                f"{root} is being written by another ccrig process (pid {pid}); "
+                "wait for it to finish, or write to another dataset"
+            ) from None
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _held_locks[path] = 1
+        try:
+            yield True
+        finally:
+            del _held_locks[path]
+    finally:
+        os.close(fd)  # releases the flock
+
+
 def recover(root: Path) -> None:
     """Finish a commit that a crash interrupted (roll forward from the staging copy).
 
@@ -165,12 +217,15 @@ def recover(root: Path) -> None:
     if not journal_path.is_file():
         return
     staging = _staging_dir(root)
-    moves = _journal_moves(root, staging, journal_path)
-    for src, dst in moves:
-        if src.exists():
-            dst.parent.mkdir(parents=True, exist_ok=True)
-            os.replace(src, dst)
-    journal_path.unlink()
+    _journal_moves(root, staging, journal_path)  # a foreign journal is refused before any lock
+    with writer_lock(root, wait=True) as mine:
+        if not mine or not journal_path.is_file():
+            return  # a live writer is committing: it finishes its own commit; readers see info.json
+        for src, dst in _journal_moves(root, staging, journal_path):
+            if src.exists():
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                os.replace(src, dst)
+        journal_path.unlink()
 
 
 def _journal_moves(root: Path, staging: Path, journal_path: Path) -> list[tuple[Path, Path]]:
@@ -266,6 +321,38 @@ def read_columns(root: Path, columns: Iterable[str]) -> dict[str, np.ndarray]:
     return {c: np.concatenate(v) for c, v in parts.items()}
 
 
+def non_finite(root: Path, cols: dict[str, np.ndarray]) -> dict[str, dict[str, int]]:
+    """Per float column with NaN / inf values: how many frames, and the first one's place."""
+    bad_rows = {}
+    for name, values in cols.items():
+        if np.issubdtype(values.dtype, np.floating):
+            bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
+            if bad.any():
+                bad_rows[name] = bad
+    if not bad_rows:
+        return {}
+    index = read_columns(root, ["episode_index", "frame_index"])
+    out = {}
+    for name, bad in bad_rows.items():
+        first = int(np.argmax(bad))
+        out[name] = {
+            "count": int(bad.sum()),
+            "first_episode": int(index["episode_index"][first]),
+            "first_frame": int(index["frame_index"][first]),
+        }
+    return out
+
+
+def check_finite(root: Path, cols: dict[str, np.ndarray]) -> None:
+    """Refuse columns with NaN / inf before they reach training (they poison every weight)."""
+    for name, where in non_finite(root, cols).items():
+        raise CcrigError(
+            f"{root}: column {name!r} has {where['count']} frames with NaN/inf values, the first "
+            f"at episode {where['first_episode']} frame {where['first_frame']}; repair or drop "
+            "those episodes (`ccrig info` lists every such column)"
+        )
+
+
 def read_episode_records(root: Path) -> dict[int, dict]:
     """Per-episode records (e.g. rollout goals) by episode index; empty for random data."""
     path = Path(root) / EPISODE_RECORDS
@@ -328,11 +415,17 @@ class DatasetAppender:
         self._writer: LeRobotDataset | None = None
         self._pending = 0
         self._last_flush = time.monotonic()
-        if self.root.exists():
-            recover(self.root)
-            check_version(self.root)
-        elif features is None:
-            raise CcrigError(f"{self.root} does not exist and no features were given to create it")
+        self._lock = writer_lock(self.root)  # held until the appender closes
+        self._lock.__enter__()
+        try:
+            if self.root.exists():
+                recover(self.root)
+                check_version(self.root)
+            elif features is None:
+                raise CcrigError(f"{self.root} does not exist and no features were given")
+        except BaseException:
+            self._lock.__exit__(None, None, None)
+            raise
 
     def __enter__(self) -> DatasetAppender:
         return self
@@ -420,8 +513,11 @@ class DatasetAppender:
         write_json(self.root / COMMIT_JOURNAL, {"files": changed})
 
     def _close(self) -> None:
-        if self._writer is not None:
-            self._writer.finalize()
-            self._writer = None
-        if self.staging.exists():
-            shutil.rmtree(self.staging)
+        try:
+            if self._writer is not None:
+                self._writer.finalize()
+                self._writer = None
+            if self.staging.exists():
+                shutil.rmtree(self.staging)
+        finally:
+            self._lock.__exit__(None, None, None)

@@ -8,7 +8,14 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ccrig_data.dataset import CONTEXT_PREFIX, check_version, read_columns, recover, resolve_root
+from ccrig_data.dataset import (
+    CONTEXT_PREFIX,
+    check_version,
+    non_finite,
+    read_columns,
+    recover,
+    resolve_root,
+)
 
 
 def dataset_summary(path_or_repo_id: str | Path) -> dict:
@@ -38,6 +45,8 @@ def dataset_summary(path_or_repo_id: str | Path) -> dict:
                 "max": per_episode.max(0).astype(float).round(4).tolist(),
                 "distinct_per_episode": int(len(np.unique(per_episode, axis=0))),
             }
+    floats = [k for k, ft in info["features"].items() if ft["dtype"].startswith("float")]
+    bad = non_finite(root, read_columns(root, floats)) if floats and info["total_frames"] else {}
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     return {
         "root": str(root),
@@ -49,6 +58,7 @@ def dataset_summary(path_or_repo_id: str | Path) -> dict:
         "features": features,
         "tasks": dict(task_counts),
         "contexts": contexts,
+        "non_finite": bad,
         "disk_bytes": size,
     }
 
@@ -75,4 +85,9 @@ def format_summary(summary: dict) -> str:
                 f"  {key}: mean {st['mean']} std {st['std']} min {st['min']} max {st['max']}"
                 f" distinct {st['distinct_per_episode']}"
             )
+    for key, where in summary["non_finite"].items():
+        lines.append(
+            f"warning: {key} has NaN/inf in {where['count']} frames (first: episode "
+            f"{where['first_episode']} frame {where['first_frame']}); training refuses it"
+        )
     return "\n".join(lines)

@@ -144,8 +144,11 @@ def _load_goal_image(path: str, size: int) -> np.ndarray:
     return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
 
 
+BASELINES = ("random", "still")  # uniform-random actions; zero actions (the scene as it starts)
+
+
 def rollout(
-    policy: GoalReachingPolicy | None,
+    policy: GoalReachingPolicy | str,
     env: Any,
     seed: int,
     horizon: int,
@@ -154,10 +157,11 @@ def rollout(
     goal_image: np.ndarray | None = None,
     record: bool = False,
 ) -> dict[str, Any]:
-    """One evaluation episode; `policy=None` acts uniformly at random (the baseline).
+    """One evaluation episode of a policy or of a baseline (`"random"`, `"still"`).
 
-    The env's goal state is sampled right after reset, so the random baseline on the same seed
-    faces the same colour, walls, start and goal as the policy.
+    The env's goal state is sampled right after reset, so a baseline on the same seed faces the
+    same colour, walls, start and goal as the policy. `still` never moves: on the pusher it is
+    what the task's start already scores (the policy must push to beat it).
     """
     obs, _ = env.reset(seed=seed)
     observer.reset(obs["image"])
@@ -170,8 +174,10 @@ def rollout(
     space = env.action_space
     info: dict[str, Any] = {}
     for _ in range(horizon):
-        if policy is None:
+        if policy == "random":
             action = action_rng.uniform(space.low, space.high).astype(np.float32)
+        elif policy == "still":
+            action = np.zeros(space.shape, np.float32)
         else:
             action = policy.act_latent(observer.observe(obs["image"], obs["state"]), goal)
         obs, _, _, _, info = env.step(action)
@@ -209,7 +215,7 @@ def evaluate_env(
 ) -> dict[str, Any]:
     """Policy and random-baseline metrics over `episodes` env episodes (seeds seed..seed+N-1).
 
-    `baseline=False` skips the random policy (periodic evaluation computes it once).
+    `baseline=False` skips the baselines (periodic evaluation computes them once).
     """
     from ccrig_data.envs import make_env
 
@@ -228,12 +234,12 @@ def evaluate_env(
             )
         steps = env.horizon
         results: dict[str, Any] = {}
-        actors = [("policy", policy), ("random", None)] if baseline else [("policy", policy)]
+        actors = [("policy", policy), *((b, b) for b in BASELINES if baseline)]
         for name, actor in actors:
             rng = np.random.default_rng(seed)
             per_episode = []
             for i in range(episodes):
-                record = video_dir is not None and actor is not None and i < videos
+                record = video_dir is not None and actor is policy and i < videos
                 out = rollout(actor, env, seed + i, steps, rng, policy.observer, goal_image, record)
                 per_episode.append(out["metrics"])
                 if record:
@@ -271,10 +277,30 @@ class EvalLog:
         self, step: int, result: dict[str, Any], extra: dict[str, Any] | None = None
     ) -> dict[str, float]:
         row = {"step": step, **(extra or {})}
-        for who in ("policy", "random"):
+        for who in ("policy", *BASELINES):
             row.update({f"{who}/{k}": v["mean"] for k, v in result[who].items()})
         self._append(row)
         return row
+
+
+class PeriodicEval:
+    """`evaluate_env` during training: the baselines once (they never change), every row kept in
+    a CSV (`EvalLog`); returns the row's policy and baseline means for TensorBoard."""
+
+    def __init__(
+        self, policy: GoalReachingPolicy, env: str, episodes: int, seed: int, csv: Path, start: int
+    ) -> None:
+        self.policy, self.env, self.episodes, self.seed = policy, env, episodes, seed
+        self.log = EvalLog(csv, start)
+        self.baselines: dict[str, Any] | None = None
+
+    def __call__(self, step: int, extra: dict[str, Any] | None = None) -> dict[str, float]:
+        first = self.baselines is None
+        result = evaluate_env(self.policy, self.env, self.episodes, self.seed, baseline=first)
+        if self.baselines is None:
+            self.baselines = {b: result[b] for b in BASELINES}
+        row = self.log.write(step, {**result, **self.baselines}, extra)
+        return {k: v for k, v in row.items() if k.split("/")[0] in ("policy", *BASELINES)}
 
 
 # --- held-out dataset diagnostics ------------------------------------------------------------

@@ -21,13 +21,16 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import prepare_run_dir, read_json, save_config
+
+if TYPE_CHECKING:
+    from ccrig_train.offline import OfflineRLConfig
 
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
@@ -159,13 +162,15 @@ def explore_episode(
 
 
 def plot_curve(csv_path: Path, png_path: Path) -> None:
-    """Eval metrics against env steps, the policy solid and the random baseline dashed."""
+    """Eval metrics against env steps, the policy solid, the baselines grey (random dashed)."""
     import csv
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+
+    from ccrig_train.evaluate import BASELINES
 
     with open(csv_path, newline="") as f:
         rows = list(csv.DictReader(f))
@@ -174,8 +179,10 @@ def plot_curve(csv_path: Path, png_path: Path) -> None:
     steps = [float(r["step"]) for r in rows]  # env steps
     for ax, name in zip(axes[0], names, strict=True):
         ax.plot(steps, [float(r[f"policy/{name}"]) for r in rows], marker="o", label="policy")
-        if rows[0].get(f"random/{name}"):
-            ax.axhline(float(rows[0][f"random/{name}"]), ls="--", c="grey", label="random")
+        for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
+            if rows[0].get(f"{baseline}/{name}"):
+                value = float(rows[0][f"{baseline}/{name}"])
+                ax.axhline(value, ls=style, c="grey", label=baseline)
         ax.set_title(name)
         ax.set_xlabel("env steps")
     axes[0][0].legend()
@@ -188,20 +195,8 @@ def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from ccrig_data.dataset import (
-        POLICY_TASK,
-        DatasetAppender,
-        check_version,
-        read_episode_records,
-        recover,
-        resolve_root,
-    )
-    from ccrig_train.device import resolve_device, seed_everything
-    from ccrig_train.evaluate import EvalLog, GoalReachingPolicy, evaluate_env, write_policy_file
-    from ccrig_train.latents import Observer, dataset_latents
-    from ccrig_train.loop import Cadence, TrainingLoop
-    from ccrig_train.offline import OfflineRLConfig, build_buffer
-    from ccrig_train.td3 import TD3
+    from ccrig_data.dataset import resolve_root, writer_lock
+    from ccrig_train.offline import OfflineRLConfig
 
     config.validate()
     run = Path(config.run)
@@ -209,6 +204,32 @@ def finetune(
         raise CcrigError(f"{run} is not an offline-rl run (no config.json / agent.json)")
     offline = OfflineRLConfig.from_dict(read_json(run / "config.json"))
     root = resolve_root(config.dataset)
+    with writer_lock(root):  # one writer: a concurrent collect or finetune is refused
+        return _finetune(config, offline, root, resume, overwrite, progress)
+
+
+def _finetune(
+    config: FinetuneConfig,
+    offline: OfflineRLConfig,
+    root: Path,
+    resume: bool,
+    overwrite: bool,
+    progress: bool,
+) -> Path:
+    from ccrig_data.dataset import (
+        POLICY_TASK,
+        DatasetAppender,
+        check_version,
+        read_episode_records,
+        recover,
+    )
+    from ccrig_train.device import resolve_device, seed_everything
+    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
+    from ccrig_train.latents import Observer, dataset_latents
+    from ccrig_train.loop import Cadence, TrainingLoop
+    from ccrig_train.offline import build_buffer
+    from ccrig_train.td3 import TD3
+
     recover(root)
     info = check_version(root)
     env = _make_env(config.env, tuple(info["features"]["observation.image"]["shape"]))
@@ -234,7 +255,9 @@ def finetune(
         done = sum(r.get("finetune_run") == run_id for r in read_episode_records(root).values())
         has_checkpoint = resume and (out / "agent.json").is_file()
         agent, state = TD3.load(
-            out if has_checkpoint else run, device, rng=buffer.rng if has_checkpoint else None
+            out if has_checkpoint else Path(config.run),
+            device,
+            rng=buffer.rng if has_checkpoint else None,
         )
         env_steps = int(state.get("env_steps", 0)) if has_checkpoint else 0
         save_config(config, out)
@@ -244,22 +267,19 @@ def finetune(
         updates = config.updates_per_episode
         updates = env.horizon if updates is None else updates
         online_fraction = 1.0 - config.offline_fraction
-        curve = EvalLog(out / CURVE_CSV, env_steps)
-        baseline: dict[str, Any] | None = None
+        periodic = PeriodicEval(
+            policy,
+            config.env,
+            config.eval_episodes,
+            config.seed + 10_000,
+            out / CURVE_CSV,
+            env_steps,
+        )
 
         def evaluate(_: int) -> dict[str, float]:
-            nonlocal baseline
-            result = evaluate_env(
-                policy,
-                config.env,
-                config.eval_episodes,
-                config.seed + 10_000,
-                baseline=baseline is None,
-            )
-            baseline = result.setdefault("random", baseline)
-            row = curve.write(env_steps, result, {"episodes": done})
+            row = periodic(env_steps, {"episodes": done})
             plot_curve(out / CURVE_CSV, out / CURVE_PNG)
-            return {k: v for k, v in row.items() if k.startswith(("policy/", "random/"))}
+            return row
 
         def episode(_: int) -> dict[str, Any]:
             nonlocal done, env_steps

@@ -23,6 +23,7 @@ import numpy as np
 from ccrig_data.dataset import (
     ACTION_KEY,
     STATE_KEY,
+    check_finite,
     check_version,
     read_columns,
     read_episode_records,
@@ -183,6 +184,7 @@ def dataset_latents(
             )
         columns.append(STATE_KEY)
     cols = read_columns(root, columns)
+    check_finite(root, cols)
     if method == "oracle":
         obs = cols[STATE_KEY].astype(np.float32).reshape(len(cols[ACTION_KEY]), -1)
         context_dim, fingerprint = 0, None

@@ -129,7 +129,7 @@ def train_offline(
     from ccrig_data.dataset import resolve_root
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
-    from ccrig_train.evaluate import EvalLog, GoalReachingPolicy, evaluate_env, write_policy_file
+    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
     from ccrig_train.latents import Observer, action_bounds, dataset_latents
 
     config.validate()
@@ -189,18 +189,10 @@ def train_offline(
     )
     write_policy_file(out, config.method, config.vae)
 
-    eval_log = EvalLog(out / "eval.csv", start)
     policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae)
-    baseline: dict[str, Any] | None = None
-
-    def evaluate(step: int) -> dict[str, float]:
-        nonlocal baseline  # the random policy's numbers do not change: computed once
-        result = evaluate_env(
-            policy, config.eval_env, config.eval_episodes, config.seed, baseline=baseline is None
-        )
-        baseline = result.setdefault("random", baseline)
-        return {k: v for k, v in eval_log.write(step, result).items() if k != "step"}
-
+    evaluate = PeriodicEval(
+        policy, config.eval_env, config.eval_episodes, config.seed, out / "eval.csv", start
+    )
     loop = TrainingLoop(
         out,
         config,

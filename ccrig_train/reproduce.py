@@ -25,6 +25,7 @@ import numpy as np
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, write_json
+from ccrig_train.evaluate import BASELINES
 
 METHODS = ("ccrig", "rig", "oracle")
 OBJECT_METRIC = {"pusher": "puck_distance", "nav2d": "distance"}
@@ -227,7 +228,8 @@ def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int,
         "",
         "Final-step metrics on env-sampled goal images, each seed's mean over its eval episodes,",
         "then mean ± std over seeds. `latent_distance` is in each method's own space (not",
-        "comparable across methods). `random` is a uniform-random policy on the same episodes.",
+        "comparable across methods). `random` is a uniform-random policy on the same episodes,",
+        "`still` one that never moves (the task's start as it is).",
         "",
         "| method | stage | " + " | ".join(columns) + " |",
         "|---|---|" + "---|" * len(columns),
@@ -312,7 +314,7 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
         vaes["ccvae"] = _train_vae("ccvae", data, scale, work, cfg)
     if "rig" in cfg.methods:
         vaes["vae"] = _train_vae("vae", data, scale, work, cfg)
-    results: dict[str, dict[str, list]] = {"random": {"-": []}}
+    results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
     runs: dict[str, list[Path]] = {}
     for method in cfg.methods:
         results[method] = {"offline": []}
@@ -322,7 +324,8 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
             metrics = _evaluate(run, env, scale, seed, cfg)
             results[method]["offline"].append(metrics["policy"])
             if method == cfg.methods[0]:
-                results["random"]["-"].append(metrics["random"])
+                for b in BASELINES:
+                    results[b]["-"].append(metrics[b])
     if cfg.finetune and scale.finetune_episodes:
         # finetuning appends to a dataset: each run gets its own copy, so runs stay independent
         import shutil

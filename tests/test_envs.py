@@ -150,9 +150,28 @@ def test_hand_stays_in_bounds(pusher):
 
 def test_pusher_reset_does_not_overlap(pusher):
     for seed in range(20):
-        obs, info = pusher.reset(seed=seed)
+        obs, info = pusher.reset(seed=seed, options={"random_start": True})
         assert info["hand_puck_distance"] > 0.065
         assert np.all(HAND_LOW <= obs["state"][:2]) and np.all(obs["state"][:2] <= HAND_HIGH)
+
+
+def test_pusher_tasks_start_fixed_and_ask_for_reachable_pucks(pusher):
+    """A task starts where the authors' did; its puck goal is one the hand can push to."""
+    from ccrig_data.envs.pusher import HAND_RADIUS, PUCK_RADIUS
+
+    reach = HAND_HIGH[0] + HAND_RADIUS + PUCK_RADIUS
+    starts, goals = [], []
+    for seed in range(50):
+        obs, _ = pusher.reset(seed=seed)
+        starts.append(obs["state"])
+        goals.append(obs["desired_goal"])
+        random_start = pusher.reset(seed=seed, options={"random_start": True})[0]["state"]
+        starts.append(random_start)
+    fixed, scattered = np.array(starts[0::2]), np.array(starts[1::2])
+    np.testing.assert_allclose(fixed, np.tile([0.0, 0.5, 0.0, 0.6], (50, 1)), atol=1e-3)
+    assert scattered[:, 2].std() > 0.05  # collection's random starts still cover the table
+    goals = np.array(goals)
+    assert np.abs(goals[:, 2]).max() <= reach - 0.01 and np.abs(goals[:, 2]).max() > 0.1
 
 
 def test_pusher_render_goal_keeps_state(pusher):

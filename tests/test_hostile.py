@@ -12,6 +12,7 @@ from typer.testing import CliRunner
 
 import cli.data  # noqa: F401  (registers info)
 import cli.hub  # noqa: F401  (registers push and pull)
+import cli.rl  # noqa: F401  (registers offline-rl)
 from ccrig_data import storage
 from ccrig_data.dataset import COMMIT_JOURNAL, _staging_dir
 from ccrig_data.errors import CcrigError
@@ -151,3 +152,87 @@ def test_nul_byte_in_a_manifest_path_is_a_refusal(tmp_path):
     with pytest.raises(CcrigError, match="is not a file path"):
         storage.pull(f"file://{mirror}", tmp_path / "out", revision="nul")
     assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.slow
+def test_a_second_writer_is_refused_and_kill_9_releases_the_lock(tmp_path):
+    """Two writers of one dataset corrupt it: the second gets one line and exit 2, the reader
+    keeps reading, and a writer killed with -9 holds nothing (the kernel drops its flock)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = tmp_path / "shared"
+    ccrig = [sys.executable, "-c", "from cli.main import main; main()"]
+    args = ["collect", "--env", "nav2d", "--horizon", "10", "--out", str(root), "--workers", "1"]
+    first = subprocess.Popen(
+        [*ccrig, *args, "--episodes", "2000", "--quiet"], stderr=subprocess.PIPE, text=True
+    )
+    deadline = time.time() + 120
+    while time.time() < deadline and not (root / "meta" / "info.json").exists():
+        assert first.poll() is None, first.stderr.read()
+        time.sleep(0.05)
+    try:
+        second = subprocess.run(
+            [*ccrig, *args, "--episodes", "2000", "--resume", "--quiet"],
+            capture_output=True,
+            text=True,
+            timeout=120,
+        )
+        assert second.returncode == 2, second.stderr
+        assert f"is being written by another ccrig process (pid {first.pid})" in second.stderr
+        assert len(second.stderr.strip().splitlines()) == 1
+        reader = subprocess.run([*ccrig, "info", str(root)], capture_output=True, text=True)
+        assert reader.returncode == 0, reader.stderr
+    finally:
+        os.kill(first.pid, signal.SIGKILL)
+        first.wait()
+    done = json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
+    resumed = subprocess.run(
+        [*ccrig, *args, "--episodes", str(done + 3), "--resume", "--quiet"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == done + 3
+
+
+def _poison(root: Path, column: str, row: int, value: float) -> None:
+    """Write `value` into one frame's `column` of the first data file, as a broken logger would."""
+    import numpy as np
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    path = sorted((root / "data").glob("*/*.parquet"))[0]
+    table = pq.read_table(path)
+    col = table.column(column).combine_chunks()
+    values = col.flatten().to_numpy().reshape(len(col), -1).copy()
+    values[row, 0] = value
+    poisoned = pa.FixedSizeListArray.from_arrays(pa.array(values.reshape(-1)), values.shape[1])
+    table = table.set_column(table.schema.get_field_index(column), column, poisoned)
+    pq.write_table(table, path)
+    assert np.isnan(value) or np.isinf(value)
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf")])
+def test_non_finite_actions_are_reported_and_refused(nav2d_dataset, tmp_path, value):
+    root = tmp_path / "poisoned"
+    shutil.copytree(nav2d_dataset, root)
+    _poison(root, "action", 13, value)  # episode 1, frame 3 (10-frame episodes)
+
+    info = cli("info", str(root))
+    assert info.exit_code == 0, info.output
+    assert "action has NaN/inf in 1 frames (first: episode 1 frame 3)" in info.output
+
+    result = cli(
+        "offline-rl", "--dataset", str(root), "--method", "oracle", "--steps", "5",
+        "--out", str(tmp_path / "rl"),
+    )  # fmt: skip
+    assert result.exit_code == 2
+    assert "column 'action' has 1 frames with NaN/inf values, the first at episode 1 frame 3" in (
+        result.stderr
+    )
+    assert not (tmp_path / "rl" / "checkpoints").exists()
