@@ -165,9 +165,10 @@ def _episodes(config: CollectConfig, start: int, workers: int) -> Iterator[dict[
 def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
     """Check the output path and return the number of episodes already collected."""
     from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
-    from ccrig_data.io import read_json
+    from ccrig_data.io import check_out_dir, read_json
 
     root = Path(config.out)
+    check_out_dir(root)
     if not root.exists():
         return 0
     if resume:

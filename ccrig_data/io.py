@@ -5,6 +5,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+import shutil
 import tempfile
 from pathlib import Path
 from typing import Any
@@ -62,17 +63,74 @@ def safe_join(root: Path, relative: str) -> Path:
     return candidate
 
 
+# What a directory holds, told from the files each stage writes (see `output_kind`).
+KINDS = ("dataset", "vae-run", "rl-run", "finetune-run")
+
+
+def output_kind(path: Path) -> str | None:
+    """`dataset`, `vae-run`, `rl-run`, `finetune-run`, or None for anything else."""
+    path = Path(path)
+    if (path / "meta" / "info.json").is_file():
+        return "dataset"
+    try:
+        config = read_json(path / "config.json")
+    except (OSError, ValueError):
+        return None
+    if not isinstance(config, dict):
+        return None
+    if "model" in config and "z_dim" in config:
+        return "vae-run"
+    if "run" in config and "env" in config:
+        return "finetune-run"
+    if "method" in config and "td3" in config:
+        return "rl-run"
+    return None
+
+
+def replace_output(out: Path, kind: str, inputs: tuple[Path, ...] = ()) -> None:
+    """Delete `out` for `--overwrite`, only if it is an output of the same `kind` as the one about
+    to be written, and neither one of this command's inputs nor a folder holding one."""
+    out = Path(out)
+    real = out.resolve()
+    for given in inputs:
+        given = Path(given).resolve()
+        if given == real or real in given.parents or given in real.parents:
+            raise CcrigError(
+                f"--out {out} is (or holds, or is inside) this command's input {given}; "
+                "--overwrite never deletes an input: choose another --out"
+            )
+    found = output_kind(out)
+    if found != kind:
+        what = f"a {found}" if found else "not a ccrig output"
+        raise CcrigError(
+            f"refusing to --overwrite {out}: it is {what}, and this command writes a {kind}; "
+            "choose another --out or delete it yourself"
+        )
+    shutil.rmtree(out)
+
+
+def check_out_dir(out: Path) -> None:
+    if out.exists() and not out.is_dir():
+        raise CcrigError(f"--out {out} is a file, not a directory; choose a directory path")
+
+
 def prepare_run_dir(
-    out: Path, config: Any, resume: bool, overwrite: bool, resumable: frozenset[str] = frozenset()
+    out: Path,
+    config: Any,
+    resume: bool,
+    overwrite: bool,
+    resumable: frozenset[str] = frozenset(),
+    kind: str = "rl-run",
+    inputs: tuple[Path, ...] = (),
 ) -> Path:
     """Make a stage's output directory, never clobbering earlier results unless asked.
 
     `--resume` needs the run's config.json and the same settings (except `resumable` ones, such
-    as the step count); a non-empty directory is replaced only with `overwrite`.
+    as the step count); a non-empty directory is replaced only with `overwrite`, and only when it
+    is a run of the same `kind` that is none of `inputs` (`replace_output`).
     """
-    import shutil
-
     out = Path(out)
+    check_out_dir(out)
     if resume:
         if not (out / "config.json").is_file():
             raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
@@ -84,6 +142,6 @@ def prepare_run_dir(
     if out.exists() and any(out.iterdir()):
         if not overwrite:
             raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
-        shutil.rmtree(out)
+        replace_output(out, kind, inputs)
     out.mkdir(parents=True, exist_ok=True)
     return out

@@ -238,7 +238,10 @@ def _finetune(
         device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
-        out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE)
+        inputs = (root, Path(config.run), *([Path(offline.vae)] if offline.vae else []))
+        out = prepare_run_dir(
+            config.out, config, resume, overwrite, RESUMABLE, "finetune-run", inputs
+        )
         seed_everything(config.seed)
         encoder = None
         if offline.vae is not None:

@@ -143,7 +143,8 @@ def train_offline(
 
         encoder = load_encoder(config.vae, str(device))
     check_method(config.method, encoder)
-    out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE)
+    inputs = (root, *([Path(config.vae)] if config.vae else []))
+    out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
     seed_everything(config.seed)
 
     latents = dataset_latents(

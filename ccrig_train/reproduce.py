@@ -15,8 +15,11 @@ samples, 150k VAE steps, 100k TD3 updates; for a GPU machine).
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
+import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -41,8 +44,10 @@ class Scale:
     seeds: tuple[int, ...]
     curve_points: int = 4  # evaluations during offline-rl
     finetune_episodes: int = 0
+    finetune_evals: int = 2  # evaluations during finetune, besides the one at its start
     hidden: tuple[int, ...] = (400, 300)
     vae_batch: int = 128
+    relabel: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout / prior / future goals
 
 
 SCALES: dict[str, dict[str, Scale]] = {
@@ -59,6 +64,16 @@ SCALES: dict[str, dict[str, Scale]] = {
     "medium": {
         "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
         "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1)),
+    },
+    # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
+    # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
+    "cpu": {
+        "nav2d": Scale(
+            1000, 20, 7500, 10_000, 50, (0, 1, 2), 2, finetune_episodes=1000, finetune_evals=10
+        ),
+        "pusher": Scale(
+            1000, 50, 7500, 10_000, 50, (0, 1, 2), 2, finetune_episodes=600, finetune_evals=12
+        ),
     },
     "paper": {
         "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),
@@ -78,6 +93,12 @@ class ReproduceConfig:
     device: str = "auto"
     threads: int = 0  # torch CPU threads; 0 keeps torch's default
     work: str | None = None  # datasets and runs (default OUT/<env>/work)
+    jobs: int = 1  # (method, seed) runs and the two VAEs in this many processes at once
+    overrides: dict[str, Any] | None = None  # Scale fields to replace, e.g. {"rl_steps": 500}
+
+    def scale_for(self, env: str) -> Scale:
+        scale = SCALES[self.scale][env]
+        return dataclasses.replace(scale, **self.overrides) if self.overrides else scale
 
     def validate(self) -> None:
         if self.scale not in SCALES:
@@ -90,10 +111,21 @@ class ReproduceConfig:
         for method in self.methods:
             if method not in METHODS:
                 raise CcrigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        if self.jobs < 1:
+            raise CcrigError(f"--jobs must be at least 1, got {self.jobs}")
 
 
 def _log(message: str) -> None:
     print(f"[reproduce] {message}", flush=True)
+
+
+@contextlib.contextmanager
+def _stage(name: str) -> Iterator[None]:
+    """Log a stage that runs (stages already complete are skipped silently) and its wall time."""
+    _log(f"{name} ...")
+    t0 = time.perf_counter()
+    yield
+    _log(f"{name}: {time.perf_counter() - t0:.0f} s")
 
 
 def _collect(env: str, scale: Scale, work: Path) -> Path:
@@ -102,8 +134,10 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
     root = work / f"{env}-random"
     config = CollectConfig(env=env, episodes=scale.episodes, horizon=scale.horizon, out=str(root))
     resume = (root / COLLECT_CONFIG).is_file()
-    _log(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}")
-    return collect(config, resume=resume, progress=False)
+    if resume and read_json(root / "meta" / "info.json")["total_episodes"] >= scale.episodes:
+        return root
+    with _stage(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}"):
+        return collect(config, resume=resume, progress=False)
 
 
 def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
@@ -113,7 +147,6 @@ def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceC
 
     run = work / model
     if latest_step(run) != scale.vae_steps:
-        _log(f"train-vae {model}: {scale.vae_steps} steps -> {run}")
         config = VAETrainConfig(
             dataset=str(data),
             out=str(run),
@@ -125,7 +158,8 @@ def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceC
             save_every=max(scale.vae_steps // 4, 1),
             threads=cfg.threads,
         )
-        train_vae(config, resume=(run / "config.json").is_file(), progress=False)
+        with _stage(f"train-vae {model}: {scale.vae_steps} steps -> {run}"):
+            train_vae(config, resume=(run / "config.json").is_file(), progress=False)
     if not (run / "report.json").is_file():
         vae_report(run, data, cfg.device)
     return run
@@ -141,6 +175,7 @@ def _offline(
     work: Path,
     cfg: ReproduceConfig,
 ) -> Path:
+    from ccrig_train.buffer import RelabelConfig
     from ccrig_train.checkpoint import latest_step
     from ccrig_train.offline import OfflineRLConfig, train_offline
     from ccrig_train.td3 import TD3Config
@@ -148,7 +183,6 @@ def _offline(
     run = work / f"rl-{method}-s{seed}"
     if latest_step(run) == scale.rl_steps:
         return run
-    _log(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}")
     vae = {"ccrig": vaes.get("ccvae"), "rig": vaes.get("vae")}.get(method)
     config = OfflineRLConfig(
         dataset=str(data),
@@ -159,13 +193,15 @@ def _offline(
         seed=seed,
         device=cfg.device,
         td3=TD3Config(hidden=list(scale.hidden)),
+        relabel=RelabelConfig(*scale.relabel),
         save_every=max(scale.rl_steps // scale.curve_points, 1),
         eval_env=env,
         eval_every=max(scale.rl_steps // scale.curve_points, 1),
         eval_episodes=max(scale.eval_episodes // 2, 5),
         threads=cfg.threads,
     )
-    return train_offline(config, resume=(run / "config.json").is_file(), progress=False)
+    with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}"):
+        return train_offline(config, resume=(run / "config.json").is_file(), progress=False)
 
 
 def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig) -> dict:
@@ -199,7 +235,7 @@ def _finetune(
         episodes=scale.finetune_episodes,
         seed=seed,
         device=cfg.device,
-        eval_every=max(scale.finetune_episodes // 2, 1),
+        eval_every=max(scale.finetune_episodes // scale.finetune_evals, 1),
         eval_episodes=max(scale.eval_episodes // 2, 5),
         threads=cfg.threads,
     )
@@ -209,8 +245,8 @@ def _finetune(
         and ((out / "curve.csv").read_text().splitlines()[-1].split(",")[1] == str(config.episodes))
     )
     if not done:
-        _log(f"finetune {run.name}: {scale.finetune_episodes} episodes -> {out}")
-        finetune(config, resume=(out / "config.json").is_file(), progress=False)
+        with _stage(f"finetune {run.name}: {scale.finetune_episodes} episodes -> {out}"):
+            finetune(config, resume=(out / "config.json").is_file(), progress=False)
     return out
 
 
@@ -275,6 +311,44 @@ def _curves(env: str, runs: dict[str, list[Path]], path: Path) -> None:
     plt.close(fig)
 
 
+def _finetune_curves(env: str, runs: dict[str, list[Path]], path: Path) -> None:
+    """The paper's figure: each method's online finetuning curve against env steps, mean over
+    seeds with the min-max band shaded, beside the baselines (dashed random, dotted still)."""
+    import csv
+
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from ccrig_train.finetune import CURVE_CSV
+
+    names = [OBJECT_METRIC[env], "success"]
+    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.2))
+    first = None
+    for method, method_runs in runs.items():
+        tables = []
+        for run in method_runs:
+            with open(run / CURVE_CSV, newline="") as f:
+                tables.append(list(csv.DictReader(f)))
+        n = min(len(t) for t in tables)
+        first = first or tables[0][0]
+        steps = [int(r["step"]) for r in tables[0][:n]]
+        for ax, name in zip(axes, names, strict=True):
+            values = np.array([[float(r[f"policy/{name}"]) for r in t[:n]] for t in tables])
+            ax.plot(steps, values.mean(0), marker=".", label=method)
+            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
+    for ax, name in zip(axes, names, strict=True):
+        for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
+            ax.axhline(float(first[f"{baseline}/{name}"]), ls=style, c="grey", label=baseline)
+        ax.set_title(f"{env}: final {name}")
+        ax.set_xlabel("online env steps (after offline pretraining)")
+    axes[0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -> None:
     """The paper's figure: contexts s0 / CC-VAE samples with that z_c / VAE prior samples."""
     import torch
@@ -301,51 +375,86 @@ def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -
     write_png(path, image_grid(rows))
 
 
+def _method_seed(
+    method: str, seed: int, env: str, data: Path, vaes: dict, cfg: ReproduceConfig
+) -> dict[str, Any]:
+    """One method and seed, end to end: offline-rl, eval, then (a copy of the data) finetune, eval.
+
+    Runs in its own process when `--jobs` > 1; everything it writes is under its own names."""
+    import shutil
+
+    scale = cfg.scale_for(env)
+    work = _work_dir(env, cfg)
+    run = _offline(method, seed, env, data, vaes, scale, work, cfg)
+    metrics = _evaluate(run, env, scale, seed, cfg)
+    out = {
+        "run": run,
+        "offline": metrics["policy"],
+        "baselines": {b: metrics[b] for b in BASELINES},
+    }
+    if cfg.finetune and scale.finetune_episodes:
+        copy = work / f"{env}-ft-{method}-s{seed}"  # finetuning appends: each run its own copy
+        if not copy.exists():
+            shutil.copytree(data, copy.with_name(copy.name + ".partial"), dirs_exist_ok=True)
+            copy.with_name(copy.name + ".partial").rename(copy)
+        ft = _finetune(run, env, copy, scale, seed, work, cfg)
+        out["finetune_run"] = ft
+        out["finetuned"] = _evaluate(ft, env, scale, seed, cfg)["policy"]
+    return out
+
+
+def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
+    """`fn(*args)` for each `(fn, *args)`, in `jobs` fresh processes at a time (inline for 1)."""
+    if jobs == 1 or len(calls) == 1:
+        return [fn(*args) for fn, *args in calls]
+    import multiprocessing as mp
+    from concurrent.futures import ProcessPoolExecutor
+
+    with ProcessPoolExecutor(min(jobs, len(calls)), mp_context=mp.get_context("spawn")) as pool:
+        futures = [pool.submit(fn, *args) for fn, *args in calls]
+        return [f.result() for f in futures]
+
+
+def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
+    return Path(cfg.work) / env if cfg.work else Path(cfg.out) / env / "work"
+
+
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
-    scale = SCALES[cfg.scale][env]
+    scale = cfg.scale_for(env)
     seeds = cfg.seeds or scale.seeds
     out = Path(cfg.out) / env
-    work = Path(cfg.work) / env if cfg.work else out / "work"
+    work = _work_dir(env, cfg)
     work.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
     data = _collect(env, scale, work)
-    vaes = {}
-    if "ccrig" in cfg.methods:
-        vaes["ccvae"] = _train_vae("ccvae", data, scale, work, cfg)
-    if "rig" in cfg.methods:
-        vaes["vae"] = _train_vae("vae", data, scale, work, cfg)
+    models = [m for m, needs in (("ccvae", "ccrig"), ("vae", "rig")) if needs in cfg.methods]
+    trained = _in_processes(cfg.jobs, [(_train_vae, m, data, scale, work, cfg) for m in models])
+    vaes = dict(zip(models, trained, strict=True))
+    units = [(m, s) for m in cfg.methods for s in seeds]
+    done = _in_processes(cfg.jobs, [(_method_seed, m, s, env, data, vaes, cfg) for m, s in units])
     results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
     runs: dict[str, list[Path]] = {}
-    for method in cfg.methods:
-        results[method] = {"offline": []}
-        for seed in seeds:
-            run = _offline(method, seed, env, data, vaes, scale, work, cfg)
-            runs.setdefault(method, []).append(run)
-            metrics = _evaluate(run, env, scale, seed, cfg)
-            results[method]["offline"].append(metrics["policy"])
-            if method == cfg.methods[0]:
-                for b in BASELINES:
-                    results[b]["-"].append(metrics[b])
-    if cfg.finetune and scale.finetune_episodes:
-        # finetuning appends to a dataset: each run gets its own copy, so runs stay independent
-        import shutil
-
-        for method in cfg.methods:
-            results[method]["finetuned"] = []
-            for seed, run in zip(seeds, runs[method], strict=True):
-                copy = work / f"{env}-ft-{method}-s{seed}"
-                if not copy.exists():
-                    shutil.copytree(data, copy)
-                ft = _finetune(run, env, copy, scale, seed, work, cfg)
-                results[method]["finetuned"].append(_evaluate(ft, env, scale, seed, cfg)["policy"])
+    ft_runs: dict[str, list[Path]] = {}
+    for (method, _), unit in zip(units, done, strict=True):
+        results.setdefault(method, {"offline": []})["offline"].append(unit["offline"])
+        runs.setdefault(method, []).append(unit["run"])
+        if method == cfg.methods[0]:
+            for b in BASELINES:
+                results[b]["-"].append(unit["baselines"][b])
+        if "finetuned" in unit:
+            results[method].setdefault("finetuned", []).append(unit["finetuned"])
+            ft_runs.setdefault(method, []).append(unit["finetune_run"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
     _curves(env, runs, out / "curves.png")
+    if ft_runs:
+        _finetune_curves(env, ft_runs, out / "finetune_curves.png")
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
     write_json(out / "results.json", {"config": dataclasses.asdict(cfg), "results": results})
-    _log(f"{env}: wrote {out / 'table.md'}, curves.png, samples.png, vae_report.json")
+    _log(f"{env}: wrote {out}/table.md and figures; {time.perf_counter() - t0:.0f} s this sitting")
     return results
 
 

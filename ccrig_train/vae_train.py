@@ -22,7 +22,6 @@ Defaults, and where they leave the authors' settings (original-settings.md), mea
 from __future__ import annotations
 
 import dataclasses
-import shutil
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -33,7 +32,14 @@ import torch.nn.functional as F
 from torch import nn
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import load_config, read_json, save_config, write_atomic
+from ccrig_data.io import (
+    check_out_dir,
+    load_config,
+    read_json,
+    replace_output,
+    save_config,
+    write_atomic,
+)
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.models import build_model
 from ccrig_train.models.blocks import CONV_CHANNELS, ENCODER_HIDDEN
@@ -209,8 +215,9 @@ def to_uint8(x: torch.Tensor) -> np.ndarray:
     return (x.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
-def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> bool:
+def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool, dataset: Path) -> bool:
     """Return True when resuming an existing run; refuse to mix runs otherwise."""
+    check_out_dir(run_dir)
     if run_dir.exists() and any(run_dir.iterdir()):
         if resume:
             if not (run_dir / "config.json").is_file():
@@ -218,7 +225,7 @@ def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool) -> bool:
             return True
         if not overwrite:
             raise CcrigError(f"{run_dir} is not empty; pass --resume to continue it or --overwrite")
-        shutil.rmtree(run_dir)
+        replace_output(run_dir, "vae-run", (dataset,))
     run_dir.mkdir(parents=True, exist_ok=True)
     return False
 
@@ -311,7 +318,7 @@ def train_vae(
 
     run_dir = Path(config.out)
     root = resolve_root(config.dataset)  # fail on a bad dataset before touching the run dir
-    resuming = _prepare_run_dir(run_dir, resume, overwrite)
+    resuming = _prepare_run_dir(run_dir, resume, overwrite, root)
     if resuming:  # the saved run decides everything but its length and where it runs
         saved = load_config(VAETrainConfig, run_dir / "config.json")
         config = dataclasses.replace(

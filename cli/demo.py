@@ -19,7 +19,8 @@ def reproduce(
     env: str = typer.Option("nav2d,pusher", help="comma-separated envs"),
     scale: str = typer.Option(
         "small",
-        help="demo, small (this 2-core machine), medium (small, 3x VAE steps) or paper (GPU)",
+        help="demo, small, medium (small, 3x VAE steps), cpu (the paper's effect on this 2-core "
+        "machine, hours; docs/reproduction.md) or paper (GPU)",
     ),
     methods: str = typer.Option("ccrig,rig,oracle"),
     seeds: str = typer.Option("", help="comma-separated seeds (default: the scale's)"),
@@ -27,6 +28,7 @@ def reproduce(
     work: Path = typer.Option(None, help="where datasets and runs go (default OUT/<env>/work)"),
     device: str = typer.Option("auto"),
     threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
+    jobs: int = typer.Option(1, help="runs at once, each its own process (use --threads 1)"),
 ) -> None:
     """Collect, train CC-VAE/VAE, offline-rl for every method and seed, eval: tables + figures."""
     from ccrig_train.reproduce import ReproduceConfig
@@ -42,6 +44,7 @@ def reproduce(
         device=device,
         threads=threads,
         work=str(work) if work else None,
+        jobs=jobs,
     )
     typer.echo(f"results in {run(config)}")
 

@@ -13,6 +13,7 @@ from typer.testing import CliRunner
 import cli.data  # noqa: F401  (registers info)
 import cli.hub  # noqa: F401  (registers push and pull)
 import cli.rl  # noqa: F401  (registers offline-rl)
+import cli.vae  # noqa: F401  (registers train-vae)
 from ccrig_data import storage
 from ccrig_data.dataset import COMMIT_JOURNAL, _staging_dir
 from ccrig_data.errors import CcrigError
@@ -236,3 +237,37 @@ def test_non_finite_actions_are_reported_and_refused(nav2d_dataset, tmp_path, va
         result.stderr
     )
     assert not (tmp_path / "rl" / "checkpoints").exists()
+
+
+def test_overwrite_replaces_only_an_output_of_the_same_kind(nav2d_dataset, tmp_path):
+    """--overwrite never deletes an input, a dataset for a run, or a folder of another kind."""
+    data = tmp_path / "data"
+    shutil.copytree(nav2d_dataset, data)
+    before = tree(data)
+    vae = ["train-vae", "--dataset", str(data), "--steps", "1", "--batch-size", "4"]
+
+    result = cli(*vae, "--out", str(data), "--overwrite")  # the command's own input
+    assert result.exit_code == 2 and "never deletes an input" in result.stderr
+    result = cli(*vae, "--out", str(data / "meta"), "--overwrite")  # inside the input
+    assert result.exit_code == 2 and "never deletes an input" in result.stderr
+    rl = ["offline-rl", "--dataset", str(nav2d_dataset), "--method", "oracle", "--steps", "2"]
+    result = cli(*rl, "--out", str(data), "--overwrite")  # a dataset is no RL run
+    assert result.exit_code == 2 and "it is a dataset, and this command writes a rl-run" in (
+        result.stderr
+    )
+    assert tree(data) == before
+
+    mine = tmp_path / "notes"
+    mine.mkdir()
+    (mine / "todo.txt").write_text("keep me")
+    result = cli(*rl, "--out", str(mine), "--overwrite")
+    assert result.exit_code == 2 and "not a ccrig output" in result.stderr
+    assert (mine / "todo.txt").read_text() == "keep me"
+
+    run = tmp_path / "rl"
+    assert cli(*rl, "--out", str(run), "--quiet").exit_code == 0
+    assert cli(*rl, "--out", str(run), "--overwrite", "--quiet").exit_code == 0  # same kind
+
+    (tmp_path / "file").write_text("x")
+    result = cli(*rl, "--out", str(tmp_path / "file"))
+    assert result.exit_code == 2 and "is a file, not a directory" in result.stderr

@@ -262,9 +262,15 @@ def test_non_empty_destination_needs_overwrite(s3, tmp_path):
     assert result.exit_code == 2 and "pass --overwrite" in result.stderr
     assert tree(out) == {"keep.txt": b"mine"}
 
-    result = cli("pull", url, "--out", str(out), "--overwrite")
+    result = cli("pull", url, "--out", str(out), "--overwrite")  # not a dataset or a run
+    assert result.exit_code == 2 and "neither a dataset nor a ccrig run" in result.stderr
+    assert tree(out) == {"keep.txt": b"mine"}
+
+    pulled = storage.pull(url, tmp_path / "pulled")
+    (pulled / "ckpt" / "part0.bin").write_bytes(b"changed since")
+    result = cli("pull", url, "--out", str(pulled), "--overwrite")  # an earlier pulled run
     assert result.exit_code == 0, result.output
-    assert tree(out) == tree(run) and leftovers(tmp_path) == []
+    assert tree(pulled) == tree(run) and leftovers(tmp_path) == []
 
 
 def test_file_url_round_trip(dataset, tmp_path):

@@ -20,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import safe_join
+from ccrig_data.io import check_out_dir, safe_join
 from ccrig_data.storage.backends import Store, open_store, parse_url
 from ccrig_data.storage.manifest import (
     FileEntry,
@@ -168,9 +168,15 @@ def resolve(store: Store, revision: str | None) -> Manifest:
 def check_destination(out: Path, overwrite: bool) -> Path:
     """Refuse a non-empty destination unless asked, before anything is downloaded."""
     out = Path(out).absolute()
-    if out.exists() and not overwrite:
-        if not out.is_dir() or any(out.iterdir()):
+    check_out_dir(out)
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
             raise CcrigError(f"{out} exists and is not empty; pass --overwrite or choose --out")
+        if describe_tree(out)[0] == "directory":  # a pull replaces only a dataset or a run
+            raise CcrigError(
+                f"refusing to --overwrite {out}: it is neither a dataset nor a ccrig run; "
+                "choose another --out or delete it yourself"
+            )
     out.parent.mkdir(parents=True, exist_ok=True)
     return out
 
