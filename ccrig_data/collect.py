@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ccrig_data.errors import CcrigError
+from ccrig_data.errors import CcrigError, check_range
 
 COLLECT_CONFIG = "meta/ccrig_collect.json"
 IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker process
@@ -45,13 +45,12 @@ class CollectConfig:
 
         if self.env not in ENV_IDS:
             raise CcrigError(f"unknown env {self.env!r}; choose one of {', '.join(ENV_IDS)}")
-        for name in ("episodes", "image_size", "flush_episodes"):
-            if getattr(self, name) <= 0:
-                raise CcrigError(
-                    f"--{name.replace('_', '-')} must be positive, got {getattr(self, name)}"
-                )
-        if self.horizon is not None and self.horizon < 2:
-            raise CcrigError(f"--horizon must be at least 2 (one transition), got {self.horizon}")
+        check_range("--episodes", self.episodes, 1, 10_000_000)
+        check_range("--image-size", self.image_size, 8, 1024)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
+        check_range("flush_episodes", self.flush_episodes, 1, 1_000_000)
+        if self.horizon is not None:  # 2: one transition
+            check_range("--horizon", self.horizon, 2, 100_000)
         if self.workers < 0:
             raise CcrigError(f"--workers must be >= 0 (0 = one per core), got {self.workers}")
 

@@ -109,6 +109,21 @@ def replace_output(out: Path, kind: str, inputs: tuple[Path, ...] = ()) -> None:
     shutil.rmtree(out)
 
 
+# A batch may exceed the data (sampling is with replacement) up to this many rows; past that a
+# batch only repeats rows, and its memory grows without bound (a typo like 10000000 took 8+ GB).
+MIN_BATCH_CAP = 4096
+
+
+def check_batch_size(batch_size: int, rows: int, what: str) -> None:
+    """Refuse a batch size that is not positive or far larger than the data it samples from."""
+    cap = max(rows, MIN_BATCH_CAP)
+    if not 0 < batch_size <= cap:
+        raise CcrigError(
+            f"--batch-size {batch_size} does not fit the data ({rows} {what}); "
+            f"use a value from 1 to {cap}"
+        )
+
+
 def check_out_dir(out: Path) -> None:
     if out.exists() and not out.is_dir():
         raise CcrigError(f"--out {out} is a file, not a directory; choose a directory path")

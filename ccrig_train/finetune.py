@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 import torch
 
-from ccrig_data.errors import CcrigError
+from ccrig_data.errors import CcrigError, check_range
 from ccrig_data.io import prepare_run_dir, read_json, save_config
 
 if TYPE_CHECKING:
@@ -67,8 +67,12 @@ class FinetuneConfig:
             raise CcrigError(f"--offline-fraction must be in [0, 1], got {self.offline_fraction}")
         if self.exploration_sigma < 0 or not 0.0 <= (self.epsilon or 0.0) <= 1.0:
             raise CcrigError("need --exploration-sigma >= 0 and 0 <= --epsilon <= 1")
-        if self.eval_every < 0 or (self.updates_per_episode or 0) < 0:
-            raise CcrigError("--eval-every and --updates-per-episode must be >= 0")
+        if self.eval_every < 0:
+            raise CcrigError("--eval-every must be >= 0")
+        check_range("--episodes", self.episodes, 1, 10_000_000)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
+        if self.updates_per_episode is not None:
+            check_range("--updates-per-episode", self.updates_per_episode, 0, 1_000_000)
 
 
 def _make_env(name: str, image_shape: tuple[int, ...]):

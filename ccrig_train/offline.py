@@ -18,8 +18,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ccrig_data.errors import CcrigError
-from ccrig_data.io import prepare_run_dir, save_config, write_json
+from ccrig_data.errors import CcrigError, check_range
+from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import RelabelConfig, ReplayBuffer
 from ccrig_train.latents import DatasetLatents, check_method
 from ccrig_train.loop import Cadence, TrainingLoop
@@ -58,6 +58,8 @@ class OfflineRLConfig:
         self.relabel.validate()
         if self.steps <= 0 or self.save_every <= 0 or self.log_every <= 0:
             raise CcrigError("--steps, save_every and log_every must be positive")
+        check_range("--steps", self.steps, 1, 100_000_000)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
         if not 0.0 <= self.holdout < 1.0:
             raise CcrigError(f"--holdout must be in [0, 1), got {self.holdout}")
         if self.eval_every < 0 or self.eval_episodes <= 0:
@@ -164,6 +166,7 @@ def train_offline(
     if config.holdout == 0.0:
         train_eps, heldout_eps = np.unique(latents.episode_index), np.zeros(0, np.int64)
     buffer = build_buffer(latents, train_eps, config.method, config.relabel, config.seed, device)
+    check_batch_size(config.td3.batch_size, buffer.num_transitions, "transitions")
 
     if resume and (out / "agent.json").is_file():
         agent, state = TD3.load(out, device, rng=buffer.rng)

@@ -31,8 +31,9 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ccrig_data.errors import CcrigError
+from ccrig_data.errors import CcrigError, check_range
 from ccrig_data.io import (
+    check_batch_size,
     check_out_dir,
     load_config,
     read_json,
@@ -93,8 +94,9 @@ def resolve_defaults(config: VAETrainConfig, root: Path) -> VAETrainConfig:
     robot = read_json(root / "meta" / "info.json").get("robot_type")
     env = ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
     vae = config.model == "vae"
-    z_dim = config.z_dim or (env["vae_z_dim"] if vae else env["z_dim"])
-    context_dim = 0 if vae else (config.context_dim or env["context_dim"])
+    z_dim = config.z_dim if config.z_dim is not None else env["vae_z_dim" if vae else "z_dim"]
+    context_dim = 0 if vae else config.context_dim
+    context_dim = env["context_dim"] if context_dim is None else context_dim
     return dataclasses.replace(
         config,
         z_dim=z_dim,
@@ -117,6 +119,13 @@ def validate(config: VAETrainConfig) -> None:
         raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {config.context_dim}")
     if config.image_size < 32:
         raise CcrigError(f"--image-size must be at least 32, got {config.image_size}")
+    check_range("--steps", config.steps, 1, 100_000_000)
+    check_range("--lr", config.lr, 1e-12, 1.0)
+    check_range("--weight-decay", config.weight_decay, 0.0, 1.0)
+    check_range("--z-dim", config.z_dim, 1, 4096)
+    check_range("--seed", config.seed, 0, 2**32 - 1)
+    if config.beta_start < 0 or config.beta_end < 0:
+        raise CcrigError("--beta-start and --beta-end must be >= 0")
 
 
 def make_model(config: VAETrainConfig) -> nn.Module:
@@ -336,7 +345,6 @@ def train_vae(
         progress=progress,
     )
     config = dataclasses.replace(config, image_key=frames.image_key)
-    save_config(config, run_dir)
 
     seed_everything(config.seed)
     model = make_model(config).to(device)
@@ -351,6 +359,8 @@ def train_vae(
         raise CcrigError(
             f"{root}: no training episode has 2 or more frames; a pair needs s0 and s_t"
         )
+    check_batch_size(config.batch_size, len(train_rows), "training frames")
+    save_config(config, run_dir)
     val_rows = pair_rows(frames, val_eps)
     val_rows = np.sort(np.random.default_rng(config.seed).permutation(val_rows)[: config.val_pairs])
     evaluator = Evaluator(model, frames, val_rows, config, device) if len(val_rows) else None

@@ -116,7 +116,9 @@ def finetune_(
     device: str = typer.Option("auto", help="auto, cpu or cuda"),
     resume: bool = typer.Option(False, help="continue from the run's last checkpoint"),
     overwrite: bool = typer.Option(False, help="replace an existing run at --out"),
-    updates_per_episode: int = typer.Option(-1, help="TD3 updates per episode (-1: horizon)"),
+    updates_per_episode: int = typer.Option(
+        None, help="TD3 updates per episode (default: the horizon, one per env step)"
+    ),
     offline_fraction: float = typer.Option(0.5, help="share of each batch from offline data"),
     eval_every: int = typer.Option(10, help="episodes between evaluations"),
     eval_episodes: int = typer.Option(10),
@@ -135,7 +137,7 @@ def finetune_(
         episodes=episodes,
         seed=seed,
         device=device,
-        updates_per_episode=None if updates_per_episode < 0 else updates_per_episode,
+        updates_per_episode=updates_per_episode,
         offline_fraction=offline_fraction,
         eval_every=eval_every,
         eval_episodes=eval_episodes,

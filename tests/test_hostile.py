@@ -271,3 +271,29 @@ def test_overwrite_replaces_only_an_output_of_the_same_kind(nav2d_dataset, tmp_p
     (tmp_path / "file").write_text("x")
     result = cli(*rl, "--out", str(tmp_path / "file"))
     assert result.exit_code == 2 and "is a file, not a directory" in result.stderr
+
+
+@pytest.mark.parametrize(
+    "args, message",
+    [
+        (["collect", "--env", "nav2d", "--episodes", "2", "--seed", "-1"], "--seed must be"),
+        (["collect", "--env", "nav2d", "--episodes", "2", "--image-size", "1"], "--image-size"),
+        (["collect", "--env", "nav2d", "--episodes", "1000000000"], "--episodes must be"),
+        (["collect", "--env", "nav2d", "--episodes", "2", "--horizon", "1000000000"], "--horizon"),
+        (["train-vae", "--lr", "-1"], "--lr must be"),
+        (["train-vae", "--z-dim", "0"], "--z-dim must be"),
+        (["train-vae", "--steps", "1000000000"], "--steps must be"),
+        (["train-vae", "--batch-size", "10000000"], "--batch-size 10000000 does not fit"),
+        (["offline-rl", "--method", "oracle", "--batch-size", "10000000"], "--batch-size"),
+        (["offline-rl", "--method", "oracle", "--steps", "1000000000"], "--steps must be"),
+    ],
+    ids=lambda v: v if isinstance(v, str) else " ".join(v[:1] + v[-2:]),
+)
+def test_out_of_range_options_are_one_line_refusals(nav2d_dataset, tmp_path, args, message):
+    out = tmp_path / "out"
+    if args[0] != "collect":
+        args = [*args, "--dataset", str(nav2d_dataset)]
+    result = cli(*args, "--out", str(out), "--quiet")
+    assert result.exit_code == 2, result.output
+    assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists() or not any(out.iterdir())
