@@ -65,8 +65,6 @@ def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
     return dataset.with_format(**fmt)
 
 
-_lerobot_writer.embed_images = _embed_images_batched
-
 _lerobot_stats_update = _lerobot_stats.RunningQuantileStats.update
 
 
@@ -108,7 +106,37 @@ def _stats_update_by_pixel_value(self: Any, batch: np.ndarray) -> None:
         self._histograms.append(hist.astype(np.float64))  # lerobot's dtype
 
 
-_lerobot_stats.RunningQuantileStats.update = _stats_update_by_pixel_value
+# The two replacements above were verified (byte-identical tables, identical statistics; tests in
+# tests/test_collect.py) against this lerobot release; any other runs lerobot's own code.
+SPEEDUPS_VERIFIED_FOR = "0.6.1"
+_speedup_depth = 0
+
+
+@contextlib.contextmanager
+def lerobot_speedups() -> Iterator[bool]:
+    """Swap in the faster image embedding and image statistics while ccrig's writer runs.
+
+    Only inside this context (re-entrant) and only on the verified lerobot version, so no other
+    caller of lerobot in the process ever sees them. Yields whether they are active.
+    """
+    global _speedup_depth
+    from importlib.metadata import version
+
+    if version("lerobot") != SPEEDUPS_VERIFIED_FOR:
+        yield False
+        return
+    stats = _lerobot_stats.RunningQuantileStats
+    saved = _lerobot_writer.embed_images, stats.update
+    if _speedup_depth == 0:
+        _lerobot_writer.embed_images = _embed_images_batched
+        stats.update = _stats_update_by_pixel_value
+    _speedup_depth += 1
+    try:
+        yield True
+    finally:
+        _speedup_depth -= 1
+        if _speedup_depth == 0:
+            _lerobot_writer.embed_images, stats.update = saved
 
 
 def dataset_features(env: Any) -> dict[str, dict]:
@@ -470,11 +498,12 @@ class DatasetAppender:
             with open(self.staging / EPISODE_RECORDS, "a") as f:
                 f.write(json.dumps({"episode_index": index, **record}) + "\n")
         length = len(next(iter(frames.values())))
-        for i in range(length):
-            frame = {key: value[i] for key, value in frames.items()}
-            frame["task"] = task
-            self._writer.add_frame(frame)
-        self._writer.save_episode()
+        with lerobot_speedups():
+            for i in range(length):
+                frame = {key: value[i] for key, value in frames.items()}
+                frame["task"] = task
+                self._writer.add_frame(frame)
+            self._writer.save_episode()
         self._pending += 1
         if (
             self._pending >= self.flush_episodes
@@ -486,7 +515,8 @@ class DatasetAppender:
         """Finalize the staging copy and move its new files into the dataset."""
         if self._writer is None or self._pending == 0:
             return
-        self._writer.finalize()
+        with lerobot_speedups():
+            self._writer.finalize()
         self._writer = None
         shutil.rmtree(self.staging / "images", ignore_errors=True)  # lerobot's temporary PNGs
         if not self.root.exists():

@@ -34,7 +34,7 @@ if TYPE_CHECKING:
 
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
-DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # original-settings.md (TD3, exploration)
+DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # docs/original-settings.md (TD3)
 RESUMABLE = frozenset(
     {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
 )

@@ -38,7 +38,7 @@ AGENT_FILE = "agent.json"
 
 @dataclass
 class TD3Config:
-    """TD3 hyperparameters; the defaults are the CC-RIG authors' (original-settings.md, TD3)."""
+    """TD3 hyperparameters; the defaults are the CC-RIG authors' (docs/original-settings.md, TD3)."""
 
     hidden: list[int] = field(default_factory=lambda: [400, 300])
     actor_lr: float = 1e-3

@@ -5,7 +5,7 @@ convert on the device, apply `vae_loss`, one Adam update. Every random number co
 checkpointed source (numpy Generator for batches, torch's global RNG for noise, dropout and
 jitter), and evaluation uses its own generator, so `--resume` equals an uninterrupted run.
 
-Defaults, and where they leave the authors' settings (original-settings.md), measured on
+Defaults, and where they leave the authors' settings (docs/original-settings.md), measured on
 300-episode pusher/nav2d datasets, 48 px, batch 64, 500-2000 steps on CPU:
 - Latent sizes follow the dataset's `robot_type`: pusher (z_t, z_c) = (6, 4), VAE 4; nav2d
   (2, 4), VAE 6; any other dataset (a real robot) gets the pusher's. `--z-dim/--context-dim`

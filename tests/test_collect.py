@@ -152,7 +152,7 @@ def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     assert ours.equals(theirs)
 
 
-def test_image_stats_match_lerobots_own(monkeypatch):
+def test_image_stats_match_lerobots_own():
     """Stats from per-channel pixel counts equal lerobot's: min, max, count and the histogram
     quantiles exactly. Mean and std are exact float64 sums, checked against numpy in float64;
     lerobot's float32 running sums are not compared: on a narrow channel of 230k pixels its
@@ -167,8 +167,8 @@ def test_image_stats_match_lerobots_own(monkeypatch):
     images[::7, 2] = 255
     fractional = rng.normal(size=(5000, 2)).astype(np.float32)  # not pixels: lerobot's path
     cases = [(images, (0, 2, 3), True), (images[:1], (0, 2, 3), True), (fractional, 0, False)]
-    ours = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
-    monkeypatch.setattr(cs.RunningQuantileStats, "update", ds_mod._lerobot_stats_update)
+    with ds_mod.lerobot_speedups():  # as ccrig's writer runs it
+        ours = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
     theirs = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
     exact = images.astype(np.float64)
     for key, value in (("mean", exact.mean((0, 2, 3))), ("std", exact.std((0, 2, 3)))):
@@ -342,3 +342,34 @@ def test_old_lerobot_versions_are_refused_with_conversion_advice(tmp_path, nav2d
     (old / "meta/info.json").write_text(json.dumps(info))
     result = run_cli("info", str(old))
     assert result.returncode == 2 and "v2.1" in result.stderr and "convert" in result.stderr
+
+
+def test_lerobot_speedups_apply_only_inside_ccrigs_writer():
+    """Outside ccrig's writer, every caller of lerobot in the process runs lerobot's own code."""
+    import lerobot.datasets.compute_stats as cs
+    import lerobot.datasets.dataset_writer as writer
+    import lerobot.datasets.io_utils as io_utils
+
+    from ccrig_data import dataset as ds_mod
+
+    assert writer.embed_images is io_utils.embed_images
+    assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
+    with ds_mod.lerobot_speedups() as active, ds_mod.lerobot_speedups():
+        assert active  # the verified lerobot version is what pyproject pins
+        assert writer.embed_images is ds_mod._embed_images_batched
+        assert cs.RunningQuantileStats.update is ds_mod._stats_update_by_pixel_value
+    assert writer.embed_images is io_utils.embed_images
+    assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
+
+
+def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):
+    import importlib.metadata
+
+    import lerobot.datasets.dataset_writer as writer
+    import lerobot.datasets.io_utils as io_utils
+
+    from ccrig_data import dataset as ds_mod
+
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.7.0")
+    with ds_mod.lerobot_speedups() as active:
+        assert not active and writer.embed_images is io_utils.embed_images

@@ -1,7 +1,7 @@
 """Multi-colour 2D point navigation: a ball of random colour moves among one of 15 wall layouts.
 
 A re-implementation of multiworld's image point-mass env as the CC-RIG experiments configured it
-(original-settings.md, "Environments"): pure numpy physics and OpenCV drawing, so it is fast.
+(docs/original-settings.md, "Environments"): pure numpy physics and OpenCV drawing, so it is fast.
 """
 
 from __future__ import annotations

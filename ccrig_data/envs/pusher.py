@@ -1,6 +1,6 @@
 """Multi-colour pusher: a mocap-driven hand pushes a puck whose colour changes every episode.
 
-A stand-in for multiworld's Sawyer pusher (see original-settings.md, "Environments"): only the
+A stand-in for multiworld's Sawyer pusher (see docs/original-settings.md, "Environments"): only the
 hand matters, not the arm, so the hand is a geom on a mocap body moved in the table plane.
 """
 
