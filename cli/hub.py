@@ -21,13 +21,16 @@ def push(
     endpoint_url: str = typer.Option(
         None, "--endpoint-url", help="S3 endpoint (default: AWS_ENDPOINT_URL or AWS)."
     ),
+    verify: bool = typer.Option(
+        False, "--verify", help="Re-hash stored objects before skipping them; resend damaged ones."
+    ),
 ) -> None:
     """Push PATH as a new immutable revision; moves main, the codebase version and --tag."""
     if parse_url(url).scheme == "hf":
         revision = storage.push(path, url, tag=tag, endpoint_url=endpoint_url)
         typer.echo(f"pushed {path} to {url}: revision {revision}")
         return
-    result = storage.push_revision(path, url, tag=tag, endpoint_url=endpoint_url)
+    result = storage.push_revision(path, url, tag=tag, endpoint_url=endpoint_url, verify=verify)
     typer.echo(
         f"pushed {result.files} files ({result.total_bytes / 1e6:.1f} MB) to {url}: "
         f"uploaded {result.uploaded} objects ({result.bytes_uploaded / 1e6:.1f} MB), "

@@ -198,8 +198,14 @@ def test_corrupted_object_is_detected_and_nothing_lands(s3, tmp_path):
     result = cli("pull", url, "--out", str(tmp_path / "dest" / "run"))
     assert result.exit_code == 2
     assert result.stderr.startswith("error: ckpt/part2.bin: downloaded content does not match")
-    assert result.stderr.count("\n") == 1
+    assert result.stderr.count("\n") == 1 and "ccrig push --verify" in result.stderr
     assert list((tmp_path / "dest").iterdir()) == []
+
+    again = storage.push_revision(run, url)  # sizes match: a plain push cannot see the damage
+    assert again.uploaded == 0
+    repaired = storage.push_revision(run, url, verify=True)
+    assert (repaired.uploaded, repaired.skipped) == (1, again.skipped - 1)
+    assert tree(storage.pull(url, tmp_path / "dest" / "run")) == tree(run)
 
 
 def test_wrong_secret_is_refused_in_one_line(s3, tmp_path, monkeypatch):

@@ -68,7 +68,8 @@ def check_content(entry: FileEntry, size: int, digest: str) -> None:
         raise CcrigError(
             f"{entry.path}: downloaded content does not match the manifest "
             f"(sha256 {digest[:12]}..., {size} bytes; expected {entry.sha256[:12]}..., "
-            f"{entry.size} bytes): the store is corrupted; push the revision again"
+            f"{entry.size} bytes): the store is corrupted; repair it from the original with "
+            "`ccrig push --verify PATH URL`"
         )
 
 

@@ -74,9 +74,18 @@ def push_refs(tag: str | None, codebase_version: str | None) -> tuple[str, ...]:
 
 
 def push_revision(
-    path: Path, url: str, tag: str | None = None, endpoint_url: str | None = None
+    path: Path,
+    url: str,
+    tag: str | None = None,
+    endpoint_url: str | None = None,
+    verify: bool = False,
 ) -> PushResult:
-    """Push `path` to an s3:// or file:// store as a new revision; see `push` for hf://."""
+    """Push `path` to an s3:// or file:// store as a new revision; see `push` for hf://.
+
+    An object already stored at full size is skipped; with `verify` it is first downloaded and
+    re-hashed, and sent again unless its bytes hash to its name (the repair for a store whose
+    object was damaged in place, which sizes alone cannot see).
+    """
     root = Path(path)
     files = scan_tree(root)
     source_kind, codebase_version = describe_tree(root)
@@ -100,7 +109,7 @@ def push_revision(
             if digest in queued:  # same content as another file of this push
                 continue
             queued.add(digest)
-            if stored.get(digest) == size:
+            if stored.get(digest) == size and (not verify or _intact(store, digest)):
                 skipped += 1
                 continue
             sent.append((rel, local, before, entry))
@@ -133,20 +142,36 @@ def push_revision(
     )
 
 
+def _intact(store: Store, digest: str) -> bool:
+    """Whether the stored object `objects/<digest>` still hashes to its name."""
+    with tempfile.TemporaryDirectory(prefix="ccrig-verify-") as tmp:
+        [(_, actual)] = store.get_files([(object_key(digest), Path(tmp) / "object")])
+    return actual == digest
+
+
 def _stat_and_hash(item: tuple[str, Path]) -> tuple[str, Path, os.stat_result, tuple[int, str]]:
     rel, local = item
     return rel, local, local.stat(), hash_file(local)
 
 
-def push(path: Path, url: str, tag: str | None = None, endpoint_url: str | None = None) -> str:
-    """Push a dataset or run directory to `url` (s3://, file:// or hf://); returns the revision."""
+def push(
+    path: Path,
+    url: str,
+    tag: str | None = None,
+    endpoint_url: str | None = None,
+    verify: bool = False,
+) -> str:
+    """Push a dataset or run directory to `url` (s3://, file:// or hf://); returns the revision.
+
+    `verify` re-hashes the objects a push would skip (s3:// and file://; the Hub checks content
+    itself on upload)."""
     if parse_url(url).scheme == "hf":
         from ccrig_data.storage.hf import push_hf
 
         if endpoint_url:
             raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
         return push_hf(Path(path), url, tag=tag)
-    return push_revision(path, url, tag=tag, endpoint_url=endpoint_url).revision
+    return push_revision(path, url, tag=tag, endpoint_url=endpoint_url, verify=verify).revision
 
 
 def resolve(store: Store, revision: str | None) -> Manifest:
