@@ -171,14 +171,40 @@ def check_version(root: Path) -> dict:
     info_path = Path(root) / "meta" / "info.json"
     if not info_path.is_file():
         raise CcrigError(f"{root} is not a LeRobot dataset (no meta/info.json)")
-    info = read_json(info_path)
-    version = info.get("codebase_version")
+    try:
+        info = read_json(info_path)
+        version = info.get("codebase_version")
+    except (ValueError, AttributeError) as exc:
+        raise CcrigError(f"{info_path} is damaged (not a JSON object: {exc}); {_RESTORE}") from None
     if version != CODEBASE_VERSION:
         raise CcrigError(
             f"{root} is a LeRobot {version} dataset; ccrig reads {CODEBASE_VERSION}. Convert it with "
             "`python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id=<id>` (lerobot docs)"
         )
+    _check_parquet(root)
     return info
+
+
+_RESTORE = "restore it from a copy (`ccrig pull`) or recollect"
+
+
+def _check_parquet(root: Path) -> None:
+    """Every data and metadata parquet must have its footer (a truncated file would fail later,
+    deep inside pyarrow or lerobot, or worse, be read as fewer rows); footers only, cheap."""
+    import pyarrow.parquet as pq
+
+    for sub in ("data", "meta/episodes", "meta"):
+        for path in sorted(
+            (Path(root) / sub).glob("*/*.parquet" if sub != "meta" else "*.parquet")
+        ):
+            try:
+                pq.read_metadata(path)
+            except (OSError, ValueError) as exc:
+                raise CcrigError(f"{path} is damaged ({_first_line(exc)}); {_RESTORE}") from None
+
+
+def _first_line(exc: BaseException) -> str:
+    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
 _held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant), by lock path

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccrig_data.io import read_json, write_json
+from ccrig_data.io import write_json
 
 SATURATION = 0.2
 MIN_OBJECT_PIXELS = 4
@@ -103,7 +103,7 @@ def vae_report(
     run_dir: str | Path, dataset: str | Path, device: str = "auto", seed: int = 0
 ) -> dict:
     """Compute the report, write RUN_DIR/report.json and return it."""
-    from ccrig_data.dataset import resolve_root
+    from ccrig_data.dataset import check_version, resolve_root
     from ccrig_data.frames import load_frames, split_episodes
     from ccrig_train.encoder import load_encoder
 
@@ -143,7 +143,7 @@ def vae_report(
         if encoder.kind == "ccvae"
         else {"z": latents}
     )
-    targets = _targets(root, read_json(root / "meta" / "info.json")["features"])
+    targets = _targets(root, check_version(root)["features"])
     if targets and len(test_eps):
         report["probes"] = {
             name: {s: ridge_r2(x[train], y[train], x[test], y[test]) for s, x in sources.items()}

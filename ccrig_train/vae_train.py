@@ -36,7 +36,6 @@ from ccrig_data.io import (
     check_batch_size,
     check_out_dir,
     load_config,
-    read_json,
     replace_output,
     save_config,
     write_atomic,
@@ -91,7 +90,9 @@ class VAETrainConfig:
 
 def resolve_defaults(config: VAETrainConfig, root: Path) -> VAETrainConfig:
     """Fill the None fields from the dataset's env and the run length."""
-    robot = read_json(root / "meta" / "info.json").get("robot_type")
+    from ccrig_data.dataset import check_version
+
+    robot = check_version(root).get("robot_type")
     env = ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
     vae = config.model == "vae"
     z_dim = config.z_dim if config.z_dim is not None else env["vae_z_dim" if vae else "z_dim"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import errno
 import functools
 from collections.abc import Callable
 from typing import Any
@@ -20,7 +21,8 @@ app = typer.Typer(
 
 
 def command(*args: Any, **kwargs: Any) -> Callable:
-    """Register a CLI command; CcrigError becomes `error: ...` on stderr and exit code 2."""
+    """Register a CLI command; CcrigError (and a full disk) become one `error: ...` line on
+    stderr and exit code 2."""
 
     def decorate(fn: Callable) -> Callable:
         @functools.wraps(fn)
@@ -29,6 +31,16 @@ def command(*args: Any, **kwargs: Any) -> Callable:
                 return fn(*a, **k)
             except CcrigError as exc:
                 typer.echo(f"error: {exc}", err=True)
+                raise typer.Exit(2) from None
+            except OSError as exc:
+                if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
+                    raise
+                where = f" ({exc.filename})" if exc.filename else ""
+                typer.echo(
+                    f"error: the disk is full{where}; results committed before it are kept: free "
+                    "space, then rerun with --resume",
+                    err=True,
+                )
                 raise typer.Exit(2) from None
             except KeyboardInterrupt:
                 typer.echo(

@@ -297,3 +297,32 @@ def test_out_of_range_options_are_one_line_refusals(nav2d_dataset, tmp_path, arg
     assert result.exit_code == 2, result.output
     assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
     assert not out.exists() or not any(out.iterdir())
+
+
+def _damage(root: Path, which: str) -> Path:
+    if which == "info.json":
+        path = root / "meta" / "info.json"
+        path.write_text(path.read_text()[:40])
+        return path
+    folder = root / ("data" if which == "data" else "meta/episodes")
+    path = sorted(folder.glob("*/*.parquet"))[0]
+    path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    return path
+
+
+@pytest.mark.parametrize("which", ["data", "episodes", "info.json"])
+@pytest.mark.parametrize("command", ["info", "train-vae", "offline-rl"])
+def test_a_damaged_file_is_named_in_one_line(nav2d_dataset, tmp_path, which, command):
+    root = tmp_path / "damaged"
+    shutil.copytree(nav2d_dataset, root)
+    damaged = _damage(root, which)
+    args = {
+        "info": ["info", str(root)],
+        "train-vae": ["train-vae", "--dataset", str(root), "--out", str(tmp_path / "v"), "--quiet"],
+        "offline-rl": ["offline-rl", "--dataset", str(root), "--method", "oracle",
+                       "--out", str(tmp_path / "r"), "--quiet"],
+    }[command]  # fmt: skip
+    result = cli(*args)
+    assert result.exit_code == 2, result.output
+    assert result.stderr.startswith(f"error: {damaged} is damaged")
+    assert len(result.stderr.strip().splitlines()) == 1
