@@ -200,7 +200,8 @@ def collect(
 ) -> Path:
     """Collect `config.episodes` random episodes into `config.out`; returns the dataset root."""
     config.validate()  # before importing lerobot (seconds): bad input fails fast
-    from ccrig_data.dataset import dataset_features, writer_lock
+    from ccrig_data.dataset import dataset_features
+    from ccrig_data.io import writer_lock
 
     probe = _make_env(config)
     features = dataset_features(probe.unwrapped)

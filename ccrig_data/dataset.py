@@ -13,7 +13,6 @@ a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forwar
 from __future__ import annotations
 
 import contextlib
-import fcntl
 import json
 import logging
 import os
@@ -26,7 +25,7 @@ from typing import Any
 import numpy as np
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import read_json, safe_join, write_json
+from ccrig_data.io import read_json, safe_join, write_json, writer_lock
 from ccrig_data.storage.manifest import PENDING_JOURNAL
 
 # lerobot logs a long torchcodec traceback at import when FFmpeg libs are absent; image
@@ -205,56 +204,6 @@ def _check_parquet(root: Path) -> None:
 
 def _first_line(exc: BaseException) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-
-
-_held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant), by lock path
-
-
-def _lock_path(root: Path) -> Path:
-    root = Path(root).absolute()
-    return root.parent / f".{root.name}.ccrig-lock"
-
-
-@contextlib.contextmanager
-def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
-    """Hold the dataset's one-writer lock (collect, finetune, anything that appends or replaces).
-
-    An `fcntl.flock` on `.<name>.ccrig-lock` beside the dataset (inside it, push would carry it):
-    the kernel drops it when the process ends, kill -9 included, so a crash never leaves it
-    stuck. Re-entrant within a process. A second writer gets a one-line error naming the pid
-    that holds it; with `wait=True` nothing is raised and the context yields whether it got it.
-    """
-    path = _lock_path(root)
-    if path in _held_locks:
-        _held_locks[path] += 1
-        try:
-            yield True
-        finally:
-            _held_locks[path] -= 1
-        return
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
-    try:
-        try:
-            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            if wait:
-                yield False
-                return
-            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
-            raise CcrigError(
-                f"{root} is being written by another ccrig process (pid {pid}); "
-                "wait for it to finish, or write to another dataset"
-            ) from None
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
-        _held_locks[path] = 1
-        try:
-            yield True
-        finally:
-            del _held_locks[path]
-    finally:
-        os.close(fd)  # releases the flock
 
 
 def recover(root: Path) -> None:

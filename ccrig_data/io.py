@@ -1,12 +1,16 @@
-"""Small file helpers shared by every stage: atomic writes, config dataclasses as JSON, safe paths."""
+"""Small file helpers shared by every stage: atomic writes, config dataclasses as JSON, safe paths,
+the one-writer lock, and what `--overwrite` may replace."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import fcntl
 import json
 import os
 import shutil
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -160,3 +164,63 @@ def prepare_run_dir(
         replace_output(out, kind, inputs)
     out.mkdir(parents=True, exist_ok=True)
     return out
+
+
+_held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant), by lock path
+
+
+def _lock_path(root: Path) -> Path:
+    root = Path(root).absolute()
+    return root.parent / f".{root.name}.ccrig-lock"
+
+
+@contextlib.contextmanager
+def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
+    """Hold the one-writer lock of a dataset or pull destination (collect, finetune, pull).
+
+    An `fcntl.flock` on `.<name>.ccrig-lock` beside `root` (inside it, push would carry it):
+    the kernel drops it when the process ends, kill -9 included, so a crash never leaves it
+    held; the holder deletes the file when it is done. Re-entrant within a process. A second
+    writer gets a one-line error naming the pid that holds it; with `wait=True` nothing is
+    raised and the context yields whether it got the lock.
+    """
+    path = _lock_path(root)
+    if path in _held_locks:
+        _held_locks[path] += 1
+        try:
+            yield True
+        finally:
+            _held_locks[path] -= 1
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    while True:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            pid = os.pread(fd, 32, 0).decode(errors="replace").strip() or "unknown"
+            os.close(fd)
+            if wait:
+                yield False
+                return
+            raise CcrigError(
+                f"{root} is being written by another ccrig process (pid {pid}); "
+                "wait for it to finish, or write to another dataset"
+            ) from None
+        try:  # the file we locked must still be the one at `path` (its holder deletes it)
+            if os.stat(path).st_ino == os.fstat(fd).st_ino:
+                break
+        except FileNotFoundError:
+            pass
+        os.close(fd)
+    try:
+        os.ftruncate(fd, 0)
+        os.pwrite(fd, f"{os.getpid()}\n".encode(), 0)
+        _held_locks[path] = 1
+        try:
+            yield True
+        finally:
+            del _held_locks[path]
+            path.unlink(missing_ok=True)  # still holding it: no one else can have it now
+    finally:
+        os.close(fd)  # releases the flock

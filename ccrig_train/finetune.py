@@ -199,7 +199,8 @@ def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from ccrig_data.dataset import resolve_root, writer_lock
+    from ccrig_data.dataset import resolve_root
+    from ccrig_data.io import writer_lock
     from ccrig_train.offline import OfflineRLConfig
 
     config.validate()

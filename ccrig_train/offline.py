@@ -135,6 +135,8 @@ def train_offline(
     from ccrig_train.latents import Observer, action_bounds, dataset_latents
 
     config.validate()
+    if config.vae is not None:  # absolute, so finetune and eval find it from any directory
+        config = dataclasses.replace(config, vae=str(Path(config.vae).resolve()))
     root = resolve_root(config.dataset)
     device = resolve_device(config.device)
     if config.threads:

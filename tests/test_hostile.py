@@ -326,3 +326,32 @@ def test_a_damaged_file_is_named_in_one_line(nav2d_dataset, tmp_path, which, com
     assert result.exit_code == 2, result.output
     assert result.stderr.startswith(f"error: {damaged} is damaged")
     assert len(result.stderr.strip().splitlines()) == 1
+
+
+def test_pull_removes_the_staging_a_killed_pull_left(nav2d_dataset, tmp_path):
+    mirror = f"file://{tmp_path / 'mirror'}"
+    storage.push(nav2d_dataset, mirror)
+    stale = tmp_path / ".out.pull-k1ll3d"  # what a kill -9 mid-pull leaves beside --out
+    stale.mkdir()
+    (stale / "half.parquet").write_bytes(b"partial")
+    out = storage.pull(mirror, tmp_path / "out")
+    assert tree(out) == tree(nav2d_dataset)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["mirror", "out"]
+
+
+def test_the_rl_run_finds_its_vae_from_any_directory(nav2d_dataset, tmp_path, monkeypatch):
+    from conftest import train_tiny_ccvae
+
+    from ccrig_train.evaluate import GoalReachingPolicy
+    from ccrig_train.offline import OfflineRLConfig, train_offline
+
+    vae = train_tiny_ccvae(nav2d_dataset, tmp_path)
+    monkeypatch.chdir(tmp_path)
+    config = OfflineRLConfig(
+        dataset=str(nav2d_dataset), out="rl", vae=vae.name, steps=2, threads=1, device="cpu"
+    )
+    train_offline(config, progress=False)
+    monkeypatch.chdir(nav2d_dataset)  # elsewhere: relative paths would now point nowhere
+    saved = json.loads((tmp_path / "rl" / "config.json").read_text())
+    assert saved["vae"] == str(vae.resolve())
+    assert GoalReachingPolicy.load(tmp_path / "rl", "cpu").vae_dir == str(vae.resolve())

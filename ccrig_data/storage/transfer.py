@@ -9,6 +9,7 @@ every sha256, and only then renames the staging folder into place.
 
 from __future__ import annotations
 
+import glob
 import os
 import shutil
 import sys
@@ -20,7 +21,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import check_out_dir, safe_join
+from ccrig_data.io import check_out_dir, safe_join, writer_lock
 from ccrig_data.storage.backends import Store, open_store, parse_url
 from ccrig_data.storage.manifest import (
     FileEntry,
@@ -206,8 +207,22 @@ def check_destination(out: Path, overwrite: bool) -> Path:
     return out
 
 
+STAGING_KINDS = ("pull", "old", "hub")  # the hidden folders a pull makes beside --out
+
+
 def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
-    """Fill a staging folder beside `out`, then swap it into place; on failure leave `out` be."""
+    """Fill a staging folder beside `out`, then swap it into place; on failure leave `out` be.
+
+    Runs under `out`'s writer lock, so the staging folders a killed pull left beside it (this
+    process holds the lock, so no live pull owns them) are removed first."""
+    with writer_lock(out):
+        for kind in STAGING_KINDS:
+            for stale in out.parent.glob(f".{glob.escape(out.name)}.{kind}-*"):
+                shutil.rmtree(stale, ignore_errors=True)
+        return _install(out, fill)
+
+
+def _install(out: Path, fill: Callable[[Path], None]) -> Path:
     staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.pull-"))
     try:
         fill(staging)
