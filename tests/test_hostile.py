@@ -355,3 +355,38 @@ def test_the_rl_run_finds_its_vae_from_any_directory(nav2d_dataset, tmp_path, mo
     saved = json.loads((tmp_path / "rl" / "config.json").read_text())
     assert saved["vae"] == str(vae.resolve())
     assert GoalReachingPolicy.load(tmp_path / "rl", "cpu").vae_dir == str(vae.resolve())
+
+
+@pytest.fixture
+def tiny_disk(tmp_path):
+    """A 3 MB tmpfs (root only, as on the CI machine): a disk that fills up for real."""
+    import subprocess
+
+    mount = tmp_path / "disk"
+    mount.mkdir()
+    made = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(mount)])
+    if made.returncode != 0:
+        pytest.skip("mounting a tmpfs needs root")
+    yield mount
+    subprocess.run(["umount", str(mount)], check=True)
+
+
+def test_a_full_disk_is_one_line_and_keeps_committed_episodes(tiny_disk):
+    import subprocess
+    import sys
+
+    root = tiny_disk / "data"
+    result = subprocess.run(
+        [sys.executable, "-c", "from cli.main import main; main()", "collect", "--env", "nav2d",
+         "--episodes", "5000", "--horizon", "10", "--out", str(root), "--workers", "1", "--quiet"],
+        capture_output=True, text=True, timeout=300,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "error: the disk is full; results committed before it are kept: free space, "
+        "then rerun with --resume"
+    ]
+    summary = cli("info", str(root))
+    assert summary.exit_code == 0 and "episodes  " in summary.output
+    episodes = json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
+    assert 10 <= episodes < 5000
