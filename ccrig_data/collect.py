@@ -20,6 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ccrig_data.config import option
 from ccrig_data.errors import CcrigError, check_range
 
 COLLECT_CONFIG = "meta/ccrig_collect.json"
@@ -28,17 +29,21 @@ IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker p
 
 @dataclass
 class CollectConfig:
-    env: str = "pusher"
-    episodes: int = 100
-    horizon: int | None = None  # None: the env's default (pusher 100, nav2d 20)
-    out: str = "datasets/pusher"
-    seed: int = 0
-    workers: int = 0  # 0: one per CPU core
-    image_size: int = 48
-    ou_theta: float = 0.15
-    ou_sigma: float = 0.3
-    flush_episodes: int = 10
-    flush_seconds: float = 30.0
+    """What `ccrig collect` writes; saved in the dataset as meta/ccrig_collect.json."""
+
+    env: str = option("pusher", "the simulated env to collect from: pusher or nav2d")
+    episodes: int = option(100, "total episodes in the dataset")
+    horizon: int | None = option(
+        None, "steps per episode (default: the env's, pusher 100, nav2d 20)"
+    )
+    out: str = option("datasets/pusher", "dataset directory to write", required=True)
+    seed: int = option(0, "seed of the collection (episode i is seeded from (seed, i))")
+    workers: int = option(0, "env processes (0: one per CPU core)")
+    image_size: int = option(48, "rendered image size in pixels (square)")
+    ou_theta: float = option(0.15, "Ornstein-Uhlenbeck noise: mean reversion (authors: 0.15)")
+    ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
+    flush_episodes: int = option(10, "commit the dataset every N episodes")
+    flush_seconds: float = option(30.0, "... or every N seconds, whichever comes first")
 
     def validate(self) -> None:
         from ccrig_data.envs import ENV_IDS

@@ -11,5 +11,8 @@ class CcrigError(Exception):
 
 def check_range(flag: str, value: float, low: float, high: float) -> None:
     """Refuse a numeric option outside [low, high], naming the flag and the range."""
-    if not low <= value <= high:
-        raise CcrigError(f"{flag} must be between {low:g} and {high:g}, got {value:g}")
+    if value < low:
+        bound = "positive" if low == 1 else f"at least {low:g}"
+        raise CcrigError(f"{flag} must be {bound}, got {value:g}")
+    if value > high:
+        raise CcrigError(f"{flag} must be at most {high:g}, got {value:g}")

@@ -30,6 +30,7 @@ import numpy as np
 import torch
 
 from ccrig_data.errors import CcrigError
+from ccrig_train.configs import RelabelConfig
 
 PRIORS = ("gaussian", "states")
 
@@ -43,20 +44,6 @@ class Batch:
     reward: torch.Tensor
     next_obs: torch.Tensor
     goal: torch.Tensor
-
-
-@dataclass
-class RelabelConfig:
-    """Goal mix of each batch; see the module docstring for the no-rollout-goal rule."""
-
-    rollout: float = 0.2
-    prior: float = 0.5
-    future: float = 0.3
-
-    def validate(self) -> None:
-        parts = (self.rollout, self.prior, self.future)
-        if min(parts) < 0 or abs(sum(parts) - 1.0) > 1e-6:
-            raise CcrigError(f"goal fractions must be >= 0 and sum to 1, got {parts}")
 
 
 class ReplayBuffer:

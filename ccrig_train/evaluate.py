@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -23,6 +22,7 @@ import torch
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, write_json
+from ccrig_train.configs import BASELINES, EvalConfig
 from ccrig_train.latents import Observer
 from ccrig_train.td3 import TD3
 
@@ -91,28 +91,6 @@ class GoalReachingPolicy:
 
 
 # --- env rollouts ---------------------------------------------------------------------------
-@dataclass
-class EvalConfig:
-    """`ccrig eval` settings; saved beside the metrics they produced."""
-
-    run: str
-    env: str | None = None
-    dataset: str | None = None
-    episodes: int = 10
-    seed: int = 0
-    video: bool = False
-    videos: int = 3  # episodes recorded with --video
-    goal_image: str | None = None
-    horizon: int | None = None  # None: the env's
-    device: str = "auto"
-
-    def validate(self) -> None:
-        if (self.env is None) == (self.dataset is None):
-            raise CcrigError("pass exactly one of --env (rollouts) or --dataset (diagnostics)")
-        if self.episodes <= 0:
-            raise CcrigError(f"--episodes must be positive, got {self.episodes}")
-
-
 def _video_frame(frame: np.ndarray, goal: np.ndarray) -> np.ndarray:
     """Current frame and goal image side by side, upscaled (nearest) for visibility."""
     both = np.concatenate([frame, goal], axis=1)
@@ -142,9 +120,6 @@ def _load_goal_image(path: str, size: int) -> np.ndarray:
         raise CcrigError(f"cannot read goal image {path!r} (need a PNG/JPEG file)")
     rgb = cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
     return cv2.resize(rgb, (size, size), interpolation=cv2.INTER_AREA)
-
-
-BASELINES = ("random", "still")  # uniform-random actions; zero actions (the scene as it starts)
 
 
 def rollout(

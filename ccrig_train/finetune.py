@@ -19,15 +19,15 @@ resume after kill -9 never duplicates an episode; the agent restarts from its la
 
 from __future__ import annotations
 
-from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import torch
 
-from ccrig_data.errors import CcrigError, check_range
+from ccrig_data.errors import CcrigError
 from ccrig_data.io import prepare_run_dir, read_json, save_config
+from ccrig_train.configs import FinetuneConfig
 
 if TYPE_CHECKING:
     from ccrig_train.offline import OfflineRLConfig
@@ -38,41 +38,6 @@ DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # docs/original-settings.md (TD
 RESUMABLE = frozenset(
     {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
 )
-
-
-@dataclass
-class FinetuneConfig:
-    """Everything a finetune run depends on; saved as FT_DIR/config.json."""
-
-    run: str  # the offline-rl run to start from
-    dataset: str  # the dataset the rollouts are appended to
-    env: str  # pusher | nav2d | any gymnasium id with the goal API (ccrig_data/envs/protocol.py)
-    out: str
-    episodes: int = 50  # on-policy episodes to collect in total
-    seed: int = 0
-    device: str = "auto"
-    updates_per_episode: int | None = None  # None: one TD3 update per env step (authors' 1:1)
-    offline_fraction: float = 0.5  # share of each batch from the offline (random) episodes
-    exploration_sigma: float = 0.3  # Gaussian action noise
-    epsilon: float | None = None  # random-action probability; None: 0.3 pusher, 0.2 otherwise
-    eval_every: int = 10  # episodes; 0 evaluates only at the start and the end
-    eval_episodes: int = 10
-    save_every: int = 5  # episodes between dataset commits + checkpoints
-    threads: int = 0
-
-    def validate(self) -> None:
-        if self.episodes <= 0 or self.eval_episodes <= 0 or self.save_every <= 0:
-            raise CcrigError("--episodes, --eval-episodes and --save-every must be positive")
-        if not 0.0 <= self.offline_fraction <= 1.0:
-            raise CcrigError(f"--offline-fraction must be in [0, 1], got {self.offline_fraction}")
-        if self.exploration_sigma < 0 or not 0.0 <= (self.epsilon or 0.0) <= 1.0:
-            raise CcrigError("need --exploration-sigma >= 0 and 0 <= --epsilon <= 1")
-        if self.eval_every < 0:
-            raise CcrigError("--eval-every must be >= 0")
-        check_range("--episodes", self.episodes, 1, 10_000_000)
-        check_range("--seed", self.seed, 0, 2**32 - 1)
-        if self.updates_per_episode is not None:
-            check_range("--updates-per-episode", self.updates_per_episode, 0, 1_000_000)
 
 
 def _make_env(name: str, image_shape: tuple[int, ...]):

@@ -11,71 +11,23 @@ evaluation consumes neither.
 from __future__ import annotations
 
 import dataclasses
-from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch
 
-from ccrig_data.errors import CcrigError, check_range
+from ccrig_data.errors import CcrigError
 from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
-from ccrig_train.buffer import RelabelConfig, ReplayBuffer
+from ccrig_train.buffer import ReplayBuffer
+from ccrig_train.configs import OfflineRLConfig, RelabelConfig, TD3Config  # noqa: F401  (API)
 from ccrig_train.latents import DatasetLatents, check_method
 from ccrig_train.loop import Cadence, TrainingLoop
-from ccrig_train.td3 import TD3, TD3Config
+from ccrig_train.td3 import TD3
 
 # Settings that may differ between a run and its --resume (everything else must match).
 RESUMABLE = frozenset(
     {"steps", "save_every", "log_every", "eval_every", "eval_episodes", "device", "threads"}
 )
-
-
-@dataclass
-class OfflineRLConfig:
-    """Everything an offline-rl run depends on; saved as RL_DIR/config.json."""
-
-    dataset: str
-    out: str
-    method: str = "ccrig"  # ccrig | rig | oracle
-    vae: str | None = None  # VAE run dir (ccrig: CC-VAE, rig: VAE, oracle: none)
-    steps: int = 100_000
-    seed: int = 0
-    device: str = "auto"
-    td3: TD3Config = field(default_factory=TD3Config)
-    relabel: RelabelConfig = field(default_factory=RelabelConfig)
-    holdout: float = 0.1  # fraction of episodes kept out for `ccrig eval --dataset`
-    save_every: int = 5000
-    log_every: int = 250
-    eval_env: str | None = None
-    eval_every: int = 0  # 0: no periodic evaluation
-    eval_episodes: int = 10
-    cache_dir: str | None = None  # latent cache (None: $CCRIG_CACHE or VAE_RUN/latents)
-    threads: int = 0  # torch CPU threads; 0 keeps torch's default
-
-    def validate(self) -> None:
-        self.td3.validate()
-        self.relabel.validate()
-        if self.steps <= 0 or self.save_every <= 0 or self.log_every <= 0:
-            raise CcrigError("--steps, save_every and log_every must be positive")
-        check_range("--steps", self.steps, 1, 100_000_000)
-        check_range("--seed", self.seed, 0, 2**32 - 1)
-        if not 0.0 <= self.holdout < 1.0:
-            raise CcrigError(f"--holdout must be in [0, 1), got {self.holdout}")
-        if self.eval_every < 0 or self.eval_episodes <= 0:
-            raise CcrigError("--eval-every must be >= 0 and --eval-episodes positive")
-        if self.eval_every and self.eval_env is None:
-            raise CcrigError("--eval-every needs --eval-env (pusher or nav2d)")
-        if self.vae is None:  # the method name, and the VAE that ccrig / rig need
-            check_method(self.method, None)
-
-    @classmethod
-    def from_dict(cls, raw: dict[str, Any]) -> OfflineRLConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
-        raw = {k: v for k, v in raw.items() if k in names}
-        raw["td3"] = TD3Config(**raw.get("td3", {}))
-        raw["relabel"] = RelabelConfig(**raw.get("relabel", {}))
-        return cls(**raw)
 
 
 def build_buffer(

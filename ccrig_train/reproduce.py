@@ -22,13 +22,14 @@ import time
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 
+from ccrig_data.config import Device, option
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, write_json
-from ccrig_train.evaluate import BASELINES
+from ccrig_train.configs import BASELINES
 
 METHODS = ("ccrig", "rig", "oracle")
 OBJECT_METRIC = {"pusher": "puck_distance", "nav2d": "distance"}
@@ -84,17 +85,23 @@ SCALES: dict[str, dict[str, Scale]] = {
 
 @dataclass
 class ReproduceConfig:
-    out: str = "results"
-    envs: tuple[str, ...] = ("nav2d", "pusher")
-    scale: str = "small"
-    methods: tuple[str, ...] = METHODS
-    seeds: tuple[int, ...] | None = None  # None: the scale's
-    finetune: bool = True  # run the scale's finetune episodes (if any)
-    device: str = "auto"
-    threads: int = 0  # torch CPU threads; 0 keeps torch's default
-    work: str | None = None  # datasets and runs (default OUT/<env>/work)
-    jobs: int = 1  # (method, seed) runs and the two VAEs in this many processes at once
-    overrides: dict[str, Any] | None = None  # Scale fields to replace, e.g. {"rl_steps": 500}
+    """What `ccrig reproduce` runs; saved in OUT/<env>/results.json."""
+
+    out: str = option("results", "tables and figures land in OUT/<env>/")
+    envs: tuple[str, ...] = option(("nav2d", "pusher"), "comma-separated envs", flag="env")
+    scale: Literal["demo", "small", "medium", "cpu", "paper"] = option(
+        "small",
+        "demo (minutes), small, medium (small, 3x VAE steps), cpu (the paper's effect on this "
+        "2-core machine, hours; docs/reproduction.md) or paper (a GPU)",
+    )
+    methods: tuple[str, ...] = option(METHODS, "comma-separated methods")
+    seeds: tuple[int, ...] | None = option(None, "comma-separated seeds (default: the scale's)")
+    finetune: bool = option(True, "also finetune online (the scale's episode count)")
+    device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
+    threads: int = option(0, "torch CPU threads per process (0: torch's default)")
+    work: str | None = option(None, "where datasets and runs go (default OUT/<env>/work)")
+    jobs: int = option(1, "runs at once, each its own process (use --threads 1 on a small CPU)")
+    overrides: dict[str, Any] | None = option(None, "Scale fields to replace", cli=False)
 
     def scale_for(self, env: str) -> Scale:
         scale = SCALES[self.scale][env]

@@ -20,7 +20,6 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -32,32 +31,9 @@ from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, write_json
 from ccrig_train.buffer import Batch
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
+from ccrig_train.configs import TD3Config
 
 AGENT_FILE = "agent.json"
-
-
-@dataclass
-class TD3Config:
-    """TD3 hyperparameters; the defaults are the CC-RIG authors' (docs/original-settings.md, TD3)."""
-
-    hidden: list[int] = field(default_factory=lambda: [400, 300])
-    actor_lr: float = 1e-3
-    critic_lr: float = 1e-3
-    gamma: float = 0.99
-    tau: float = 0.01
-    policy_noise: float = 0.2
-    noise_clip: float = 0.5
-    policy_delay: int = 2
-    batch_size: int = 128
-    reward_scale: float = 1.0
-
-    def validate(self) -> None:
-        if not self.hidden or min(self.hidden) <= 0:
-            raise CcrigError(f"--hidden needs positive layer sizes, got {self.hidden}")
-        if self.batch_size <= 0 or self.policy_delay <= 0:
-            raise CcrigError("--batch-size and the policy delay must be positive")
-        if not 0.0 <= self.gamma < 1.0 or not 0.0 < self.tau <= 1.0:
-            raise CcrigError(f"need 0 <= gamma < 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
 
 
 def _mlp(sizes: list[int]) -> nn.Sequential:

@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import dataclasses
 import warnings
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -40,9 +39,9 @@ from ccrig_data.io import (
     save_config,
     write_atomic,
 )
+from ccrig_train.configs import VAETrainConfig
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.models import build_model
-from ccrig_train.models.blocks import CONV_CHANNELS, ENCODER_HIDDEN
 
 # Per-env defaults keyed by the dataset's robot_type: (z_t, z_c) for the CC-VAE and the VAE
 # latent size from the authors' scripts; Adam lr and weight decay as measured (module docstring).
@@ -52,40 +51,6 @@ ENV_DEFAULTS = {
     "ccrig_point_robot": {"z_dim": 2, "context_dim": 4, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
 }
 FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
-
-
-@dataclass
-class VAETrainConfig:
-    """Everything a VAE run depends on; saved as RUN_DIR/config.json with defaults resolved."""
-
-    dataset: str = "datasets/pusher"
-    out: str = "runs/vae"
-    model: str = "ccvae"  # ccvae | vae
-    steps: int = 10_000
-    batch_size: int = 128
-    seed: int = 0
-    device: str = "auto"
-    image_key: str | None = None  # None: the dataset's only image/video feature
-    image_size: int = 48
-    z_dim: int | None = None  # None: per-env default (ENV_DEFAULTS), pusher's for unknown data
-    context_dim: int | None = None  # CC-VAE z_c size; 0 for the VAE
-    channels: list[int] = field(default_factory=lambda: list(CONV_CHANNELS))
-    hidden: list[int] = field(default_factory=lambda: list(ENCODER_HIDDEN))
-    context_dropout: float = 0.1
-    context_weight: float = 1.0  # w in -(log p(s_t|z) + w log p(s0|z_c))
-    beta_start: float = 1e-5  # authors: 1 -> 50, which collapses z_t here (module docstring)
-    beta_end: float = 1e-5
-    beta_steps: int | None = None  # None: ramp over the whole run (authors: 1 -> 50 over 150k)
-    lr: float | None = None
-    weight_decay: float | None = None
-    val_fraction: float = 0.1  # of episodes
-    val_pairs: int = 1024  # fixed validation pairs evaluated every eval_every
-    color_jitter: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0, 0.0])  # b, c, s, h
-    eval_every: int = 1000
-    save_every: int = 1000
-    log_every: int = 50
-    cache_dir: str | None = None  # None: $CCRIG_CACHE or ~/.cache/ccrig/frames
-    threads: int = 0  # torch CPU threads while training; 0 keeps torch's default (see docs)
 
 
 def resolve_defaults(config: VAETrainConfig, root: Path) -> VAETrainConfig:
@@ -120,6 +85,8 @@ def validate(config: VAETrainConfig) -> None:
         raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {config.context_dim}")
     if config.image_size < 32:
         raise CcrigError(f"--image-size must be at least 32, got {config.image_size}")
+    if len(config.color_jitter) != 4:
+        raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {config.color_jitter}")
     check_range("--steps", config.steps, 1, 100_000_000)
     check_range("--lr", config.lr, 1e-12, 1.0)
     check_range("--weight-decay", config.weight_decay, 0.0, 1.0)

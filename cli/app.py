@@ -4,14 +4,50 @@ from __future__ import annotations
 
 import errno
 import functools
+import sys
 from collections.abc import Callable
 from typing import Any
 
 import typer
+from typer.core import TyperGroup
 
 from ccrig_data.errors import CcrigError
 
+# `ccrig --help` lists the commands in the order a user runs them, not in import order.
+PIPELINE = (
+    "collect", "info", "train-vae", "vae-report", "offline-rl", "eval", "finetune",
+    "push", "pull", "reproduce", "demo",
+)  # fmt: skip
+
+
+class _CcrigGroup(TyperGroup):
+    """Commands in pipeline order; a usage error (unknown option, a value outside the choices)
+    is one `error: ...` line and exit code 2, like every other refusal."""
+
+    def list_commands(self, ctx: Any) -> list[str]:
+        names = super().list_commands(ctx)
+        return sorted(names, key=lambda n: PIPELINE.index(n) if n in PIPELINE else len(PIPELINE))
+
+    def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
+        try:  # newer typer runs its own copy of click
+            from typer._click.exceptions import UsageError
+        except ImportError:
+            from click.exceptions import UsageError
+        try:
+            code = super().main(*args, standalone_mode=False, **kwargs)
+        except UsageError as exc:
+            where = f" {exc.ctx.info_name}" if exc.ctx is not None and exc.ctx.parent else ""
+            typer.echo(f"error: {exc.format_message()} (see `ccrig{where} --help`)", err=True)
+            code = 2
+        except typer.Abort:
+            code = 130
+        if not standalone_mode:
+            return code
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = typer.Typer(
+    cls=_CcrigGroup,
     name="ccrig",
     help="CC-RIG: datasets and offline goal-conditioned RL from images.",
     no_args_is_help=True,

@@ -6,46 +6,17 @@ from pathlib import Path
 
 import typer
 
+from ccrig_train.reproduce import ReproduceConfig
 from cli.app import command
+from cli.options import config_command
 
 
-def _names(text: str) -> tuple[str, ...]:
-    return tuple(part.strip() for part in text.split(",") if part.strip())
-
-
-@command()
-def reproduce(
-    out: Path = typer.Option(Path("results"), help="tables and figures land in OUT/<env>/"),
-    env: str = typer.Option("nav2d,pusher", help="comma-separated envs"),
-    scale: str = typer.Option(
-        "small",
-        help="demo, small, medium (small, 3x VAE steps), cpu (the paper's effect on this 2-core "
-        "machine, hours; docs/reproduction.md) or paper (GPU)",
-    ),
-    methods: str = typer.Option("ccrig,rig,oracle"),
-    seeds: str = typer.Option("", help="comma-separated seeds (default: the scale's)"),
-    finetune: bool = typer.Option(True, help="also finetune online (scale's episode count)"),
-    work: Path = typer.Option(None, help="where datasets and runs go (default OUT/<env>/work)"),
-    device: str = typer.Option("auto"),
-    threads: int = typer.Option(0, help="torch CPU threads (0: torch's default)"),
-    jobs: int = typer.Option(1, help="runs at once, each its own process (use --threads 1)"),
-) -> None:
-    """Collect, train CC-VAE/VAE, offline-rl for every method and seed, eval: tables + figures."""
-    from ccrig_train.reproduce import ReproduceConfig
+@config_command("reproduce", ReproduceConfig)
+def reproduce(config: ReproduceConfig) -> None:
+    """Collect, train CC-VAE/VAE, offline-rl and finetune every method and seed, eval: tables +
+    figures. Every stage resumes: the same command again continues where it stopped."""
     from ccrig_train.reproduce import reproduce as run
 
-    config = ReproduceConfig(
-        out=str(out),
-        envs=_names(env),
-        scale=scale,
-        methods=_names(methods),
-        seeds=tuple(int(s) for s in _names(seeds)) or None,
-        finetune=finetune,
-        device=device,
-        threads=threads,
-        work=str(work) if work else None,
-        jobs=jobs,
-    )
     typer.echo(f"results in {run(config)}")
 
 
@@ -53,7 +24,9 @@ def reproduce(
 def demo(
     out: Path = typer.Option(Path("demo"), help="datasets, runs, tables and figures"),
     env: str = typer.Option("nav2d", help="nav2d (fastest) or pusher"),
-    device: str = typer.Option("auto"),
+    device: str = typer.Option(
+        "auto", help="where to run: auto (CUDA when available), cpu or cuda"
+    ),
 ) -> None:
     """The main job on a small default: collect -> train-vae -> offline-rl -> eval, all methods."""
     from ccrig_train.reproduce import ReproduceConfig

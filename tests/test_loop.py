@@ -81,7 +81,7 @@ def test_non_finite_metric_stops_before_the_save(tmp_path):
 def test_eval_log_keeps_rows_up_to_the_checkpoint_and_none_for_a_fresh_start(tmp_path):
     from ccrig_train.evaluate import EvalLog
 
-    result = {"policy": {"d": {"mean": 1.0}}, "random": {"d": {"mean": 2.0}}}
+    result = {who: {"d": {"mean": 1.0}} for who in ("policy", "random", "still")}
     log = EvalLog(tmp_path / "curve.csv", 0)
     for step in (0, 100, 200):
         log.write(step, result)

@@ -285,7 +285,9 @@ def test_cli_errors(nav, ccvae, tmp_path):
     assert "needs a vae run" in run(
         *base, "--method", "rig", "--vae", str(ccvae), "--out", str(tmp_path / "b")
     )
-    assert "unknown method" in run(*base, "--method", "sac", "--out", str(tmp_path / "c"))
+    assert "'sac' is not one of 'ccrig', 'rig', 'oracle'" in run(
+        *base, "--method", "sac", "--out", str(tmp_path / "c")
+    )
     assert "--hidden" in run(*base, "--method", "oracle", "--hidden", "4x4", "--out", str(tmp_path))
     no_state = tmp_path / "no_state"
     shutil.copytree(nav, no_state)

@@ -15,10 +15,10 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-CONV_CHANNELS = (16, 32, 64)
+from ccrig_train.configs import CONV_CHANNELS, ENCODER_HIDDEN
+
 CONV_KERNELS = (5, 3, 3)
 CONV_STRIDES = (3, 2, 2)
-ENCODER_HIDDEN = (500, 300, 150)
 DECONV_CHANNELS = (32, 16)
 DECONV_KERNEL, DECONV_STRIDE, OUT_STRIDE = 3, 2, 3
 

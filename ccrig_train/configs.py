@@ -1,0 +1,209 @@
+"""Every training stage's config, in one light module (no torch): the single source of each setting.
+
+The CLI's options are generated from these fields (`cli/options.py`: flag, default, help, the
+fixed choices of a `Literal`), and each run saves its config as RUN_DIR/config.json, which
+`--config RUN/config.json` loads back to rerun the stage exactly. The stages import them from
+here (`vae_train`, `offline`, `finetune`, `evaluate` re-export theirs).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from ccrig_data.config import Device, option
+from ccrig_data.errors import CcrigError, check_range
+
+Method = Literal["ccrig", "rig", "oracle"]
+CONV_CHANNELS = (16, 32, 64)  # the authors' encoder (docs/original-settings.md); models/blocks.py
+ENCODER_HIDDEN = (500, 300, 150)
+
+
+@dataclass
+class VAETrainConfig:
+    """Everything a VAE run depends on; saved as RUN_DIR/config.json with defaults resolved."""
+
+    dataset: str = option("datasets/pusher", "dataset directory or repo id", required=True)
+    out: str = option("runs/vae", "run directory to write", required=True)
+    model: Literal["ccvae", "vae"] = option("ccvae", "ccvae (CC-RIG) or vae (the RIG baseline)")
+    steps: int = option(10_000, "gradient steps")
+    batch_size: int = option(128, "(s_t, s0) pairs per step")
+    seed: int = option(0, "seed of initialisation, batches and noise")
+    device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
+    image_key: str | None = option(None, "image or video feature (default: the dataset's only one)")
+    image_size: int = option(48, "model input size in pixels (48, 64, 84, ...)")
+    z_dim: int | None = option(None, "z_t size (VAE: latent size); default per env (pusher 6/4)")
+    context_dim: int | None = option(None, "z_c size of the CC-VAE (default 4)")
+    channels: list[int] = option(list(CONV_CHANNELS), "conv channels of the encoders")
+    hidden: list[int] = option(list(ENCODER_HIDDEN), "fully connected sizes after the convs")
+    context_dropout: float = option(0.1, "dropout on e0(s0) before z_c")
+    context_weight: float = option(1.0, "weight w of log p(s0 | z_c)")
+    beta_start: float = option(1e-5, "KL weight at step 0 (authors: 1; see vae_train's docstring)")
+    beta_end: float = option(1e-5, "KL weight at --beta-steps (authors: 50)")
+    beta_steps: int | None = option(None, "steps of the linear beta ramp (default: --steps)")
+    lr: float | None = option(None, "Adam learning rate (default 1e-3)")
+    weight_decay: float | None = option(None, "Adam weight decay (default 0)")
+    val_fraction: float = option(0.1, "fraction of episodes held out for validation")
+    val_pairs: int = option(1024, "fixed validation pairs scored every --eval-every")
+    color_jitter: list[float] = option(
+        [0.0, 0.0, 0.0, 0.0], "brightness,contrast,saturation,hue jitter, same for s_t and its s0"
+    )
+    eval_every: int = option(1000, "validation loss and figures every N steps")
+    save_every: int = option(1000, "checkpoint every N steps")
+    log_every: int = option(50, "TensorBoard scalars every N steps")
+    cache_dir: str | None = option(None, "frame cache (default: $CCRIG_CACHE or ~/.cache/ccrig)")
+    threads: int = option(0, "torch CPU threads (0: torch's default; 1 is often faster when busy)")
+
+
+@dataclass
+class TD3Config:
+    """TD3 hyperparameters; the defaults are the CC-RIG authors' (docs/original-settings.md)."""
+
+    hidden: list[int] = option([400, 300], "MLP layer sizes of actor and critics")
+    actor_lr: float = option(1e-3, "actor Adam learning rate")
+    critic_lr: float = option(1e-3, "critics' Adam learning rate")
+    gamma: float = option(0.99, "discount")
+    tau: float = option(0.01, "target networks' update rate")
+    policy_noise: float = option(0.2, "target policy noise (times the action scale)")
+    noise_clip: float = option(0.5, "target policy noise clip")
+    policy_delay: int = option(2, "critic updates per actor update")
+    batch_size: int = option(128, "transitions per update")
+    reward_scale: float = option(1.0, "reward multiplier")
+
+    def validate(self) -> None:
+        if not self.hidden or min(self.hidden) <= 0:
+            raise CcrigError(f"--hidden needs positive layer sizes, got {self.hidden}")
+        if self.batch_size <= 0 or self.policy_delay <= 0:
+            raise CcrigError("--batch-size and the policy delay must be positive")
+        if not 0.0 <= self.gamma < 1.0 or not 0.0 < self.tau <= 1.0:
+            raise CcrigError(f"need 0 <= gamma < 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
+
+
+@dataclass
+class RelabelConfig:
+    """Goal mix of each batch; see ccrig_train/buffer.py for the no-rollout-goal rule."""
+
+    rollout: float = option(0.2, "share of goals from the episode's own rollout goal")
+    prior: float = option(0.5, "share from the prior (N(0, I) with the own z_c; oracle: states)")
+    future: float = option(0.3, "share from a later frame of the same episode (hindsight)")
+
+    def validate(self) -> None:
+        parts = (self.rollout, self.prior, self.future)
+        if min(parts) < 0 or abs(sum(parts) - 1.0) > 1e-6:
+            raise CcrigError(f"goal fractions must be >= 0 and sum to 1, got {parts}")
+
+
+@dataclass
+class OfflineRLConfig:
+    """Everything an offline-rl run depends on; saved as RL_DIR/config.json."""
+
+    dataset: str = option(help="dataset directory or repo id")
+    out: str = option(help="RL run directory to write")
+    method: Method = option("ccrig", "ccrig (CC-VAE), rig (VAE) or oracle (true state)")
+    vae: str | None = option(None, "VAE run dir: a CC-VAE for ccrig, a VAE for rig")
+    steps: int = option(100_000, "gradient updates in total")
+    seed: int = option(0, "seed of the networks, batches and noise")
+    device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
+    td3: TD3Config = field(default_factory=TD3Config)
+    relabel: RelabelConfig = field(default_factory=RelabelConfig, metadata={"prefix": "relabel-"})
+    holdout: float = option(0.1, "fraction of episodes held out for `ccrig eval --dataset`")
+    save_every: int = option(5000, "checkpoint every N updates")
+    log_every: int = option(250, "TensorBoard scalars every N updates")
+    eval_env: str | None = option(None, "evaluate periodically in this env (pusher or nav2d)")
+    eval_every: int = option(0, "updates between evaluations (0: none)")
+    eval_episodes: int = option(10, "episodes per evaluation")
+    cache_dir: str | None = option(None, "latent cache (default: $CCRIG_CACHE or VAE_RUN/latents)")
+    threads: int = option(0, "torch CPU threads (0: torch's default)")
+
+    def validate(self) -> None:
+        from ccrig_train.latents import check_method
+
+        self.td3.validate()
+        self.relabel.validate()
+        if self.steps <= 0 or self.save_every <= 0 or self.log_every <= 0:
+            raise CcrigError("--steps, save_every and log_every must be positive")
+        check_range("--steps", self.steps, 1, 100_000_000)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
+        if not 0.0 <= self.holdout < 1.0:
+            raise CcrigError(f"--holdout must be in [0, 1), got {self.holdout}")
+        if self.eval_every < 0 or self.eval_episodes <= 0:
+            raise CcrigError("--eval-every must be >= 0 and --eval-episodes positive")
+        if self.eval_every and self.eval_env is None:
+            raise CcrigError("--eval-every needs --eval-env (pusher or nav2d)")
+        if self.vae is None:  # the method name, and the VAE that ccrig / rig need
+            check_method(self.method, None)
+
+    @classmethod
+    def from_dict(cls, raw: dict[str, Any]) -> OfflineRLConfig:
+        names = {f.name for f in dataclasses.fields(cls)}
+        raw = {k: v for k, v in raw.items() if k in names}
+        raw["td3"] = TD3Config(**raw.get("td3", {}))
+        raw["relabel"] = RelabelConfig(**raw.get("relabel", {}))
+        return cls(**raw)
+
+
+@dataclass
+class FinetuneConfig:
+    """Everything a finetune run depends on; saved as FT_DIR/config.json."""
+
+    run: str = option(help="the offline-rl run to start from")
+    dataset: str = option(help="the dataset the rollouts are appended to")
+    env: str = option(help="pusher, nav2d or a gymnasium id with the goal API (envs/protocol.py)")
+    out: str = option(help="finetune run directory to write")
+    episodes: int = option(50, "on-policy episodes in total")
+    seed: int = option(0, "seed of exploration (env resets, noise) and batches")
+    device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
+    updates_per_episode: int | None = option(
+        None, "TD3 updates per episode (default: the horizon, one per env step as the authors)"
+    )
+    offline_fraction: float = option(0.5, "share of each batch from the offline (random) data")
+    exploration_sigma: float = option(0.3, "Gaussian action noise (times the action scale)")
+    epsilon: float | None = option(
+        None, "random-action probability (default: pusher 0.3, else 0.2)"
+    )
+    eval_every: int = option(10, "episodes between evaluations (0: only at the start and end)")
+    eval_episodes: int = option(10, "episodes per evaluation")
+    save_every: int = option(5, "episodes between dataset commits and checkpoints")
+    threads: int = option(0, "torch CPU threads (0: torch's default)")
+
+    def validate(self) -> None:
+        if self.episodes <= 0 or self.eval_episodes <= 0 or self.save_every <= 0:
+            raise CcrigError("--episodes, --eval-episodes and --save-every must be positive")
+        if not 0.0 <= self.offline_fraction <= 1.0:
+            raise CcrigError(f"--offline-fraction must be in [0, 1], got {self.offline_fraction}")
+        if self.exploration_sigma < 0 or not 0.0 <= (self.epsilon or 0.0) <= 1.0:
+            raise CcrigError("need --exploration-sigma >= 0 and 0 <= --epsilon <= 1")
+        if self.eval_every < 0:
+            raise CcrigError("--eval-every must be >= 0")
+        check_range("--episodes", self.episodes, 1, 10_000_000)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
+        if self.updates_per_episode is not None:
+            check_range("--updates-per-episode", self.updates_per_episode, 0, 1_000_000)
+
+
+# Every evaluation reports these beside the policy, on the same episodes: uniform-random actions,
+# and zero actions (the scene as it starts: on the pusher, what a policy must beat by pushing).
+BASELINES = ("random", "still")
+
+
+@dataclass
+class EvalConfig:
+    """`ccrig eval` settings; saved beside the metrics they produced."""
+
+    run: str = option(help="an offline-rl (or finetune) run directory")
+    env: str | None = option(None, "goal-image rollouts in this env (pusher or nav2d)")
+    dataset: str | None = option(None, "held-out diagnostics on a dataset instead")
+    episodes: int = option(10, "rollouts (each its own env seed)")
+    seed: int = option(0, "first env seed")
+    video: bool = option(False, "write MP4s of the first rollouts beside the goal")
+    videos: int = option(3, "rollouts recorded with --video")
+    goal_image: str | None = option(None, "a goal image (PNG) instead of env-sampled goals")
+    horizon: int | None = option(None, "steps per episode (default: the env's)")
+    device: Device = option("auto", "where to run: auto, cpu or cuda")
+
+    def validate(self) -> None:
+        if (self.env is None) == (self.dataset is None):
+            raise CcrigError("pass exactly one of --env (rollouts) or --dataset (diagnostics)")
+        if self.episodes <= 0:
+            raise CcrigError(f"--episodes must be positive, got {self.episodes}")
