@@ -21,10 +21,12 @@ from collections.abc import Callable
 from functools import partial
 from pathlib import Path
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+ROOT = Path(__file__).resolve().parents[1]
+sys.path[:0] = [str(ROOT), str(ROOT / "tests")]  # the SeaweedFS launcher the tests use
+
+from seaweed import SeaweedServer  # noqa: E402
 
 from ccrig_data import storage  # noqa: E402
-from ccrig_data.storage.testing import SeaweedServer  # noqa: E402
 
 
 def make_tree(root: Path, big: int, big_mb: int, small: int, small_kb: int) -> int:

@@ -7,7 +7,6 @@ from pathlib import Path
 import typer
 
 from ccrig_data import storage
-from ccrig_data.storage.backends import parse_url
 from cli.app import command
 
 
@@ -26,14 +25,10 @@ def push(
     ),
 ) -> None:
     """Push PATH as a new immutable revision; moves main, the codebase version and --tag."""
-    if parse_url(url).scheme == "hf":
-        revision = storage.push(path, url, tag=tag, endpoint_url=endpoint_url)
-        typer.echo(f"pushed {path} to {url}: revision {revision}")
-        return
-    result = storage.push_revision(path, url, tag=tag, endpoint_url=endpoint_url, verify=verify)
+    result = storage.push(path, url, tag=tag, endpoint_url=endpoint_url, verify=verify)
     typer.echo(
         f"pushed {result.files} files ({result.total_bytes / 1e6:.1f} MB) to {url}: "
-        f"uploaded {result.uploaded} objects ({result.bytes_uploaded / 1e6:.1f} MB), "
+        f"uploaded {result.uploaded} ({result.bytes_uploaded / 1e6:.1f} MB), "
         f"skipped {result.skipped} already stored"
     )
     typer.echo(f"revision {result.revision} (refs: {', '.join(result.refs)})")

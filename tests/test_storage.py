@@ -15,14 +15,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from seaweed import SeaweedServer, port_free
 from typer.testing import CliRunner
 
 import cli.hub  # noqa: F401  (registers push and pull)
 from ccrig_data import storage
 from ccrig_data.errors import CcrigError
 from ccrig_data.storage.manifest import FileEntry, encode_manifest
-from ccrig_data.storage.testing import SeaweedServer, port_free
-from ccrig_data.storage.transfer import PAUSE_ENV
 from cli.app import app
 
 CLI = [sys.executable, "-c", "from cli.app import app; import cli.hub; app()"]
@@ -102,7 +101,7 @@ def test_dataset_round_trip_opens_in_lerobot(s3, dataset, tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     server, url, key = s3
-    revision = storage.push(dataset, url)
+    revision = storage.push(dataset, url).revision
     fs = server.filesystem()
     info = json.loads((dataset / "meta" / "info.json").read_text())
     for ref in ("main", info["codebase_version"]):
@@ -160,12 +159,30 @@ def _wait_for_line(proc: subprocess.Popen, needle: str, timeout: float) -> str:
     return seen
 
 
+# `ccrig push` whose store stops after 3 objects and waits there, so the test can kill -9 it with
+# part of the objects stored (the upload path itself is the real one).
+PAUSING_PUSH = """
+import itertools, sys, time
+from ccrig_data.storage import backends
+real = backends.S3Store.put_files
+def put_three_then_wait(self, pairs):
+    real(self, itertools.islice(pairs, 3))
+    print("pausing", file=sys.stderr, flush=True)
+    time.sleep(3600)
+backends.S3Store.put_files = put_three_then_wait
+sys.argv[0] = "ccrig"
+from cli.main import main
+main()
+"""
+
+
 def test_interrupted_push_is_invisible_and_resumes(s3, tmp_path):
     server, url, key = s3
     run = make_run(tmp_path / "run", files=15)  # 16 objects with config.json
     fs = server.filesystem()
-    env = {**os.environ, PAUSE_ENV: "3"}
-    proc = subprocess.Popen([*CLI, "push", str(run), url], stderr=subprocess.PIPE, env=env)
+    proc = subprocess.Popen(
+        [sys.executable, "-c", PAUSING_PUSH, "push", str(run), url], stderr=subprocess.PIPE
+    )
     try:
         _wait_for_line(proc, "pausing", timeout=60)
         time.sleep(0.3)  # let uploads already in flight land, as they would on a real kill
@@ -339,7 +356,7 @@ def test_hf_path_shares_manifest_and_verification(dataset, tmp_path, monkeypatch
     monkeypatch.setattr(huggingface_hub, "HfApi", lambda: hub)
     monkeypatch.setattr(huggingface_hub, "snapshot_download", hub.snapshot_download)
     url = f"hf://datasets/{REPO_ID}"
-    commit = storage.push(dataset, url, tag="first")
+    commit = storage.push(dataset, url, tag="first").revision
     version = json.loads((dataset / "meta" / "info.json").read_text())["codebase_version"]
     assert hub.tags == {version: commit, "first": commit}
     assert ".ccrig/manifest.json" in hub.commits[-1]

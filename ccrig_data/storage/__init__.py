@@ -21,6 +21,56 @@ lifecycle rule (AbortIncompleteMultipartUpload) reclaims their space.
 `hf://datasets/ORG/NAME` keeps the Hub's own layout instead (see `ccrig_data.storage.hf`).
 """
 
-from ccrig_data.storage.transfer import PushResult, pull, push, push_revision
+from __future__ import annotations
+
+from pathlib import Path
+
+from ccrig_data.errors import CcrigError
+from ccrig_data.storage.backends import parse_url
+from ccrig_data.storage.install import PushResult, check_destination
+from ccrig_data.storage.transfer import pull_revision, push_revision
 
 __all__ = ["PushResult", "pull", "push", "push_revision"]
+
+
+def _hub_has_no_endpoint(endpoint_url: str | None) -> None:
+    if endpoint_url:
+        raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
+
+
+def push(
+    path: Path,
+    url: str,
+    tag: str | None = None,
+    endpoint_url: str | None = None,
+    verify: bool = False,
+) -> PushResult:
+    """Push a dataset or run directory to `url` (s3://, file:// or hf://) as a new revision.
+
+    `verify` re-hashes the objects a push would skip and resends damaged ones (s3:// and
+    file://; the Hub checks content itself on upload)."""
+    if parse_url(url).scheme == "hf":
+        from ccrig_data.storage.hf import push_hf
+
+        _hub_has_no_endpoint(endpoint_url)
+        return push_hf(Path(path), url, tag=tag)
+    return push_revision(Path(path), url, tag=tag, endpoint_url=endpoint_url, verify=verify)
+
+
+def pull(
+    url: str,
+    out: Path,
+    revision: str | None = None,
+    overwrite: bool = False,
+    endpoint_url: str | None = None,
+) -> Path:
+    """Pull a revision (id, tag, or main) from `url` into `out`; every file's sha256 is checked,
+    and `out` is checked (and never replaced unless `overwrite`) before anything downloads."""
+    scheme = parse_url(url).scheme
+    out = check_destination(Path(out), overwrite)
+    if scheme == "hf":
+        from ccrig_data.storage.hf import pull_hf
+
+        _hub_has_no_endpoint(endpoint_url)
+        return pull_hf(url, out, revision)
+    return pull_revision(url, out, revision, endpoint_url)

@@ -244,7 +244,7 @@ class S3Store:
                     for future in [f for f in pending if f.done()]:
                         future.result()  # raises the first failure
                         pending.remove(future)
-                    upload = self.fs._put_file(
+                    upload = self.fs._put_file(  # fsspec's async API: the coroutine put_file
                         str(local),
                         self._full(key),
                         chunksize=PART_SIZE,
@@ -303,14 +303,20 @@ class S3Store:
     async def _get_hashed(self, path: str, local: Path) -> tuple[int, str]:
         """Stream one object to `local`, hashing it; a dropped connection resumes at its offset
         (as s3fs's own `_get_file` does), up to RETRIES times."""
+        from botocore.exceptions import ClientError
         from s3fs.core import S3_RETRYABLE_ERRORS
+        from s3fs.errors import translate_boto_error
 
         bucket, key, _ = self.fs.split_path(path)
+        client = await self.fs.set_session()  # s3fs's own aiobotocore client, created once
         digest, size, failures = hashlib.sha256(), 0, 0
         with open(local, "wb") as f:
             while True:
                 extra = {"Range": f"bytes={size}-"} if size else {}
-                resp = await self.fs._call_s3("get_object", Bucket=bucket, Key=key, **extra)
+                try:
+                    resp = await client.get_object(Bucket=bucket, Key=key, **extra)
+                except ClientError as exc:
+                    raise translate_boto_error(exc) from None
                 body = resp["Body"]
                 try:
                     while chunk := await body.read(CHUNK_BYTES):

@@ -26,7 +26,8 @@ from pathlib import Path
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import safe_join
-from ccrig_data.storage.backends import Location, parse_url
+from ccrig_data.storage.backends import parse_url
+from ccrig_data.storage.install import HASH_WORKERS, PushResult, install_tree, push_refs
 from ccrig_data.storage.manifest import (
     FileEntry,
     decode_manifest,
@@ -36,7 +37,6 @@ from ccrig_data.storage.manifest import (
     scan_tree,
     verify_file,
 )
-from ccrig_data.storage.transfer import HASH_WORKERS, install_tree, push_refs
 
 MANIFEST_PATH = ".ccrig/manifest.json"
 
@@ -70,8 +70,9 @@ def _first_line(exc: BaseException) -> str:
     return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
 
 
-def push_hf(path: Path, url: str, tag: str | None = None) -> str:
-    """Push `path` as one Hub commit with its manifest; returns the commit id (the revision)."""
+def push_hf(path: Path, url: str, tag: str | None = None) -> PushResult:
+    """Push `path` as one Hub commit with its manifest; the commit id is the revision. Every
+    file goes into the commit (the Hub skips content it already holds, unseen from here)."""
     import huggingface_hub as hub
 
     repo_id = parse_url(url).root
@@ -104,12 +105,15 @@ def push_hf(path: Path, url: str, tag: str | None = None) -> str:
             with contextlib.suppress(hub.errors.RevisionNotFoundError):
                 api.delete_tag(repo_id, tag=name, repo_type="dataset")
             api.create_tag(repo_id, tag=name, revision=commit.oid, repo_type="dataset")
-    return commit.oid
+    total = sum(e.size for e in entries)
+    return PushResult(commit.oid, ("main", *tags), len(files), len(files), 0, total, total)
 
 
-def pull_hf(location: Location, out: Path, revision: str | None) -> Path:
+def pull_hf(url: str, out: Path, revision: str | None) -> Path:
     """Download a Hub revision beside `out`, verify it against its manifest, move it into place."""
     import huggingface_hub as hub
+
+    location = parse_url(url)
 
     def fill(staging: Path) -> None:
         snapshot = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.hub-"))

@@ -9,20 +9,16 @@ every sha256, and only then renames the staging folder into place.
 
 from __future__ import annotations
 
-import glob
 import os
-import shutil
-import sys
 import tempfile
-import time
-from collections.abc import Callable, Iterator
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
 from pathlib import Path
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import check_out_dir, safe_join, writer_lock
+from ccrig_data.io import safe_join
 from ccrig_data.storage.backends import Store, open_store, parse_url
+from ccrig_data.storage.install import HASH_WORKERS, PushResult, install_tree, push_refs
 from ccrig_data.storage.manifest import (
     FileEntry,
     Manifest,
@@ -35,23 +31,6 @@ from ccrig_data.storage.manifest import (
     scan_tree,
 )
 
-# A push hashes in HASH_WORKERS threads and streams each file to the store as soon as its hash
-# is known, so hashing overlaps the transfer; every object stored is one a resume can skip.
-HASH_WORKERS = 2
-# Test hook: the push stalls once this many objects are uploaded, so a test can kill it mid-way.
-PAUSE_ENV = "CCRIG_TEST_PUSH_PAUSE_AFTER"
-
-
-@dataclass(frozen=True)
-class PushResult:
-    revision: str
-    refs: tuple[str, ...]
-    files: int
-    uploaded: int  # objects sent this time
-    skipped: int  # objects already in the store (an earlier or interrupted push)
-    bytes_uploaded: int
-    total_bytes: int
-
 
 def object_key(sha256: str) -> str:
     return f"objects/{sha256}"
@@ -63,15 +42,6 @@ def revision_key(revision: str) -> str:
 
 def ref_key(name: str) -> str:
     return f"refs/{name}"
-
-
-def push_refs(tag: str | None, codebase_version: str | None) -> tuple[str, ...]:
-    """Refs a push moves: main, the codebase version (v3.0) and the user's tag, checked first."""
-    names = ["main"]
-    for name in (codebase_version, tag):
-        if name and name not in names:
-            names.append(check_ref(name))
-    return tuple(names)
 
 
 def push_revision(
@@ -94,7 +64,6 @@ def push_revision(
     store = open_store(parse_url(url), endpoint_url)
     store.check()
     stored = store.sizes("objects")
-    pause_after = int(os.environ.get(PAUSE_ENV, "0") or 0)
 
     entries: list[FileEntry] = []
     queued: set[str] = set()
@@ -115,8 +84,6 @@ def push_revision(
                 continue
             sent.append((rel, local, before, entry))
             yield local, object_key(digest)
-            if pause_after and len(sent) >= pause_after:
-                return
 
     with ThreadPoolExecutor(max_workers=HASH_WORKERS) as hasher:
         store.put_files(uploads())
@@ -124,10 +91,6 @@ def push_revision(
         after = local.stat()
         if (after.st_size, after.st_mtime_ns) != (before.st_size, before.st_mtime_ns):
             raise CcrigError(f"{rel} changed while it was pushed; push again when it is done")
-    if pause_after and len(sent) >= pause_after:
-        print(f"ccrig: {PAUSE_ENV}={pause_after} reached; pausing", file=sys.stderr, flush=True)
-        time.sleep(3600)
-
     revision, manifest = encode_manifest(entries, source_kind, codebase_version)
     store.put_bytes(revision_key(revision), manifest)
     for name in refs:
@@ -155,26 +118,6 @@ def _stat_and_hash(item: tuple[str, Path]) -> tuple[str, Path, os.stat_result, t
     return rel, local, local.stat(), hash_file(local)
 
 
-def push(
-    path: Path,
-    url: str,
-    tag: str | None = None,
-    endpoint_url: str | None = None,
-    verify: bool = False,
-) -> str:
-    """Push a dataset or run directory to `url` (s3://, file:// or hf://); returns the revision.
-
-    `verify` re-hashes the objects a push would skip (s3:// and file://; the Hub checks content
-    itself on upload)."""
-    if parse_url(url).scheme == "hf":
-        from ccrig_data.storage.hf import push_hf
-
-        if endpoint_url:
-            raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
-        return push_hf(Path(path), url, tag=tag)
-    return push_revision(path, url, tag=tag, endpoint_url=endpoint_url, verify=verify).revision
-
-
 def resolve(store: Store, revision: str | None) -> Manifest:
     """The manifest for a ref/tag name or a revision id (default: main), verified."""
     name = revision or "main"
@@ -191,53 +134,6 @@ def resolve(store: Store, revision: str | None) -> Manifest:
     return decode_manifest(revision_id, data, store.url)
 
 
-def check_destination(out: Path, overwrite: bool) -> Path:
-    """Refuse a non-empty destination unless asked, before anything is downloaded."""
-    out = Path(out).absolute()
-    check_out_dir(out)
-    if out.exists() and any(out.iterdir()):
-        if not overwrite:
-            raise CcrigError(f"{out} exists and is not empty; pass --overwrite or choose --out")
-        if describe_tree(out)[0] == "directory":  # a pull replaces only a dataset or a run
-            raise CcrigError(
-                f"refusing to --overwrite {out}: it is neither a dataset nor a ccrig run; "
-                "choose another --out or delete it yourself"
-            )
-    out.parent.mkdir(parents=True, exist_ok=True)
-    return out
-
-
-STAGING_KINDS = ("pull", "old", "hub")  # the hidden folders a pull makes beside --out
-
-
-def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
-    """Fill a staging folder beside `out`, then swap it into place; on failure leave `out` be.
-
-    Runs under `out`'s writer lock, so the staging folders a killed pull left beside it (this
-    process holds the lock, so no live pull owns them) are removed first."""
-    with writer_lock(out):
-        for kind in STAGING_KINDS:
-            for stale in out.parent.glob(f".{glob.escape(out.name)}.{kind}-*"):
-                shutil.rmtree(stale, ignore_errors=True)
-        return _install(out, fill)
-
-
-def _install(out: Path, fill: Callable[[Path], None]) -> Path:
-    staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.pull-"))
-    try:
-        fill(staging)
-        if out.exists() or out.is_symlink():
-            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
-            os.replace(out, old / "previous")
-            os.replace(staging, out)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(staging, out)
-    finally:
-        shutil.rmtree(staging, ignore_errors=True)
-    return out
-
-
 def download(store: Store, manifest: Manifest, staging: Path) -> None:
     """Fetch every file of `manifest` under `staging`, checking each one's size and sha256."""
     targets = [safe_join(staging, entry.path) for entry in manifest.files]
@@ -249,22 +145,11 @@ def download(store: Store, manifest: Manifest, staging: Path) -> None:
         check_content(entry, size, digest)
 
 
-def pull(
-    url: str,
-    out: Path,
-    revision: str | None = None,
-    overwrite: bool = False,
-    endpoint_url: str | None = None,
+def pull_revision(
+    url: str, out: Path, revision: str | None = None, endpoint_url: str | None = None
 ) -> Path:
-    """Pull a revision (id, tag, or main) from `url` into `out`; every file's sha256 is checked."""
-    location = parse_url(url)
-    out = check_destination(Path(out), overwrite)
-    if location.scheme == "hf":
-        from ccrig_data.storage.hf import pull_hf
-
-        if endpoint_url:
-            raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
-        return pull_hf(location, out, revision)
-    store = open_store(location, endpoint_url)
+    """Pull a revision (id, tag, or main) from an s3:// or file:// store into `out` (checked by
+    `check_destination` first); every file's sha256 is verified before it lands."""
+    store = open_store(parse_url(url), endpoint_url)
     manifest = resolve(store, revision)
     return install_tree(out, lambda staging: download(store, manifest, staging))
