@@ -128,10 +128,7 @@ _worker_config: CollectConfig | None = None
 def _make_env(config: CollectConfig):
     from ccrig_data.envs import make_env
 
-    kwargs = {"image_size": config.image_size}
-    if config.horizon is not None:
-        kwargs["horizon"] = config.horizon
-    return make_env(config.env, **kwargs)
+    return make_env(config.env, image_size=config.image_size, horizon=config.horizon)
 
 
 def _init_worker(config: CollectConfig) -> None:

@@ -161,6 +161,12 @@ def dataset_features(env: Any) -> dict[str, dict]:
     return features
 
 
+def image_size(info: dict) -> int | None:
+    """The (square) size of a dataset's observation image, which envs render at for its policies."""
+    shape = info["features"].get(IMAGE_KEY, {}).get("shape")
+    return int(shape[0]) if shape else None
+
+
 def is_lerobot_dataset(root: Path) -> bool:
     return (Path(root) / "meta" / "info.json").is_file()
 

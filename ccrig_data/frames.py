@@ -4,7 +4,7 @@ Training a conv VAE reads every frame hundreds of times; decoding PNGs (or video
 through `LeRobotDataset.__getitem__` would cost far more than the model. So the images of a
 dataset are decoded once, straight from the data parquet files (or the mp4 files for video
 features), resized to the model size, and written into a `.npy` file under the cache directory
-(`$CCRIG_CACHE` or `~/.cache/ccrig/frames`) that training reads memory-mapped. The file name
+(`$CCRIG_CACHE/frames` or `~/.cache/ccrig/frames`) that training reads memory-mapped. The file name
 carries the dataset fingerprint, image key and size; it is written under a temporary name and
 renamed when complete, so an interrupted decode (Ctrl-C, kill -9) never leaves a cache that
 looks valid. It is not fsynced: it is a cache, and after a power loss deleting it is the fix.
@@ -28,6 +28,7 @@ import numpy as np
 
 from ccrig_data.dataset import check_version, data_files, read_columns, recover, resolve_root
 from ccrig_data.errors import CcrigError
+from ccrig_data.io import cache_dir as default_cache_dir
 
 CHUNK = 1024  # rows decoded per batch: bounds memory while streaming into the memmap
 INDEX_COLUMNS = ["episode_index", "frame_index", "index"]
@@ -91,10 +92,6 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
         return images
     interp = cv2.INTER_AREA if images.shape[1] > size else cv2.INTER_LINEAR
     return np.stack([cv2.resize(im, (size, size), interpolation=interp) for im in images])
-
-
-def _default_cache_dir() -> Path:
-    return Path(os.environ.get("CCRIG_CACHE", Path.home() / ".cache" / "ccrig" / "frames"))
 
 
 @functools.cache
@@ -327,7 +324,7 @@ def load_frames(
     info = check_version(root)
     key = pick_image_key(info["features"], image_key)
     n = int(info["total_frames"])
-    cache_dir = Path(cache_dir) if cache_dir is not None else _default_cache_dir()
+    cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir("frames")
     cache_dir.mkdir(parents=True, exist_ok=True)
     safe_key = key.replace("/", "_")
     path = cache_dir / f"{dataset_fingerprint(root)}-{safe_key}-{image_size}.npy"

@@ -17,6 +17,13 @@ from typing import Any
 from ccrig_data.errors import CcrigError
 
 
+def cache_dir(kind: str) -> Path:
+    """Where derived data of one kind (`frames`, `latents`) is cached: $CCRIG_CACHE/<kind>, else
+    ~/.cache/ccrig/<kind>. Caches are named by the content they derive from, so any is safe."""
+    root = os.environ.get("CCRIG_CACHE")
+    return (Path(root) if root else Path.home() / ".cache" / "ccrig") / kind
+
+
 def write_atomic(path: Path, data: bytes) -> None:
     """Write `data` to `path` so that a crash leaves either the old file or the new one."""
     path = Path(path)

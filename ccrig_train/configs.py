@@ -52,7 +52,9 @@ class VAETrainConfig:
     eval_every: int = option(1000, "validation loss and figures every N steps")
     save_every: int = option(1000, "checkpoint every N steps")
     log_every: int = option(50, "TensorBoard scalars every N steps")
-    cache_dir: str | None = option(None, "frame cache (default: $CCRIG_CACHE or ~/.cache/ccrig)")
+    cache_dir: str | None = option(
+        None, "frame cache (default: $CCRIG_CACHE/frames or ~/.cache/ccrig/frames)"
+    )
     threads: int = option(0, "torch CPU threads (0: torch's default; 1 is often faster when busy)")
 
 
@@ -113,7 +115,9 @@ class OfflineRLConfig:
     eval_env: str | None = option(None, "evaluate periodically in this env (pusher or nav2d)")
     eval_every: int = option(0, "updates between evaluations (0: none)")
     eval_episodes: int = option(10, "episodes per evaluation")
-    cache_dir: str | None = option(None, "latent cache (default: $CCRIG_CACHE or VAE_RUN/latents)")
+    cache_dir: str | None = option(
+        None, "latent cache (default: $CCRIG_CACHE/latents, else VAE_RUN/latents)"
+    )
     threads: int = option(0, "torch CPU threads (0: torch's default)")
 
     def validate(self) -> None:

@@ -30,20 +30,31 @@ POLICY_FILE = "policy.json"
 VIDEO_SCALE = 4  # 48 px -> 192 px per panel
 
 
-def write_policy_file(run_dir: Path, method: str, vae: str | None) -> None:
-    """Record how a run's observations are encoded, so `GoalReachingPolicy.load` can rebuild it."""
+def write_policy_file(
+    run_dir: Path, method: str, vae: str | None, image_size: int | None = None
+) -> None:
+    """Record how a run's observations are encoded, so `GoalReachingPolicy.load` can rebuild it:
+    the method, the VAE, and the image size of the data it learned from (envs render at it)."""
     vae_path = str(Path(vae).resolve()) if vae else None
-    write_json(Path(run_dir) / POLICY_FILE, {"method": method, "vae": vae_path})
+    spec = {"method": method, "vae": vae_path, "image_size": image_size}
+    write_json(Path(run_dir) / POLICY_FILE, spec)
 
 
 class GoalReachingPolicy:
     """A trained goal-conditioned policy: images (or states, oracle) in, actions out."""
 
-    def __init__(self, agent: TD3, observer: Observer, vae_dir: str | None = None) -> None:
+    def __init__(
+        self,
+        agent: TD3,
+        observer: Observer,
+        vae_dir: str | None = None,
+        image_size: int | None = None,
+    ) -> None:
         self.agent = agent
         self.observer = observer
         self.method = observer.method
         self.vae_dir = vae_dir  # where the VAE run (and its latent cache) lives
+        self.image_size = image_size  # of the data it learned from; None: the env's default
 
     @classmethod
     def load(
@@ -65,7 +76,7 @@ class GoalReachingPolicy:
 
             encoder = load_encoder(spec["vae"], str(dev))
         agent, _ = TD3.load(run_dir, dev, step=step)
-        return cls(agent, Observer(spec["method"], encoder), spec["vae"])
+        return cls(agent, Observer(spec["method"], encoder), spec["vae"], spec.get("image_size"))
 
     def act_latent(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Action for one observation and goal already in the method's space."""
@@ -194,7 +205,7 @@ def evaluate_env(
     """
     from ccrig_data.envs import make_env
 
-    env = make_env(env_name) if horizon is None else make_env(env_name, horizon=horizon)
+    env = make_env(env_name, image_size=policy.image_size, horizon=horizon)
     try:
         if env.action_space.shape[0] != policy.agent.action_dim:
             raise CcrigError(

@@ -40,22 +40,6 @@ RESUMABLE = frozenset(
 )
 
 
-def _make_env(name: str, image_shape: tuple[int, ...]):
-    """The env, rendering at the dataset's image size, checked against the goal API."""
-    from ccrig_data.envs import ENV_IDS, make_env
-    from ccrig_data.envs.protocol import GoalEnv
-
-    ours = name in ENV_IDS or name in ENV_IDS.values()
-    env = make_env(name, image_size=image_shape[0]) if ours else make_env(name)
-    if not isinstance(env, GoalEnv):
-        env.close()
-        raise CcrigError(
-            f"env {name!r} lacks the goal API (sample_goal, set_goal, render_goal, metric_names, "
-            "context_names); see ccrig_data/envs/protocol.py"
-        )
-    return env
-
-
 def _check_features(env: Any, info: dict) -> None:
     """The env must produce exactly the dataset's features, or lerobot would refuse the frames."""
     from ccrig_data.dataset import dataset_features
@@ -190,6 +174,7 @@ def _finetune(
         POLICY_TASK,
         DatasetAppender,
         check_version,
+        image_size,
         read_episode_records,
         recover,
     )
@@ -202,7 +187,9 @@ def _finetune(
 
     recover(root)
     info = check_version(root)
-    env = _make_env(config.env, tuple(info["features"]["observation.image"]["shape"]))
+    from ccrig_data.envs import make_env
+
+    env = make_env(config.env, image_size=image_size(info))
     try:
         _check_features(env, info)
         device = resolve_device(config.device)
@@ -234,8 +221,10 @@ def _finetune(
         )
         env_steps = int(state.get("env_steps", 0)) if has_checkpoint else 0
         save_config(config, out)
-        write_policy_file(out, offline.method, offline.vae)
-        policy = GoalReachingPolicy(agent, Observer(offline.method, encoder), offline.vae)
+        write_policy_file(out, offline.method, offline.vae, image_size(info))
+        policy = GoalReachingPolicy(
+            agent, Observer(offline.method, encoder), offline.vae, image_size(info)
+        )
         epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
         updates = config.updates_per_episode
         updates = env.horizon if updates is None else updates

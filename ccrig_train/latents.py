@@ -31,6 +31,7 @@ from ccrig_data.dataset import (
     resolve_root,
 )
 from ccrig_data.errors import CcrigError
+from ccrig_data.io import cache_dir as default_cache_dir
 from ccrig_data.io import read_json
 
 METHODS = ("ccrig", "rig", "oracle")
@@ -99,13 +100,10 @@ def _cache_path(encoder: Any, root: Path, vae_dir: Path | None, cache_dir: Path 
     from ccrig_data.frames import dataset_fingerprint
 
     if cache_dir is None:
-        env_dir = os.environ.get("CCRIG_CACHE")
-        if env_dir:
-            cache_dir = Path(env_dir) / "latents"
-        elif vae_dir is not None:
-            cache_dir = Path(vae_dir) / "latents"
+        if os.environ.get("CCRIG_CACHE") or vae_dir is None:
+            cache_dir = default_cache_dir("latents")
         else:
-            cache_dir = Path.home() / ".cache" / "ccrig" / "latents"
+            cache_dir = Path(vae_dir) / "latents"
     return Path(cache_dir) / f"{encoder.fingerprint}-{dataset_fingerprint(root)}.npy"
 
 

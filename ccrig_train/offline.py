@@ -80,7 +80,7 @@ def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Train (or resume) an offline-rl run; returns RL_DIR."""
-    from ccrig_data.dataset import resolve_root
+    from ccrig_data.dataset import check_version, image_size, resolve_root
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
@@ -145,9 +145,10 @@ def train_offline(
             "heldout_episodes": heldout_eps.tolist(),
         },
     )
-    write_policy_file(out, config.method, config.vae)
+    size = image_size(check_version(root))
+    write_policy_file(out, config.method, config.vae, size)
 
-    policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae)
+    policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae, size)
     evaluate = PeriodicEval(
         policy, config.eval_env, config.eval_episodes, config.seed, out / "eval.csv", start
     )

@@ -309,3 +309,35 @@ def test_render_goal_does_not_perturb_the_rollout(name):
         obs_b = env_b.step(np.array(action, np.float32))[0]
         np.testing.assert_array_equal(obs_a["state"], obs_b["state"])
         np.testing.assert_array_equal(obs_a["image"], obs_b["image"])
+
+
+class HalfGoalEnv(gym.Env):
+    """A user's env that forgot most of the goal API (defined outside the package)."""
+
+    horizon = 5
+    fps = 10
+
+    def __init__(self) -> None:
+        self.observation_space = gym.spaces.Box(0, 1, (2,))
+        self.action_space = gym.spaces.Box(-1, 1, (2,))
+
+    def sample_goal(self):
+        return np.zeros(2, np.float32)
+
+
+def test_the_env_factory_names_what_a_user_env_lacks():
+    from ccrig_data.envs import make_env
+
+    gym.register("test/HalfGoal-v0", entry_point=HalfGoalEnv)
+    with pytest.raises(CcrigError) as err:
+        make_env("test/HalfGoal-v0", image_size=64, horizon=3)  # sizes it does not take: not given
+    message = str(err.value)
+    assert "lacks part of the goal API" in message
+    for missing in ("set_goal", "render_goal", "robot_type", "metric_names", "context_names"):
+        assert missing in message
+    assert "sample_goal," not in message and "horizon," not in message
+    assert make_env("nav2d", image_size=32, horizon=3).observation_space["image"].shape == (
+        32,
+        32,
+        3,
+    )

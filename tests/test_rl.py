@@ -319,3 +319,36 @@ def test_cli_errors(nav, ccvae, tmp_path):
     assert "2-D states but pusher has 4-D" in run("eval", str(tmp_path / "e"), "--env", "pusher")
     assert "exactly one of" in run("eval", str(tmp_path / "e"))
     assert "not an RL run" in run("eval", str(tmp_path), "--env", "nav2d")
+
+
+def test_eval_renders_at_the_image_size_the_policy_learned_from(tmp_path, monkeypatch):
+    from conftest import collect_small
+
+    import ccrig_train.evaluate as evaluate_mod
+    from ccrig_data.envs import make_env as real_make_env
+
+    data = collect_small(tmp_path / "d32", "nav2d", 6, 5, image_size=32)
+    run = train_offline(
+        OfflineRLConfig(
+            dataset=str(data),
+            out=str(tmp_path / "rl"),
+            method="oracle",
+            steps=2,
+            device="cpu",
+            threads=1,
+            holdout=0.0,
+        ),  # fmt: skip
+        progress=False,
+    )
+    policy = evaluate_mod.GoalReachingPolicy.load(run, "cpu")
+    assert policy.image_size == 32
+    sizes = []
+
+    def recording_make_env(name, **kw):
+        env = real_make_env(name, **kw)
+        sizes.append(env.observation_space["image"].shape[0])
+        return env
+
+    monkeypatch.setattr("ccrig_data.envs.make_env", recording_make_env)
+    evaluate_mod.evaluate_env(policy, "nav2d", 1, baseline=False)
+    assert sizes == [32]

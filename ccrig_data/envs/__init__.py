@@ -26,19 +26,61 @@ for _name, _env_id in ENV_IDS.items():
         gym.register(id=_env_id, entry_point=_ENTRY_POINTS[_name], max_episode_steps=None)
 
 
-def make_env(name: str, **kwargs) -> gym.Env:
-    """Build an env by short name ("pusher", "nav2d") or any gymnasium id, e.g. `image_size=64`.
+def _takes(env_id: str):
+    """Which keyword arguments the env's constructor accepts (ours take image_size and horizon;
+    a user's env gets them only if its signature names them)."""
+    import inspect
+
+    from gymnasium.envs.registration import load_env_creator
+
+    entry = gym.spec(env_id).entry_point
+    creator = load_env_creator(entry) if isinstance(entry, str) else entry
+    params = inspect.signature(creator).parameters
+    anything = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
+    return lambda name: anything or name in params
+
+
+GOAL_API = (
+    "sample_goal",
+    "set_goal",
+    "render_goal",
+    "horizon",
+    "fps",
+    "robot_type",
+    "state_names",
+    "metric_names",
+    "context_names",
+)  # fmt: skip  (protocol.py)
+
+
+def make_env(
+    name: str, image_size: int | None = None, horizon: int | None = None, **kwargs
+) -> gym.Env:
+    """The one env factory: a short name ("pusher", "nav2d") or any gymnasium id, checked
+    against the goal API of `protocol.py`; `image_size` / `horizon` are passed only when given.
 
     A user's own goal env plugs in by id, registered or importable (`"my_pkg:MyRobot-v0"`
-    imports my_pkg first, gymnasium's convention); it must offer the goal API of `protocol.py`.
-    Returns the bare env (`.unwrapped`): gymnasium 1.x wrappers no longer forward attributes, and
-    callers need the goal API (`sample_goal`, `set_goal`, `render_goal`) directly.
+    imports my_pkg first, gymnasium's convention). Returns the bare env (`.unwrapped`):
+    gymnasium 1.x wrappers no longer forward attributes, and callers need the goal API directly.
     """
     env_id = ENV_IDS.get(name, name)
+    given = {"image_size": image_size, "horizon": horizon}
     try:
-        return gym.make(env_id, **kwargs).unwrapped
+        takes = _takes(env_id)
+        kwargs.update({k: v for k, v in given.items() if v is not None and takes(k)})
+        env = gym.make(env_id, **kwargs).unwrapped
     except (gym.error.Error, ModuleNotFoundError) as exc:
         known = ", ".join([*ENV_IDS, *ENV_IDS.values()])
         raise CcrigError(
             f"unknown environment {name!r} ({exc}); known: {known}, or a registered gymnasium id"
         ) from None
+    except TypeError as exc:
+        raise CcrigError(f"env {name!r} does not take {sorted(kwargs)} ({exc})") from None
+    missing = [attr for attr in GOAL_API if not hasattr(env, attr)]
+    if missing:
+        env.close()
+        raise CcrigError(
+            f"env {name!r} lacks part of the goal API: {', '.join(missing)}; "
+            "see ccrig_data/envs/protocol.py"
+        )
+    return env
