@@ -362,6 +362,15 @@ def check_finite(root: Path, cols: dict[str, np.ndarray]) -> None:
         )
 
 
+def episode_spans(episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(first row, length) of each run of equal episode indices, for rows sorted by episode:
+    the one place episode boundaries are computed."""
+    episode_index = np.asarray(episode_index).reshape(-1)
+    starts = np.r_[0, np.flatnonzero(np.diff(episode_index)) + 1] if len(episode_index) else []
+    starts = np.asarray(starts, np.int64)
+    return starts, np.diff(np.r_[starts, len(episode_index)]).astype(np.int64)
+
+
 def read_episode_records(root: Path) -> dict[int, dict]:
     """Per-episode records (e.g. rollout goals) by episode index; empty for random data."""
     path = Path(root) / EPISODE_RECORDS

@@ -26,7 +26,14 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ccrig_data.dataset import check_version, data_files, read_columns, recover, resolve_root
+from ccrig_data.dataset import (
+    check_version,
+    data_files,
+    episode_spans,
+    read_columns,
+    recover,
+    resolve_root,
+)
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import cache_dir as default_cache_dir
 
@@ -302,10 +309,9 @@ def _decode_video_feature(
 def _first_frames(episode_index: np.ndarray, frame_index: np.ndarray) -> np.ndarray:
     """For every row, the row of the lowest frame_index of the same episode."""
     order = np.lexsort((frame_index, episode_index))
-    ep_sorted = episode_index[order]
-    starts = np.r_[0, np.flatnonzero(np.diff(ep_sorted)) + 1]
+    starts, lengths = episode_spans(episode_index[order])
     first = np.empty(len(order), np.int64)
-    first[order] = np.repeat(order[starts], np.diff(np.r_[starts, len(order)]))
+    first[order] = np.repeat(order[starts], lengths)
     return first
 
 

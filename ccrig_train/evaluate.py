@@ -301,7 +301,7 @@ def dataset_diagnostics(
     Held-out episodes are those the run set aside (`split.json`) when D is its training data,
     else all of D's episodes.
     """
-    from ccrig_data.dataset import resolve_root
+    from ccrig_data.dataset import episode_spans, resolve_root
     from ccrig_train.latents import dataset_latents
 
     root = resolve_root(dataset)
@@ -320,10 +320,8 @@ def dataset_diagnostics(
     keep = np.isin(latents.episode_index, heldout) if heldout is not None else slice(None)
     obs, action = latents.obs[keep], latents.action[keep]
     episode = latents.episode_index[keep]
-    end = np.empty(len(episode), np.int64)  # row -> last row of its episode
-    starts = np.r_[0, np.flatnonzero(np.diff(episode)) + 1]
-    lengths = np.diff(np.r_[starts, len(episode)])
-    end[:] = np.repeat(starts + lengths - 1, lengths)
+    starts, lengths = episode_spans(episode)
+    end = np.repeat(starts + lengths - 1, lengths)  # row -> last row of its episode
     rows = np.flatnonzero(np.arange(len(episode)) < end)
     if len(rows) == 0:
         raise CcrigError(f"{dataset} has no held-out transitions to diagnose")

@@ -25,6 +25,7 @@ from ccrig_data.dataset import (
     STATE_KEY,
     check_finite,
     check_version,
+    episode_spans,
     read_columns,
     read_episode_records,
     recover,
@@ -53,10 +54,10 @@ class DatasetLatents:
 
     def episodes(self) -> list[tuple[int, slice]]:
         """(episode index, row slice) of each episode, in order."""
-        starts = np.r_[0, np.flatnonzero(np.diff(self.episode_index)) + 1]
-        ends = np.r_[starts[1:], len(self.episode_index)]
+        starts, lengths = episode_spans(self.episode_index)
         return [
-            (int(self.episode_index[s]), slice(s, e)) for s, e in zip(starts, ends, strict=True)
+            (int(self.episode_index[s]), slice(s, s + n))
+            for s, n in zip(starts, lengths, strict=True)
         ]
 
 
