@@ -53,7 +53,9 @@ class Scale:
 
 SCALES: dict[str, dict[str, Scale]] = {
     "demo": {
-        "nav2d": Scale(200, 20, 800, 2000, 20, (0,), curve_points=2, hidden=(256, 256)),
+        "nav2d": Scale(
+            1000, 20, 2000, 4000, 20, (0,), curve_points=2, hidden=(256, 256), vae_batch=64
+        ),
         "pusher": Scale(60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256)),
     },
     "small": {

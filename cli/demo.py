@@ -32,7 +32,11 @@ def demo(
     from ccrig_train.reproduce import ReproduceConfig
     from ccrig_train.reproduce import reproduce as run
 
-    results = run(ReproduceConfig(out=str(out), envs=(env,), scale="demo", device=device))
+    # both cores: the two VAEs, then the three methods, train side by side (one thread each)
+    config = ReproduceConfig(
+        out=str(out), envs=(env,), scale="demo", device=device, jobs=2, threads=1
+    )
+    results = run(config)
     figures = results / env
     typer.echo(f"figures: {figures / 'samples.png'}, {figures / 'curves.png'}")
     typer.echo(f"table:   {figures / 'table.md'}; runs and dataset under {figures / 'work'}")
