@@ -286,59 +286,24 @@ def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int,
     return "\n".join(lines) + "\n"
 
 
-def _curves(env: str, runs: dict[str, list[Path]], path: Path) -> None:
-    """Offline-rl evaluation curves of every method (mean over seeds) in one PNG."""
+def _curves(env: str, runs: dict[str, list[Path]], csv_name: str, x: str, path: Path) -> None:
+    """Each method's evaluation curve (`csv_name` of its runs: offline eval.csv or finetune
+    curve.csv), mean over seeds with the min-max band shaded, beside the baselines (dashed
+    random, dotted still): the paper's learning-curve figure."""
     import csv
 
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
-
-    names = [OBJECT_METRIC[env], "success"]
-    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3))
-    for method, method_runs in runs.items():
-        tables = []
-        for run in method_runs:
-            with open(run / "eval.csv", newline="") as f:
-                tables.append(list(csv.DictReader(f)))
-        steps = [int(r["step"]) for r in tables[0]]
-        for ax, name in zip(axes, names, strict=True):
-            values = np.array([[float(r[f"policy/{name}"]) for r in t] for t in tables])
-            ax.plot(steps, values.mean(0), marker="o", label=method)
-            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
-    for ax, name in zip(axes, names, strict=True):
-        first = next(iter(runs.values()))[0]
-        with open(first / "eval.csv", newline="") as f:
-            random_value = float(next(csv.DictReader(f))[f"random/{name}"])
-        ax.axhline(random_value, ls="--", c="grey", label="random")
-        ax.set_title(f"{env}: {name}")
-        ax.set_xlabel("offline TD3 updates")
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
-def _finetune_curves(env: str, runs: dict[str, list[Path]], path: Path) -> None:
-    """The paper's figure: each method's online finetuning curve against env steps, mean over
-    seeds with the min-max band shaded, beside the baselines (dashed random, dotted still)."""
-    import csv
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ccrig_train.finetune import CURVE_CSV
 
     names = [OBJECT_METRIC[env], "success"]
     fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.2))
-    first = None
+    first: dict[str, str] = {}
     for method, method_runs in runs.items():
         tables = []
         for run in method_runs:
-            with open(run / CURVE_CSV, newline="") as f:
+            with open(run / csv_name, newline="") as f:
                 tables.append(list(csv.DictReader(f)))
         n = min(len(t) for t in tables)
         first = first or tables[0][0]
@@ -349,9 +314,10 @@ def _finetune_curves(env: str, runs: dict[str, list[Path]], path: Path) -> None:
             ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
     for ax, name in zip(axes, names, strict=True):
         for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
-            ax.axhline(float(first[f"{baseline}/{name}"]), ls=style, c="grey", label=baseline)
+            if first.get(f"{baseline}/{name}"):
+                ax.axhline(float(first[f"{baseline}/{name}"]), ls=style, c="grey", label=baseline)
         ax.set_title(f"{env}: final {name}")
-        ax.set_xlabel("online env steps (after offline pretraining)")
+        ax.set_xlabel(x)
     axes[0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
@@ -430,6 +396,8 @@ def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
 
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
+    from ccrig_train.finetune import CURVE_CSV
+
     scale = cfg.scale_for(env)
     seeds = cfg.seeds or scale.seeds
     out = Path(cfg.out) / env
@@ -456,9 +424,10 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
             ft_runs.setdefault(method, []).append(unit["finetune_run"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
-    _curves(env, runs, out / "curves.png")
+    _curves(env, runs, "eval.csv", "offline TD3 updates", out / "curves.png")
     if ft_runs:
-        _finetune_curves(env, ft_runs, out / "finetune_curves.png")
+        x = "online env steps (after offline pretraining)"
+        _curves(env, ft_runs, CURVE_CSV, x, out / "finetune_curves.png")
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
