@@ -9,7 +9,8 @@ same `TD3` (loaded from the offline run with its critics, targets and optimizers
 Exploration: each episode resets the env (new context), encodes s0, imagines a goal — ccrig:
 z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state —
 and acts with Gaussian noise plus epsilon-random actions. The episode is written with task
-`policy rollout` and a record in `meta/ccrig_episodes.jsonl` holding the goal it pursued, which
+`policy rollout` and a record in `meta/ccrig_episodes.jsonl` holding the goal it pursued (and the
+latents its buffer used, so a resume rebuilds exactly that buffer), which
 the buffer uses as its rollout goal, now and when the dataset is loaded again.
 
 Crash safety: the dataset is committed, then the agent checkpointed, every `save_every`
@@ -262,6 +263,8 @@ def _finetune(
                 "goal_state": None if ep["goal_state"] is None else ep["goal_state"].tolist(),
                 "finetune_run": run_id,
                 "finetune_episode": done,
+                # the buffer's own latents: a reload uses them, so a resume is bit-identical
+                "latents": ep["obs"].tolist() if encoder is not None else None,
             }
             appender.add_episode(ep["frames"], POLICY_TASK, record)
             buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)

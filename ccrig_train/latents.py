@@ -194,15 +194,36 @@ def dataset_latents(
     frame = cols["frame_index"].astype(np.int64).reshape(-1)
     order = np.lexsort((frame, episode))
     action = cols[ACTION_KEY].astype(np.float32).reshape(len(episode), -1)
+    obs, episode = np.ascontiguousarray(obs[order]), episode[order]
+    records = read_episode_records(root)
+    if fingerprint is not None:
+        _use_recorded_latents(obs, episode, records, fingerprint)
     return DatasetLatents(
-        obs=np.ascontiguousarray(obs[order]),
+        obs=obs,
         action=np.ascontiguousarray(action[order]),
-        episode_index=episode[order],
+        episode_index=episode,
         frame_index=frame[order],
         context_dim=context_dim,
         rollout_goals=_rollout_goals(root, method, obs.shape[1], fingerprint),
-        online=set(read_episode_records(root)),
+        online=set(records),
     )
+
+
+def _use_recorded_latents(
+    obs: np.ndarray, episode: np.ndarray, records: dict[int, dict], fingerprint: str
+) -> None:
+    """On-policy episodes keep the latents their rollout computed (recorded beside the episode
+    by finetune, for the same encoder), not a re-encoding of their stored frames: one frame at a
+    time and in bulk batches, the encoder differs in the last float bits, and a resumed finetune
+    must see exactly the buffer an uninterrupted one had."""
+    starts, lengths = episode_spans(episode)
+    for start, length in zip(starts, lengths, strict=True):
+        record = records.get(int(episode[start]), {})
+        latents = record.get("latents")
+        if record.get("encoder") == fingerprint and latents is not None:
+            recorded = np.asarray(latents, np.float32)
+            if recorded.shape == (length, obs.shape[1]):
+                obs[start : start + length] = recorded
 
 
 class Observer:

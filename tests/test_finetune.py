@@ -232,3 +232,41 @@ def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_pat
         np.testing.assert_allclose(goal[-encoder.context_dim :], z_c, atol=1e-5)
         assert len(goal) == encoder.latent_dim
     assert dataset_latents(data, "ccrig", encoder, vae, tmp_path / "cache").online == {30, 31}
+
+
+@pytest.mark.parametrize("method", ["oracle", "ccrig"])
+def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, method):
+    """Stopped after 2 episodes and resumed to 4, the weights equal those of a straight run."""
+    import torch
+    from safetensors.torch import load_file
+
+    data, run = offline_run
+    if method == "ccrig":
+        vae = train_tiny_ccvae(data, tmp_path)
+        run = train_offline(
+            OfflineRLConfig(
+                dataset=str(data),
+                out=str(tmp_path / "rl"),
+                method="ccrig",
+                vae=str(vae),
+                steps=20,
+                td3=TD3Config(hidden=[32, 32]),
+                save_every=20,
+            ),  # fmt: skip
+            progress=False,
+        )
+    weights = {}
+    for name, stops in (("straight", [4]), ("resumed", [2, 4])):
+        copy = tmp_path / f"data-{name}"
+        shutil.copytree(data, copy)
+        for i, episodes in enumerate(stops):
+            config = FinetuneConfig(
+                run=str(run), dataset=str(copy), env="nav2d", out=str(tmp_path / f"ft-{name}"),
+                episodes=episodes, eval_every=0, eval_episodes=1, save_every=2, device="cpu",
+            )  # fmt: skip
+            finetune(config, resume=i > 0, progress=False)
+        weights[name] = load_file(
+            str(tmp_path / f"ft-{name}" / "checkpoints" / "00000004" / "model.safetensors")
+        )
+    a, b = weights["straight"], weights["resumed"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
