@@ -390,3 +390,24 @@ def test_a_full_disk_is_one_line_and_keeps_committed_episodes(tiny_disk):
     assert summary.exit_code == 0 and "episodes  " in summary.output
     episodes = json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
     assert 10 <= episodes < 5000
+
+
+def test_a_full_disk_while_caching_frames_is_one_line(nav2d_dataset, tiny_disk, tmp_path):
+    import os
+    import subprocess
+    import sys
+
+    (tiny_disk / "ballast").write_bytes(b"\0" * (2 * 2**20 + 2**19))  # 0.5 MB left: < the cache
+    env = {**os.environ, "CCRIG_CACHE": str(tiny_disk / "cache")}
+    result = subprocess.run(
+        [sys.executable, "-c", "from cli.main import main; main()", "train-vae", "--dataset",
+         str(nav2d_dataset), "--out", str(tmp_path / "vae"), "--steps", "2", "--batch-size", "4",
+         "--quiet"],
+        capture_output=True, text=True, timeout=300, env=env,
+    )  # fmt: skip
+    assert result.returncode == 2, result.stderr
+    assert result.stderr.strip().splitlines() == [
+        "error: the disk is full; results committed before it are kept: free space, "
+        "then rerun with --resume"
+    ]
+    assert not list((tiny_disk / "cache").rglob("*.npy"))  # no half-written cache left to trust
