@@ -407,7 +407,8 @@ class DatasetAppender:
     """Append episodes to a LeRobot v3 dataset so that a crash loses only uncommitted episodes.
 
     Use as a context manager; `add_episode` writes through lerobot into the staging copy and
-    commits every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first.
+    commits every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first
+    (`math.inf` for both: only when `flush()` is called, e.g. beside a training checkpoint).
     `metadata` maps a relative path to a JSON object written into a newly created dataset
     (e.g. the collection config).
     """
@@ -418,7 +419,7 @@ class DatasetAppender:
         features: dict[str, dict] | None = None,
         robot_type: str | None = None,
         fps: int = FPS,
-        flush_episodes: int = 10,
+        flush_episodes: float = 10,
         flush_seconds: float = 30.0,
         metadata: dict[str, Any] | None = None,
     ) -> None:

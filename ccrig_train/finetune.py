@@ -20,6 +20,7 @@ resume after kill -9 never duplicates an episode; the agent restarts from its la
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -292,7 +293,9 @@ def _finetune(
             progress=progress,
             x_axis=lambda: env_steps,
         )
-        with DatasetAppender(root, flush_episodes=config.save_every) as appender:
+        # commits only in save() (checkpoint order: dataset, then agent), so a kill -9 never leaves
+        # the dataset with episodes the agent's checkpoint has not trained on: resume is exact
+        with DatasetAppender(root, flush_episodes=math.inf, flush_seconds=math.inf) as appender:
             loop.fit(episode, save, evaluate)
         return out
     finally:
