@@ -74,10 +74,6 @@ def safe_join(root: Path, relative: str) -> Path:
     return candidate
 
 
-# What a directory holds, told from the files each stage writes (see `output_kind`).
-KINDS = ("dataset", "vae-run", "rl-run", "finetune-run")
-
-
 def output_kind(path: Path) -> str | None:
     """`dataset`, `vae-run`, `rl-run`, `finetune-run`, or None for anything else."""
     path = Path(path)

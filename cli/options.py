@@ -21,6 +21,7 @@ from pathlib import Path
 from typing import Any
 
 import typer
+from typer.models import ArgumentInfo
 
 from ccrig_data.errors import CcrigError
 from cli.app import command
@@ -148,7 +149,7 @@ def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
 
 
 def _is_argument(param: inspect.Parameter) -> bool:
-    return type(param.default).__name__ == "ArgumentInfo"
+    return isinstance(param.default, ArgumentInfo)
 
 
 def config_command(name: str, cls: type, **command_kwargs: Any) -> Callable:
@@ -158,8 +159,9 @@ def config_command(name: str, cls: type, **command_kwargs: Any) -> Callable:
 
     def decorate(fn: Callable) -> Callable:
         own = [p for p in inspect.signature(fn).parameters.values() if p.name != "config"]
-        config_names = {opt.name for opt in options}  # own parameters may set fields too (an
-        generated = [opt for opt in options if opt.name not in {p.name for p in own}]  # argument)
+        own_names = {p.name for p in own}  # an own argument may set a field (e.g. RUN)
+        config_names = {opt.name for opt in options}
+        generated = [opt for opt in options if opt.name not in own_names]
 
         @functools.wraps(fn)
         def wrapper(ctx: typer.Context, **values: Any) -> Any:

@@ -52,6 +52,22 @@ def frame_rows(root):
     return rows
 
 
+def tiny_ccrig_run(data, tmp_path, **kw):
+    """A tiny CC-VAE and a 20-update ccrig offline-rl run on it: (vae dir, rl dir)."""
+    vae = train_tiny_ccvae(data, tmp_path)
+    config = OfflineRLConfig(
+        dataset=str(data),
+        out=str(tmp_path / "rl"),
+        method="ccrig",
+        vae=str(vae),
+        steps=20,
+        td3=TD3Config(hidden=[32, 32]),
+        save_every=20,
+        **kw,
+    )
+    return vae, train_offline(config, progress=False)
+
+
 def fresh_copy(data, tmp_path):
     copy = tmp_path / "nav"
     shutil.copytree(data, copy)
@@ -193,20 +209,7 @@ def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_pat
 
     data, _ = offline_run
     data = fresh_copy(data, tmp_path)
-    vae = train_tiny_ccvae(data, tmp_path)
-    rl = train_offline(
-        OfflineRLConfig(
-            dataset=str(data),
-            out=str(tmp_path / "rl"),
-            method="ccrig",
-            vae=str(vae),
-            steps=20,
-            td3=TD3Config(hidden=[32, 32]),
-            save_every=20,
-            cache_dir=str(tmp_path / "cache"),
-        ),
-        progress=False,
-    )
+    vae, rl = tiny_ccrig_run(data, tmp_path, cache_dir=str(tmp_path / "cache"))
     finetune(
         FinetuneConfig(
             run=str(rl),
@@ -242,19 +245,7 @@ def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, m
 
     data, run = offline_run
     if method == "ccrig":
-        vae = train_tiny_ccvae(data, tmp_path)
-        run = train_offline(
-            OfflineRLConfig(
-                dataset=str(data),
-                out=str(tmp_path / "rl"),
-                method="ccrig",
-                vae=str(vae),
-                steps=20,
-                td3=TD3Config(hidden=[32, 32]),
-                save_every=20,
-            ),  # fmt: skip
-            progress=False,
-        )
+        _, run = tiny_ccrig_run(data, tmp_path)
     weights = {}
     for name, stops in (("straight", [4]), ("resumed", [2, 4])):
         copy = tmp_path / f"data-{name}"
