@@ -71,7 +71,6 @@ class TrainingLoop:
             text = json.dumps(_as_dict(config), indent=2, default=str)
             self.tb.add_text("config", f"```\n{text}\n```", 0)
         self.progress, self.desc = progress, desc
-        self.bar = None
 
     def x(self) -> int:
         return self._x() if self._x is not None else self.step
@@ -94,7 +93,7 @@ class TrainingLoop:
         counts: dict[str, int] = {}
         saved = self.start
         t0, n0 = time.perf_counter(), self.start
-        self.bar = tqdm(
+        bar = tqdm(
             total=self.total,
             initial=self.start,
             unit=self.unit,
@@ -123,7 +122,7 @@ class TrainingLoop:
                     if i % c.log_every == 0 or last:
                         rate = (i - n0) / max(time.perf_counter() - t0, 1e-9)
                         self.log("train", {**means, f"{self.unit}s_per_s": rate})
-                        self.bar.set_postfix({k: f"{means[k]:.3g}" for k in postfix if k in means})
+                        bar.set_postfix({k: f"{means[k]:.3g}" for k in postfix if k in means})
                         sums, counts = {}, {}
                 due = c.eval_every and i % c.eval_every == 0
                 if evaluate is not None and (due or (last and c.eval_at_end)):
@@ -131,13 +130,13 @@ class TrainingLoop:
                 if saving:
                     save(i)
                     saved = i
-                self.bar.update(1)
+                bar.update(1)
         except KeyboardInterrupt:
             if self.step > saved:
                 save(self.step)  # finished work is kept; --resume continues from here
             raise
         finally:
-            self.bar.close()
+            bar.close()
             self.tb.close()
 
 
