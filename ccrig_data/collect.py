@@ -1,9 +1,10 @@
 """`ccrig collect`: random-interaction episodes (uniform + OU noise) written as a LeRobot dataset.
 
 Episode i is generated from `SeedSequence([seed, i])` alone, so a collection that was killed
-and resumed equals an uninterrupted one. Episodes are stepped and rendered in `workers`
-processes; the parent is the single writer (`DatasetAppender`), which keeps the dataset
-readable at every moment.
+and resumed equals an uninterrupted one, and `--shard I/N` (one contiguous block of the episode
+indices, in a dataset of its own) can run anywhere: `ccrig merge` joins the N shards into the
+unsharded collection. Episodes are stepped and rendered in `workers` processes; the parent is
+the single writer (`DatasetAppender`), which keeps the dataset readable at every moment.
 """
 
 from __future__ import annotations
@@ -31,8 +32,10 @@ IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker p
 class CollectConfig:
     """What `ccrig collect` writes; saved in the dataset as meta/ccrig_collect.json."""
 
-    env: str = option("pusher", "the simulated env to collect from: pusher or nav2d")
-    episodes: int = option(100, "total episodes in the dataset")
+    env: str = option(
+        "pusher", "pusher, nav2d, or your goal env as a gymnasium id (my_pkg.module:MyEnv-v0)"
+    )
+    episodes: int = option(100, "total episodes of the collection (all shards together)")
     horizon: int | None = option(
         None, "steps per episode (default: the env's, pusher 100, nav2d 20)"
     )
@@ -44,13 +47,13 @@ class CollectConfig:
     ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
     flush_episodes: int = option(10, "commit the dataset every N episodes")
     flush_seconds: float = option(30.0, "... or every N seconds, whichever comes first")
+    shard: str | None = option(
+        None, "I/N: write only shard I (0-based) of N, a contiguous block of the episodes"
+    )
 
     def validate(self) -> None:
-        from ccrig_data.envs import ENV_IDS
-
-        if self.env not in ENV_IDS:
-            raise CcrigError(f"unknown env {self.env!r}; choose one of {', '.join(ENV_IDS)}")
         check_range("--episodes", self.episodes, 1, 10_000_000)
+        self.episode_range()
         check_range("--image-size", self.image_size, 8, 1024)
         check_range("--seed", self.seed, 0, 2**32 - 1)
         check_range("flush_episodes", self.flush_episodes, 1, 1_000_000)
@@ -60,9 +63,25 @@ class CollectConfig:
             raise CcrigError(f"--workers must be >= 0 (0 = one per core), got {self.workers}")
 
     def identity(self) -> dict:
-        """The settings that must match for --resume to continue the same collection."""
-        keys = ("env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma")
+        """The settings that must match for --resume to continue the same collection (a shard's
+        block depends on --episodes too; a whole collection may grow)."""
+        keys = ("env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma", "shard")
+        keys += ("episodes",) if self.shard else ()
         return {k: getattr(self, k) for k in keys}
+
+    def episode_range(self) -> range:
+        """The global episode indices this dataset holds: shard I of N is the I-th of N
+        contiguous blocks (block sizes differ by at most one), so shards merged in order are
+        the whole collection in order."""
+        if self.shard is None:
+            return range(self.episodes)
+        i, sep, n = self.shard.partition("/")
+        if not (sep and i.isdigit() and n.isdigit() and int(i) < int(n)):
+            raise CcrigError(f"--shard must be I/N with 0 <= I < N (e.g. 0/4), got {self.shard!r}")
+        i, n = int(i), int(n)
+        if n > self.episodes:
+            raise CcrigError(f"--shard {self.shard}: more shards than the {self.episodes} episodes")
+        return range(i * self.episodes // n, (i + 1) * self.episodes // n)
 
 
 class OUNoisePolicy:
@@ -90,15 +109,29 @@ class OUNoisePolicy:
 
 
 def episode_frames(
-    observations: list[dict], actions: list[np.ndarray], context: dict[str, np.ndarray]
+    observations: list[dict],
+    actions: list[np.ndarray],
+    context: dict[str, np.ndarray],
+    reset_observation: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """The dataset columns of one episode: observation t with the action taken at t, and the
-    episode's context descriptors repeated on every frame (schema: `dataset_features`)."""
+    episode's context descriptors repeated on every frame (schema: `dataset_features`).
+
+    `reset_observation` (the scene at the task start, before a random start moved it) becomes
+    frame 0, the context frame: zero action, `context_frame` True, no transition out of it.
+    """
+    observations, actions = observations[: len(actions)], list(actions)
+    if reset_observation is not None:
+        observations = [reset_observation, *observations]
+        actions = [np.zeros_like(actions[0]), *actions]
     n = len(actions)
+    is_context = np.zeros((n, 1), bool)
+    is_context[0] = reset_observation is not None
     episode = {
-        "observation.image": np.stack([o["image"] for o in observations[:n]]),
-        "observation.state": np.stack([o["state"] for o in observations[:n]]).astype(np.float32),
+        "observation.image": np.stack([o["image"] for o in observations]),
+        "observation.state": np.stack([o["state"] for o in observations]).astype(np.float32),
         "action": np.stack(actions).astype(np.float32),
+        "context_frame": is_context,
     }
     for name, value in context.items():
         episode["context." + name] = np.repeat(np.asarray(value, np.float32)[None], n, axis=0)
@@ -106,7 +139,8 @@ def episode_frames(
 
 
 def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, np.ndarray]:
-    """One random-interaction episode of `env.horizon` frames, seeded from (seed, index)."""
+    """One random-interaction episode seeded from (seed, index): `env.horizon` frames, after a
+    context frame when the env returns the task start it moved from (`reset_observation`)."""
     env_seed, policy_seed = np.random.SeedSequence([config.seed, index]).generate_state(2)
     space = env.action_space
     policy = OUNoisePolicy(
@@ -118,7 +152,7 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
         actions.append(policy())
         obs, _, _, _, _ = env.step(actions[-1])
         observations.append(obs)
-    return episode_frames(observations, actions, info["context"])
+    return episode_frames(observations, actions, info["context"], info.get("reset_observation"))
 
 
 _worker_env = None
@@ -141,8 +175,9 @@ def _worker_rollout(index: int) -> dict[str, np.ndarray]:
     return rollout_random_episode(_worker_env, index, _worker_config)
 
 
-def _episodes(config: CollectConfig, start: int, workers: int) -> Iterator[dict[str, np.ndarray]]:
-    """Episodes start..N-1 in order, stepped and rendered in `workers` processes.
+def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict[str, np.ndarray]]:
+    """The episodes of `todo` (global indices) in order, stepped and rendered in `workers`
+    processes.
 
     Even one worker is its own process, so stepping overlaps the writer in this one (in-process,
     env and writer would take turns: 300 against 437 frames/s for one pusher process here). At
@@ -150,7 +185,7 @@ def _episodes(config: CollectConfig, start: int, workers: int) -> Iterator[dict[
     than the envs holds a few episodes in memory, not the whole collection.
     """
     ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
-    indices = iter(range(start, config.episodes))
+    indices = iter(todo)
     with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
         ahead = deque(
             pool.apply_async(_worker_rollout, (i,))
@@ -163,7 +198,7 @@ def _episodes(config: CollectConfig, start: int, workers: int) -> Iterator[dict[
             yield episode
 
 
-def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
+def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite: bool) -> int:
     """Check the output path and return the number of episodes already collected."""
     from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
     from ccrig_data.io import check_out_dir, read_json
@@ -176,7 +211,13 @@ def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
         if not (root / COLLECT_CONFIG).is_file():
             raise CcrigError(f"{root} was not written by `ccrig collect`; cannot --resume it")
         recover(root)
-        check_version(root)
+        stored_features = check_version(root)["features"]
+        if any(stored_features.get(k, {}).get("dtype") != v["dtype"] for k, v in features.items()):
+            raise CcrigError(
+                f"{root} was collected with other features ({', '.join(sorted(stored_features))});"
+                " this ccrig writes "
+                f"{', '.join(sorted(features))}: collect a new dataset (or --overwrite)"
+            )
         stored = read_json(root / COLLECT_CONFIG)
         mine = config.identity()
         diff = {k: (stored.get(k), v) for k, v in mine.items() if stored.get(k) != v}
@@ -200,7 +241,8 @@ def _prepare_out(config: CollectConfig, resume: bool, overwrite: bool) -> int:
 def collect(
     config: CollectConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
-    """Collect `config.episodes` random episodes into `config.out`; returns the dataset root."""
+    """Collect the random episodes of `config.episode_range()` into `config.out` (all of
+    them, or one shard's block); returns the dataset root."""
     config.validate()  # before importing lerobot (seconds): bad input fails fast
     from ccrig_data.dataset import dataset_features
     from ccrig_data.io import writer_lock
@@ -212,24 +254,25 @@ def collect(
     probe.close()
     root = Path(config.out)
     with writer_lock(root):  # before anything is checked or replaced: one writer at a time
-        start = _prepare_out(config, resume, overwrite)
-        if start < config.episodes:
-            _append_episodes(config, root, start, features, robot_type, progress)
+        todo = config.episode_range()[_prepare_out(config, features, resume, overwrite) :]
+        if todo:
+            _append_episodes(config, root, todo, features, robot_type, progress)
     return root
 
 
 def _append_episodes(
-    config: CollectConfig, root: Path, start: int, features: dict, robot_type: str, progress: bool
+    config: CollectConfig, root: Path, todo: range, features: dict, robot_type: str, progress: bool
 ) -> None:
     from tqdm import tqdm
 
     from ccrig_data.dataset import RANDOM_TASK, DatasetAppender
 
-    workers = min(config.workers or os.cpu_count() or 1, config.episodes - start)
+    workers = min(config.workers or os.cpu_count() or 1, len(todo))
+    everything = config.episode_range()
     bar = tqdm(
-        total=config.episodes * config.horizon,
-        initial=start * config.horizon,
-        unit="frame",
+        total=len(everything),
+        initial=len(everything) - len(todo),
+        unit="episode",
         desc=f"collect {config.env}",
         disable=not progress,
         dynamic_ncols=True,
@@ -242,7 +285,7 @@ def _append_episodes(
         flush_seconds=config.flush_seconds,
         metadata={COLLECT_CONFIG: dataclasses.asdict(config)},
     ) as appender:
-        for episode in _episodes(config, start, workers):
+        for episode in _episodes(config, todo, workers):
             appender.add_episode(episode, RANDOM_TASK)
-            bar.update(config.horizon)
+            bar.update(1)
     bar.close()

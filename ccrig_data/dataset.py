@@ -13,6 +13,7 @@ a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forwar
 from __future__ import annotations
 
 import contextlib
+import errno
 import json
 import logging
 import os
@@ -46,6 +47,9 @@ IMAGE_KEY = "observation.image"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 CONTEXT_PREFIX = "context."
+# True on an episode's context frame: the scene at its task start before collection moved it to
+# a random start. It is the episode's s0 and never part of a transition (docs: datasets/README.md).
+CONTEXT_FRAME_KEY = "context_frame"
 RANDOM_TASK = "random interaction"
 POLICY_TASK = "policy rollout"
 CODEBASE_VERSION = "v3.0"
@@ -154,6 +158,7 @@ def dataset_features(env: Any) -> dict[str, dict]:
             "names": [f"a{i}" for i in range(env.action_space.shape[0])],
         },
     }
+    features[CONTEXT_FRAME_KEY] = {"dtype": "bool", "shape": (1,), "names": None}
     _, info = env.reset(seed=0)
     for name in env.context_names:
         value = np.asarray(info["context"][name], dtype=np.float32)
@@ -403,6 +408,32 @@ def _stage_metadata(root: Path, staging: Path) -> None:
         shutil.copy2(newest, target)
 
 
+DISK_FULL_BYTES = 2**21  # less free space than this after a failed write: the disk filled
+
+
+def _raise_if_disk_full(path: Path, exc: Exception) -> None:
+    """lerobot's image-writer threads log ENOSPC and leave a truncated PNG, so a full disk
+    surfaces later as an unreadable image; name it for what it is."""
+    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
+        return
+    if shutil.disk_usage(path).free < DISK_FULL_BYTES:
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from exc
+
+
+@contextlib.contextmanager
+def _image_writer_errors_raised_later() -> Iterator[None]:
+    """lerobot's image-writer threads log a failed PNG write and go on; the episode's stats then
+    fail on the truncated file, and that error (one line, via `_raise_if_disk_full`) is the one
+    the user sees, so the writer's own log lines are held back."""
+    logger = logging.getLogger("lerobot.datasets.image_writer")
+    level = logger.level
+    logger.setLevel(logging.CRITICAL)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
 class DatasetAppender:
     """Append episodes to a LeRobot v3 dataset so that a crash loses only uncommitted episodes.
 
@@ -488,13 +519,19 @@ class DatasetAppender:
             index = self._writer.meta.total_episodes
             with open(self.staging / EPISODE_RECORDS, "a") as f:
                 f.write(json.dumps({"episode_index": index, **record}) + "\n")
+        if CONTEXT_FRAME_KEY not in self._writer.meta.features:  # a dataset from before it
+            frames = {k: v for k, v in frames.items() if k != CONTEXT_FRAME_KEY}
         length = len(next(iter(frames.values())))
-        with lerobot_speedups():
-            for i in range(length):
-                frame = {key: value[i] for key, value in frames.items()}
-                frame["task"] = task
-                self._writer.add_frame(frame)
-            self._writer.save_episode()
+        try:
+            with lerobot_speedups(), _image_writer_errors_raised_later():
+                for i in range(length):
+                    frame = {key: value[i] for key, value in frames.items()}
+                    frame["task"] = task
+                    self._writer.add_frame(frame)
+                self._writer.save_episode()
+        except Exception as exc:
+            _raise_if_disk_full(self.staging, exc)
+            raise
         self._pending += 1
         if (
             self._pending >= self.flush_episodes

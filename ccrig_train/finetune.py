@@ -44,9 +44,11 @@ RESUMABLE = frozenset(
 
 def _check_features(env: Any, info: dict) -> None:
     """The env must produce exactly the dataset's features, or lerobot would refuse the frames."""
-    from ccrig_data.dataset import dataset_features
+    from ccrig_data.dataset import CONTEXT_FRAME_KEY, dataset_features
 
     mine = {k: list(v["shape"]) for k, v in dataset_features(env).items()}
+    if CONTEXT_FRAME_KEY not in info["features"]:  # optional: datasets from before it, yours
+        del mine[CONTEXT_FRAME_KEY]
     theirs = {k: list(info["features"][k]["shape"]) for k in info["features"] if k in mine}
     missing = sorted(
         set(info["features"])

@@ -22,6 +22,7 @@ import numpy as np
 
 from ccrig_data.dataset import (
     ACTION_KEY,
+    CONTEXT_FRAME_KEY,
     STATE_KEY,
     check_finite,
     check_version,
@@ -42,7 +43,8 @@ ENCODE_BATCH = 4096  # frames per encode call: bounds memory, large enough to am
 
 @dataclass
 class DatasetLatents:
-    """Every frame of a dataset in the method's space, sorted by (episode, frame)."""
+    """Every trajectory frame of a dataset in the method's space, sorted by (episode, frame);
+    context frames are left out (their image is the s0 behind z_c)."""
 
     obs: np.ndarray  # (N, D) float32
     action: np.ndarray  # (N, A) float32: action taken at this frame (the last one has no successor)
@@ -182,6 +184,8 @@ def dataset_latents(
                 "(use --method ccrig or rig with a VAE)"
             )
         columns.append(STATE_KEY)
+    if CONTEXT_FRAME_KEY in features:
+        columns.append(CONTEXT_FRAME_KEY)
     cols = read_columns(root, columns)
     check_finite(root, cols)
     if method == "oracle":
@@ -193,6 +197,8 @@ def dataset_latents(
     episode = cols["episode_index"].astype(np.int64).reshape(-1)
     frame = cols["frame_index"].astype(np.int64).reshape(-1)
     order = np.lexsort((frame, episode))
+    if CONTEXT_FRAME_KEY in cols:  # s0 only (already encoded into z_c): no transition leaves it
+        order = order[~cols[CONTEXT_FRAME_KEY].reshape(-1)[order].astype(bool)]
     action = cols[ACTION_KEY].astype(np.float32).reshape(len(episode), -1)
     obs, episode = np.ascontiguousarray(obs[order]), episode[order]
     records = read_episode_records(root)

@@ -5,7 +5,7 @@
   `context.*` column (a small-integer column such as nav2d's wall id is one-hot encoded) and
   `observation.state` (true positions). Sources: z_t (= mu), z_c and zbar for a CC-VAE, the
   latent z for a VAE. The paper's claim: z_t carries positions but little colour; z_c carries
-  colour.
+  colour. `state_probes` gives the state R^2 per dimension (pusher: hand vs puck position).
 - Sample colour fidelity: for held-out contexts s0, decode 8 samples z_t ~ N(0, I) with z_c(s0)
   (VAE: prior samples). Object pixels are the chromatic ones, saturation max(RGB) - min(RGB) >
   0.2: the table, hand, walls and backgrounds of our envs are grey, black or white, the object
@@ -29,14 +29,14 @@ MIN_OBJECT_PIXELS = 4
 CHUNK = 4096
 
 
-def ridge_r2(
+def ridge_r2_per_dim(
     x_train: np.ndarray,
     y_train: np.ndarray,
     x_test: np.ndarray,
     y_test: np.ndarray,
     lam: float = 1e-3,
-) -> float:
-    """Held-out R^2 of a ridge probe, averaged over the target dims that vary in the test set."""
+) -> np.ndarray:
+    """Held-out R^2 of a ridge probe for each target dim (NaN where the test set does not vary)."""
     mean, std = x_train.mean(0), x_train.std(0) + 1e-8
     a = np.c_[(x_train - mean) / std, np.ones(len(x_train))]
     b = np.c_[(x_test - mean) / std, np.ones(len(x_test))]
@@ -44,7 +44,13 @@ def ridge_r2(
     ss_res = ((y_test - b @ w) ** 2).sum(0)
     ss_tot = ((y_test - y_test.mean(0)) ** 2).sum(0)
     varies = ss_tot > 1e-12
-    return float(np.mean(1 - ss_res[varies] / ss_tot[varies])) if varies.any() else float("nan")
+    return np.where(varies, 1 - ss_res / np.where(varies, ss_tot, 1.0), np.nan)
+
+
+def ridge_r2(*args: np.ndarray, lam: float = 1e-3) -> float:
+    """`ridge_r2_per_dim` averaged over the target dims that vary in the test set."""
+    r2 = ridge_r2_per_dim(*args, lam=lam)
+    return float(np.nanmean(r2)) if np.isfinite(r2).any() else float("nan")
 
 
 def _targets(root: Path, features: dict) -> dict[str, np.ndarray]:
@@ -103,7 +109,7 @@ def vae_report(
     run_dir: str | Path, dataset: str | Path, device: str = "auto", seed: int = 0
 ) -> dict:
     """Compute the report, write RUN_DIR/report.json and return it."""
-    from ccrig_data.dataset import check_version, resolve_root
+    from ccrig_data.dataset import STATE_KEY, check_version, resolve_root
     from ccrig_data.frames import load_frames, split_episodes
     from ccrig_train.encoder import load_encoder
 
@@ -143,12 +149,22 @@ def vae_report(
         if encoder.kind == "ccvae"
         else {"z": latents}
     )
-    targets = _targets(root, check_version(root)["features"])
+    features = check_version(root)["features"]
+    targets = _targets(root, features)
     if targets and len(test_eps):
         report["probes"] = {
             name: {s: ridge_r2(x[train], y[train], x[test], y[test]) for s, x in sources.items()}
             for name, y in targets.items()
         }
+        names = features.get(STATE_KEY, {}).get("names")
+        if STATE_KEY in targets and names and len(names) == targets[STATE_KEY].shape[1]:
+            y = targets[STATE_KEY]
+            report["state_probes"] = {  # which positions each latent holds (hand vs object)
+                s: dict(
+                    zip(names, ridge_r2_per_dim(x[train], y[train], x[test], y[test]), strict=True)
+                )
+                for s, x in sources.items()
+            }
         report["colour_fidelity"] = _colour_fidelity(encoder, frames, test_eps, seed)
     write_json(run_dir / "report.json", report)
     return report
@@ -168,6 +184,10 @@ def format_report(report: dict) -> str:
         lines.append(f"{'linear probe R^2':<24}" + "".join(f"{s:>9}" for s in sources))
         for name, row in report["probes"].items():
             lines.append(f"{name:<24}" + "".join(f"{row[s]:>9.3f}" for s in sources))
+    for source, row in report.get("state_probes", {}).items():
+        lines.append(
+            f"state R^2 per dim, {source}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items())
+        )
     fid = report.get("colour_fidelity")
     if fid:
         lines.append(

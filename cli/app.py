@@ -15,7 +15,7 @@ from ccrig_data.errors import CcrigError
 
 # `ccrig --help` lists the commands in the order a user runs them, not in import order.
 PIPELINE = (
-    "collect", "info", "train-vae", "vae-report", "offline-rl", "eval", "finetune",
+    "collect", "merge", "info", "train-vae", "vae-report", "offline-rl", "eval", "finetune",
     "push", "pull", "reproduce", "demo",
 )  # fmt: skip
 

@@ -1,4 +1,4 @@
-"""`ccrig collect` and `ccrig info` (heavy imports stay inside the commands: fast CLI start)."""
+"""`ccrig collect`, `ccrig merge` and `ccrig info` (heavy imports stay inside the commands)."""
 
 from __future__ import annotations
 
@@ -23,6 +23,21 @@ def collect(
     from ccrig_data.info import dataset_summary
 
     root = run_collect(config, resume=resume, overwrite=overwrite, progress=not quiet)
+    summary = dataset_summary(root)
+    typer.echo(f"{root}: {summary['episodes']} episodes, {summary['frames']} frames")
+
+
+@command()
+def merge(
+    out: str = typer.Argument(..., help="the merged dataset to write"),
+    datasets: list[str] = typer.Argument(..., help="shards (any order) or compatible datasets"),
+    overwrite: bool = typer.Option(False, help="replace an existing dataset at OUT"),
+) -> None:
+    """Merge shards of one collection (or compatible LeRobot v3 datasets) into one dataset."""
+    from ccrig_data.info import dataset_summary
+    from ccrig_data.merge import merge as run_merge
+
+    root = run_merge(out, datasets, overwrite=overwrite)
     summary = dataset_summary(root)
     typer.echo(f"{root}: {summary['episodes']} episodes, {summary['frames']} frames")
 

@@ -67,9 +67,36 @@ def test_context_is_constant_within_episodes_and_differs_across(nav2d_dataset):
 
 
 def test_actions_are_uniform_plus_ou_and_clipped(pusher_dataset):
-    actions = read_columns(pusher_dataset, ["action"])["action"]
+    cols = read_columns(pusher_dataset, ["action", "context_frame"])
+    actions = cols["action"][~cols["context_frame"].reshape(-1)]
     assert actions.shape == (120, 2) and actions.dtype == np.float32
     assert actions.min() >= -1 and actions.max() <= 1 and actions.std() > 0.3
+
+
+def test_a_pusher_episode_starts_with_its_context_frame_the_task_start(pusher_dataset):
+    """s0 is the scene at the task start (what evaluation's s0 shows), not the random start;
+    RL never sees a transition out of it."""
+    from ccrig_data.envs.pusher import HAND_START, PUCK_START
+    from ccrig_train.latents import dataset_latents
+
+    names = ["episode_index", "frame_index", "context_frame", "observation.state", "action"]
+    cols = read_columns(pusher_dataset, names)
+    is_context = cols["context_frame"].reshape(-1)
+    np.testing.assert_array_equal(is_context, cols["frame_index"].reshape(-1) == 0)
+    np.testing.assert_allclose(
+        cols["observation.state"][is_context],
+        np.tile([*HAND_START, *PUCK_START], (12, 1)),
+        atol=1e-6,
+    )
+    assert not cols["action"][is_context].any()
+    env = make_env("pusher", horizon=10)
+    episode = rollout_random_episode(env, 5, CollectConfig(env="pusher", horizon=10, seed=0))
+    env_seed = int(np.random.SeedSequence([0, 5]).generate_state(2)[0])
+    task_start, _ = env.reset(seed=env_seed)  # evaluation's reset with the same seed
+    np.testing.assert_array_equal(episode["observation.image"][0], task_start["image"])
+    assert not np.array_equal(episode["observation.image"][1], task_start["image"])
+    latents = dataset_latents(pusher_dataset, "oracle")
+    assert len(latents.obs) == 120 and latents.frame_index.min() == 1
 
 
 def test_same_seed_same_dataset_and_other_seed_differs(tmp_path, nav2d_dataset):
@@ -126,7 +153,7 @@ def test_workers_run_at_most_a_few_episodes_ahead_of_the_writer(monkeypatch):
     monkeypatch.setattr(Pool, "apply_async", counting)
     config = CollectConfig(env="nav2d", episodes=8, horizon=5, out="unused", workers=1)
     here = collect_mod._make_env(config)
-    episodes = collect_mod._episodes(config, start=0, workers=1)
+    episodes = collect_mod._episodes(config, range(8), workers=1)
     for taken in range(1, 9):
         episode = next(episodes)  # the writer takes one; the pool may refill, not race ahead
         assert len(submitted) <= taken + collect_mod.IN_FLIGHT_PER_WORKER

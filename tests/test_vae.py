@@ -199,8 +199,14 @@ def test_report_on_pusher(pusher, ccvae_run, vae_run):
     assert saved["probes"].keys() == {"context.color", "observation.state"}
     assert saved["probes"]["context.color"].keys() == {"z_t", "z_c", "zbar"}
     assert report["reconstruction"]["mse"] > 0 and "colour_error" in report["colour_fidelity"]
+    probes = saved["state_probes"]
+    assert list(probes["z_t"]) == ["hand_x", "hand_y", "puck_x", "puck_y"]
+    mean = np.nanmean(list(probes["zbar"].values()))
+    assert mean == pytest.approx(saved["probes"]["observation.state"]["zbar"])
     vae = vae_report(vae_run, pusher, device="cpu")
-    assert vae["probes"]["observation.state"].keys() == {"z"}
+    assert vae["probes"]["observation.state"].keys() == {"z"} and vae["state_probes"].keys() == {
+        "z"
+    }
 
 
 def test_cli_train_and_report(pusher, tmp_path):

@@ -6,6 +6,7 @@ imported, hence before the env modules are.
 
 from __future__ import annotations
 
+import importlib
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -66,6 +67,9 @@ def make_env(
     env_id = ENV_IDS.get(name, name)
     given = {"image_size": image_size, "horizon": horizon}
     try:
+        if ":" in env_id:  # gymnasium's "module:id": importing the module registers the id
+            module, env_id = env_id.split(":", 1)
+            importlib.import_module(module)
         takes = _takes(env_id)
         kwargs.update({k: v for k, v in given.items() if v is not None and takes(k)})
         env = gym.make(env_id, **kwargs).unwrapped

@@ -79,8 +79,9 @@ class MultiColorPusherEnv(gym.Env):
     """Push a random-colour puck; goals are hand and puck positions, the context is the colour.
 
     `reset()` starts a task from the authors' fixed start; `reset(options={"random_start":
-    True})` puts hand and puck anywhere (random-interaction collection: the data then covers
-    every puck position a goal can ask for).
+    True})` then moves hand and puck anywhere (random-interaction collection: the data then
+    covers every puck position a goal can ask for) and returns the task start it moved from as
+    `info["reset_observation"]`, the episode's context s0 (the authors' s0 at reset).
     """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
@@ -128,18 +129,22 @@ class MultiColorPusherEnv(gym.Env):
         mujoco.mj_resetData(self.model, self.data)
         self._color = rng.uniform(0.0, 1.0, 3).astype(np.float32)
         self.model.geom_rgba[self._puck_geom, :3] = self._color
-        hand, puck = HAND_START, PUCK_START
+        self._place(HAND_START, PUCK_START)
+        mujoco.mj_step(self.model, self.data, nstep=SETTLE_SUBSTEPS)
+        self._goal = self.sample_goal()
+        self._steps = 0
+        obs = self._observe()
+        info = self._info(obs["state"])
         if (options or {}).get("random_start"):
             hand = rng.uniform(HAND_LOW, HAND_HIGH)
             puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
             while np.linalg.norm(puck - hand) < PUCK_RADIUS + HAND_RADIUS + 0.01:
                 puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
-        self._place(hand, puck)
-        mujoco.mj_step(self.model, self.data, nstep=SETTLE_SUBSTEPS)
-        self._goal = self.sample_goal()
-        self._steps = 0
-        obs = self._observe()
-        return obs, self._info(obs["state"])
+            self._place(hand, puck)
+            mujoco.mj_step(self.model, self.data, nstep=SETTLE_SUBSTEPS)
+            reset_obs, obs = obs, self._observe()
+            info = {**self._info(obs["state"]), "reset_observation": reset_obs}
+        return obs, info
 
     def step(
         self, action: np.ndarray

@@ -1,0 +1,192 @@
+"""`ccrig merge`: join datasets through lerobot's own aggregation, keeping ccrig's metadata.
+
+- Inputs are shards of one collection (`ccrig collect --shard I/N`) or any LeRobot v3 datasets
+  with the same features, fps and robot type; for ccrig collections also the same env, image
+  size, seed and noise. A mismatch is one line, and nothing is written.
+- Shards of one collection are put in shard order, whatever order they were given in, so the
+  merge of all N shards is the unsharded collection: the same episodes in the same order.
+- `meta/ccrig_collect.json`: for all N shards of one collection, the unsharded config (so
+  `ccrig collect --resume` can extend the merged dataset); otherwise `meta/ccrig_merged_from.json`
+  lists each input with its collect config. `meta/ccrig_episodes.jsonl` (on-policy records) is kept, its episode indices
+  shifted by the episodes merged before each input.
+- Stats are lerobot's aggregate of the inputs' stats, with the moments of the renumbered
+  `episode_index` and `index` columns recomputed.
+- The merge is written beside OUT and renamed into place: an interrupted merge leaves no OUT.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import json
+import shutil
+from dataclasses import fields
+from pathlib import Path
+
+import numpy as np
+
+from ccrig_data.collect import COLLECT_CONFIG, CollectConfig
+from ccrig_data.dataset import (
+    EPISODE_RECORDS,
+    check_version,
+    read_columns,
+    read_episode_records,
+    recover,
+    repo_id_for,
+    resolve_root,
+)
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import check_out_dir, read_json, replace_output, write_json, writer_lock
+
+COMPARED = ("fps", "robot_type")  # besides the features, as lerobot's aggregation demands
+GLOBAL_INDEX_COLUMNS = ("episode_index", "index")  # renumbered by the merge
+MERGED_FROM = "meta/ccrig_merged_from.json"  # the inputs of a merge that is not one collection
+
+
+def _collect_config(root: Path) -> CollectConfig | None:
+    path = root / COLLECT_CONFIG
+    if not path.is_file():
+        return None
+    stored = read_json(path)
+    return CollectConfig(
+        **{f.name: stored[f.name] for f in fields(CollectConfig) if f.name in stored}
+    )
+
+
+def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> None:
+    """One line naming the first input that differs from the first one, and how."""
+    first, first_info = roots[0], infos[0]
+    shapes = {k: (v["dtype"], list(v["shape"])) for k, v in first_info["features"].items()}
+    for root, info in zip(roots[1:], infos[1:], strict=True):
+        theirs = {k: (v["dtype"], list(v["shape"])) for k, v in info["features"].items()}
+        if theirs != shapes:
+            key = next(k for k in sorted({*shapes, *theirs}) if shapes.get(k) != theirs.get(k))
+            raise CcrigError(
+                f"cannot merge {root} with {first}: features differ ({key}: "
+                f"{theirs.get(key, 'missing')} vs {shapes.get(key, 'missing')}); merge like with like"
+            )
+        for key in COMPARED:
+            if info.get(key) != first_info.get(key):
+                raise CcrigError(
+                    f"cannot merge {root} with {first}: {key} {info.get(key)!r} vs "
+                    f"{first_info.get(key)!r}"
+                )
+    collected = [c for c in configs if c is not None]
+    for root, config in zip(roots, configs, strict=True):
+        if config is None or not collected:
+            continue
+        mine, theirs = collected[0].identity(), config.identity()
+        diff = [k for k in ("env", "image_size") if mine[k] != theirs[k]]
+        if diff:
+            raise CcrigError(
+                f"cannot merge {root} with {first}: collected with another {diff[0]} "
+                f"({theirs[diff[0]]!r} vs {mine[diff[0]]!r})"
+            )
+
+
+def _shard_order(
+    roots: list[Path], infos: list[dict], configs: list
+) -> tuple[list[int], CollectConfig | None]:
+    """Input order for the merge, and the unsharded config when the inputs are exactly the N
+    shards of one collection."""
+    blocks = [c.episode_range() if c is not None and c.shard else None for c in configs]
+    if not all(blocks):
+        return list(range(len(roots))), None
+    for root, info, config, block in zip(roots, infos, configs, blocks, strict=True):
+        if info["total_episodes"] != len(block):
+            raise CcrigError(
+                f"{root} (shard {config.shard}) holds {info['total_episodes']} of its "
+                f"{len(block)} episodes; finish it first (the same `ccrig collect` with --resume)"
+            )
+    order = sorted(range(len(roots)), key=lambda i: blocks[i].start)
+    for a, b in itertools.pairwise(order):
+        if blocks[a].start == blocks[b].start:
+            raise CcrigError(
+                f"cannot merge {roots[a]} and {roots[b]}: both are shard {configs[a].shard}"
+            )
+    first = configs[order[0]]
+    covered = [e for i in order for e in blocks[i]]
+    collections = {json.dumps({**configs[i].identity(), "shard": None}) for i in order}
+    if len(collections) == 1 and covered == list(range(first.episodes)):
+        return order, dataclasses.replace(first, shard=None)
+    return order, None
+
+
+def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) -> Path:
+    """Merge `inputs` into a new dataset at `out` (see the module docstring); returns its root."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    if len(inputs) < 2:
+        raise CcrigError("ccrig merge needs at least two datasets to merge")
+    out = Path(out)
+    check_out_dir(out)
+    roots = [resolve_root(p) for p in inputs]
+    if len({r.resolve() for r in roots}) != len(roots):
+        raise CcrigError("cannot merge a dataset with itself: each input must be given once")
+    for root in roots:
+        recover(root)
+    infos = [check_version(root) for root in roots]
+    configs = [_collect_config(root) for root in roots]
+    _check_compatible(roots, infos, configs)
+    order, whole = _shard_order(roots, infos, configs)
+    roots, infos, configs = (
+        [roots[i] for i in order],
+        [infos[i] for i in order],
+        [configs[i] for i in order],
+    )
+    out.parent.mkdir(parents=True, exist_ok=True)
+    with writer_lock(out):
+        if out.exists():
+            if not overwrite:
+                raise CcrigError(f"{out} already exists; pass --overwrite to replace it")
+            replace_output(out, "dataset", tuple(roots))
+        staging = out.parent / f".{out.name}.ccrig-merge"
+        shutil.rmtree(staging, ignore_errors=True)  # a merge killed earlier
+        try:
+            aggregate_datasets(
+                [repo_id_for(r) for r in roots], repo_id_for(out), roots=roots, aggr_root=staging
+            )
+            _write_metadata(staging, out, roots, infos, configs, whole)
+            _fix_index_stats(staging)
+            staging.replace(out)
+        except BaseException:
+            shutil.rmtree(staging, ignore_errors=True)
+            raise
+    return out
+
+
+def _fix_index_stats(root: Path) -> None:
+    """lerobot's aggregation keeps each input's own stats of the global index columns, so the
+    merged episode_index / index stats describe input 0's numbering; recompute their moments
+    (lerobot's quantiles of index columns are per-episode approximations either way)."""
+    path = root / "meta" / "stats.json"
+    stats = read_json(path)
+    for name, values in read_columns(root, GLOBAL_INDEX_COLUMNS).items():
+        values = values.astype(np.float64).reshape(len(values), -1)
+        stats[name].update(
+            min=values.min(0).tolist(),
+            max=values.max(0).tolist(),
+            mean=values.mean(0).tolist(),
+            std=values.std(0).tolist(),
+        )
+    write_json(path, stats)
+
+
+def _write_metadata(
+    staging: Path, out: Path, roots: list[Path], infos: list, configs: list, whole
+) -> None:
+    if whole is not None:
+        write_json(staging / COLLECT_CONFIG, {**dataclasses.asdict(whole), "out": str(out)})
+    else:
+        sources = [
+            {"dataset": str(r), "collect": None if c is None else dataclasses.asdict(c)}
+            for r, c in zip(roots, configs, strict=True)
+        ]
+        write_json(staging / MERGED_FROM, sources)
+    offset, lines = 0, []
+    for root, info in zip(roots, infos, strict=True):
+        for index, record in sorted(read_episode_records(root).items()):
+            lines.append(json.dumps({**record, "episode_index": index + offset}))
+        offset += info["total_episodes"]
+    if lines:
+        (staging / EPISODE_RECORDS).write_text("\n".join(lines) + "\n")

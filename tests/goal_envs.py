@@ -1,0 +1,85 @@
+"""Goal envs defined outside the ccrig package, as a user's own would be: `ccrig collect --env
+goal_envs:ccrig_test/Dot-v0` imports this module (gymnasium's `module:id` convention)."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+
+
+class NoGoalsEnv(gym.Env):
+    """A coloured dot on a white square; actions move it. Lacks `set_goal` and `render_goal`."""
+
+    metric_names = ("distance",)
+    context_names = ("color",)
+    state_names = ["x", "y"]
+    robot_type = "ccrig_test_dot"
+    fps = 5
+
+    def __init__(self, image_size: int = 16, horizon: int = 8) -> None:
+        self.image_size, self.horizon = image_size, horizon
+        box = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        self.action_space = box
+        self.observation_space = gym.spaces.Dict(
+            {
+                "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
+                "state": box,
+                "achieved_goal": box,
+                "desired_goal": box,
+            }
+        )
+        self._pos = np.zeros(2, np.float32)
+        self._goal = np.zeros(2, np.float32)
+        self._color = np.zeros(3, np.float32)
+        self._steps = 0
+
+    def reset(self, *, seed=None, options=None):
+        super().reset(seed=seed)
+        self._color = self.np_random.uniform(0, 1, 3).astype(np.float32)
+        self._pos = self.np_random.uniform(-1, 1, 2).astype(np.float32)
+        self._goal = self.sample_goal()
+        self._steps = 0
+        return self._observe(), self._info()
+
+    def step(self, action):
+        self._pos = np.clip(self._pos + 0.2 * np.clip(action, -1, 1), -1, 1).astype(np.float32)
+        self._steps += 1
+        info = self._info()
+        return self._observe(), -info["distance"], False, self._steps >= self.horizon, info
+
+    def sample_goal(self) -> np.ndarray:
+        return self.np_random.uniform(-1, 1, 2).astype(np.float32)
+
+    def _draw(self, pos: np.ndarray) -> np.ndarray:
+        n = self.image_size
+        image = np.full((n, n, 3), 255, np.uint8)
+        col, row = ((pos + 1) / 2 * (n - 2)).astype(int)
+        image[row : row + 2, col : col + 2] = (self._color * 255).astype(np.uint8)
+        return image
+
+    def _observe(self) -> dict:
+        return {
+            "image": self._draw(self._pos),
+            "state": self._pos.copy(),
+            "achieved_goal": self._pos.copy(),
+            "desired_goal": self._goal.copy(),
+        }
+
+    def _info(self) -> dict:
+        distance = float(np.linalg.norm(self._pos - self._goal))
+        return {"context": {"color": self._color.copy()}, "distance": distance}
+
+
+class DotEnv(NoGoalsEnv):
+    """The whole goal API: goals are dot positions."""
+
+    def set_goal(self, goal: np.ndarray) -> None:
+        self._goal = np.asarray(goal, np.float32).copy()
+
+    def render_goal(self, goal: np.ndarray) -> np.ndarray:
+        return self._draw(np.asarray(goal, np.float32))
+
+
+for _id, _cls in (("ccrig_test/Dot-v0", DotEnv), ("ccrig_test/NoGoals-v0", NoGoalsEnv)):
+    if _id not in gym.registry:
+        gym.register(id=_id, entry_point=_cls)

@@ -1,0 +1,160 @@
+"""Sharded collection (`collect --shard I/N`), `ccrig merge`, and goal envs from outside ccrig.
+
+The shards run as separate `ccrig` processes, as the cluster recipe in README runs them."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+from conftest import collect_small
+
+from ccrig_data.dataset import DatasetAppender, read_columns, read_episode_records
+from ccrig_data.errors import CcrigError
+from ccrig_data.merge import merge
+
+CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
+TESTS = Path(__file__).parent
+COLUMNS = ["episode_index", "frame_index", "observation.state", "action", "context.color"]
+
+
+def ccrig(*args: str) -> subprocess.CompletedProcess:
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.getcwd()])}
+    return subprocess.run([*CCRIG, *args], capture_output=True, text=True, timeout=300, env=env)
+
+
+def collect_args(out: Path, *extra: str) -> list[str]:
+    return ["collect", "--env", "pusher", "--episodes", "7", "--horizon", "5", "--workers", "1",
+            "--out", str(out), "--quiet", *extra]  # fmt: skip
+
+
+def frames(root: Path) -> dict[str, np.ndarray]:
+    from ccrig_data.frames import load_frames
+
+    cols = read_columns(root, COLUMNS)
+    cols["image"] = np.asarray(load_frames(root, cache_dir=root.parent / "cache").images)
+    return cols
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory) -> tuple[Path, list[Path]]:
+    """The unsharded collection and its 3 shards, each written by its own process."""
+    root = tmp_path_factory.mktemp("shards")
+    for i in range(3):
+        done = ccrig(*collect_args(root / f"shard{i}", "--shard", f"{i}/3"))
+        assert done.returncode == 0, done.stderr
+    done = ccrig(*collect_args(root / "whole"))
+    assert done.returncode == 0, done.stderr
+    return root / "whole", [root / f"shard{i}" for i in range(3)]
+
+
+def test_the_merge_of_three_shards_is_the_unsharded_collection(shards, tmp_path):
+    whole, parts = shards
+    assert [json.loads((p / "meta/info.json").read_text())["total_episodes"] for p in parts] == [
+        2,
+        2,
+        3,
+    ]
+    done = ccrig("merge", str(tmp_path / "merged"), *map(str, [parts[2], parts[0], parts[1]]))
+    assert done.returncode == 0, done.stderr
+    merged = tmp_path / "merged"
+    want, got = frames(whole), frames(merged)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)  # pixel for pixel
+    stats = json.loads((merged / "meta/stats.json").read_text())
+    expected = json.loads((whole / "meta/stats.json").read_text())
+    for feature, values in expected.items():
+        for stat in ("mean", "std", "min", "max", "count"):
+            np.testing.assert_allclose(
+                stats[feature][stat], values[stat], rtol=1e-5, atol=1e-6, err_msg=feature
+            )
+    config = json.loads((merged / "meta/ccrig_collect.json").read_text())
+    unsharded = json.loads((whole / "meta/ccrig_collect.json").read_text())
+    assert {**config, "out": None} == {**unsharded, "out": None} and config["shard"] is None
+    grown = ccrig("collect", "--env", "pusher", "--episodes", "8", "--horizon", "5",
+                  "--workers", "1", "--out", str(merged), "--quiet", "--resume")  # fmt: skip
+    assert grown.returncode == 0, grown.stderr  # the merged collection continues like any other
+    assert json.loads((merged / "meta/info.json").read_text())["total_episodes"] == 8
+
+
+def test_a_mismatched_or_unfinished_merge_is_one_line_and_writes_nothing(shards, tmp_path):
+    whole, parts = shards
+    nav2d = collect_small(tmp_path / "nav2d", "nav2d", 2, 5)
+    out = tmp_path / "out"
+    done = ccrig("merge", str(out), str(parts[0]), str(nav2d))
+    assert done.returncode == 2 and done.stderr.count("\n") == 1
+    assert "features differ" in done.stderr
+    assert not out.exists() and not list(tmp_path.glob(".out*"))
+    again = Path(shutil.copytree(parts[1], tmp_path / "again"))
+    with pytest.raises(CcrigError, match="both are shard 1/3"):
+        merge(out, [parts[1], again])
+    unfinished = collect_small(tmp_path / "unfinished", "pusher", 9, 5, shard="2/3")
+    config = json.loads((unfinished / "meta/ccrig_collect.json").read_text())
+    config["episodes"] = 12  # its block is now episodes 8..11, and it holds 3 of them
+    (unfinished / "meta/ccrig_collect.json").write_text(json.dumps(config))
+    with pytest.raises(CcrigError, match="holds 3 of its 4 episodes"):
+        merge(out, [parts[0], unfinished])
+    assert not out.exists()
+
+
+def test_an_interrupted_merge_leaves_no_output_and_the_next_one_completes(shards, tmp_path):
+    _, parts = shards
+    out = tmp_path / "merged"
+    env = {**os.environ, "PYTHONPATH": os.getcwd()}
+    proc = subprocess.Popen([*CCRIG, "merge", str(out), *map(str, parts)], env=env)
+    staging = tmp_path / ".merged.ccrig-merge"
+    deadline = time.monotonic() + 120
+    while not staging.exists() and proc.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.005)
+    proc.send_signal(signal.SIGKILL)
+    proc.wait()
+    assert not out.exists()
+    assert staging.exists(), "the merge finished before it could be killed"
+    done = ccrig("merge", str(out), *map(str, parts))
+    assert done.returncode == 0, done.stderr
+    assert not staging.exists()
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 7
+
+
+def test_on_policy_records_keep_their_episodes_through_a_merge(tmp_path):
+    from ccrig_data.collect import CollectConfig, rollout_random_episode
+    from ccrig_data.envs import make_env
+
+    a = collect_small(tmp_path / "a", "nav2d", 3, 5)
+    b = collect_small(tmp_path / "b", "nav2d", 2, 5, seed=1)
+    episode = rollout_random_episode(make_env("nav2d", horizon=5), 0, CollectConfig(horizon=5))
+    with DatasetAppender(b) as appender:
+        appender.add_episode(episode, "reach", record={"goal_state": [1.0, 2.0]})
+    merged = merge(tmp_path / "merged", [a, b])
+    assert read_episode_records(merged) == {
+        5: {"episode_index": 5, "goal_state": [1.0, 2.0]}
+    }  # index 2 of b, after a's 3 episodes
+    sources = json.loads((merged / "meta/ccrig_merged_from.json").read_text())
+    assert [s["collect"]["seed"] for s in sources] == [0, 1]
+    assert not (merged / "meta/ccrig_collect.json").exists()  # not one collection
+
+
+def test_collect_from_a_goal_env_defined_outside_ccrig(tmp_path):
+    out = tmp_path / "dot"
+    done = ccrig("collect", "--env", "goal_envs:ccrig_test/Dot-v0", "--episodes", "3", "--image-size", "16",
+                 "--workers", "1", "--out", str(out), "--quiet")  # fmt: skip
+    assert done.returncode == 0, done.stderr
+    info = json.loads((out / "meta/info.json").read_text())
+    assert info["robot_type"] == "ccrig_test_dot" and info["total_frames"] == 3 * 8
+    assert info["features"]["observation.image"]["shape"] == [16, 16, 3]
+    assert info["features"]["observation.state"]["names"] == ["x", "y"]
+    cols = read_columns(out, ["context.color", "context_frame"])
+    assert cols["context.color"].shape == (24, 3) and not cols["context_frame"].any()
+    broken = ccrig("collect", "--env", "goal_envs:ccrig_test/NoGoals-v0", "--episodes", "1",
+                   "--out", str(tmp_path / "broken"))  # fmt: skip
+    assert broken.returncode == 2 and broken.stderr.count("\n") == 1
+    assert "set_goal, render_goal" in broken.stderr and "protocol.py" in broken.stderr
+    assert not (tmp_path / "broken").exists()
