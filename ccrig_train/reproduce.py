@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import signal
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -378,16 +379,30 @@ def _method_seed(
     return out
 
 
+def _interrupt(signum: int, frame: Any) -> None:
+    raise KeyboardInterrupt  # a stage checkpoints on Ctrl-C; `kill` gets the same treatment
+
+
 def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
-    """`fn(*args)` for each `(fn, *args)`, in `jobs` fresh processes at a time (inline for 1)."""
+    """`fn(*args)` for each `(fn, *args)`, in `jobs` fresh processes at a time (inline for 1).
+
+    SIGTERM (`kill`) acts as Ctrl-C here and in the workers, and leaving the pool terminates
+    them: stopping reproduce stops its stages (each checkpoints first) instead of leaving
+    orphans that hold their datasets' writer locks against the next run.
+    """
     if jobs == 1 or len(calls) == 1:
         return [fn(*args) for fn, *args in calls]
     import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor
 
-    with ProcessPoolExecutor(min(jobs, len(calls)), mp_context=mp.get_context("spawn")) as pool:
-        futures = [pool.submit(fn, *args) for fn, *args in calls]
-        return [f.result() for f in futures]
+    previous = signal.signal(signal.SIGTERM, _interrupt)
+    try:
+        with mp.get_context("spawn").Pool(
+            min(jobs, len(calls)), signal.signal, (signal.SIGTERM, _interrupt)
+        ) as pool:
+            pending = [pool.apply_async(fn, args) for fn, *args in calls]
+            return [p.get() for p in pending]
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def _work_dir(env: str, cfg: ReproduceConfig) -> Path:

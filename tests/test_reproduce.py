@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import pytest
 
@@ -52,3 +53,32 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     second = capfd.readouterr().out
     assert "..." not in second
     assert json.loads((out / "results.json").read_text())["results"] == results
+
+
+def test_killing_reproduce_stops_its_worker_processes():
+    """`kill` of a reproduce running stages in parallel must not leave orphans behind (they
+    would hold their datasets' writer locks against the next run)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    code = "import time; from ccrig_train.reproduce import _in_processes as run; "
+    code += "run(2, [(time.sleep, 120), (time.sleep, 120)])"
+    proc = subprocess.Popen([sys.executable, "-c", code])
+    children_file = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
+    deadline, workers = time.monotonic() + 60, []
+    while len(workers) < 2 and time.monotonic() < deadline:
+        time.sleep(0.2)
+        children = [int(c) for c in children_file.read_text().split()]
+        # spawn's resource tracker is a child too; the pool workers run spawn_main
+        workers = [c for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
+    assert len(workers) == 2
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=60) != 0
+    time.sleep(0.5)
+    alive = [w for w in workers if Path(f"/proc/{w}").exists()]
+    for pid in alive:  # leave no sleeper behind when this fails
+        os.kill(pid, signal.SIGKILL)
+    assert not alive, f"worker processes {alive} outlived their reproduce"
