@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import contextlib
 import errno
+import hashlib
 import json
 import logging
 import os
@@ -302,10 +303,88 @@ def repo_id_for(root: Path) -> str:
 
 def open_dataset(path_or_repo_id: str | Path, **kwargs: Any) -> LeRobotDataset:
     """Open a v3.0 dataset for reading with lerobot, finishing an interrupted commit first."""
-    root = resolve_root(path_or_repo_id)
-    recover(root)
-    check_version(root)
+    root = Dataset.open(path_or_repo_id).root
     return LeRobotDataset(repo_id_for(root), root=root, **kwargs)
+
+
+def dataset_fingerprint(root: Path) -> str:
+    """A short hash of info.json and the names, sizes and mtimes of the data and video files.
+
+    Appending episodes rewrites info.json and adds or grows files, so the cache is invalidated.
+    """
+    root = Path(root)
+    h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
+    for sub in ("data", "videos"):
+        for path in sorted((root / sub).rglob("*")) if (root / sub).is_dir() else []:
+            if path.is_file():
+                st = path.stat()
+                h.update(f"{path.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    return h.hexdigest()[:16]
+
+
+class Dataset:
+    """One dataset as every stage sees it, opened once per command (`Dataset.open`).
+
+    Opening resolves the root (a directory, or a repo id in lerobot's cache), rolls an
+    interrupted commit forward, checks the version and files and reads info.json. Columns, the
+    on-policy episode records and the fingerprint (which keys caches of decoded frames and
+    latents) are read on first use and kept. It is os.PathLike, so path-taking code accepts it.
+    A handle describes the dataset as it was opened: a writer appending to it opens a new one.
+    """
+
+    def __init__(self, root: Path, info: dict) -> None:
+        self.root, self.info = Path(root), info
+        self._columns: dict[str, np.ndarray] = {}
+        self._records: dict[int, dict] | None = None
+        self._fingerprint: str | None = None
+
+    @classmethod
+    def open(cls, dataset: Dataset | str | Path) -> Dataset:
+        if isinstance(dataset, Dataset):
+            return dataset
+        root = resolve_root(dataset)
+        recover(root)
+        return cls(root, check_version(root))
+
+    def __fspath__(self) -> str:
+        return str(self.root)
+
+    def __str__(self) -> str:
+        return str(self.root)
+
+    @property
+    def features(self) -> dict[str, dict]:
+        return self.info["features"]
+
+    @property
+    def image_size(self) -> int | None:
+        return image_size(self.info)
+
+    def columns(self, names: Iterable[str]) -> dict[str, np.ndarray]:
+        """Non-image columns of every frame, in dataset order (read once, then kept)."""
+        names = list(names)
+        missing = [n for n in names if n not in self._columns]
+        if missing:
+            self._columns.update(read_columns(self.root, missing))
+        return {n: self._columns[n] for n in names}
+
+    def checked_columns(self, names: Iterable[str]) -> dict[str, np.ndarray]:
+        """`columns`, refusing NaN / inf (what training reads)."""
+        cols = self.columns(names)
+        check_finite(self.root, cols)
+        return cols
+
+    @property
+    def records(self) -> dict[int, dict]:
+        if self._records is None:
+            self._records = read_episode_records(self.root)
+        return self._records
+
+    @property
+    def fingerprint(self) -> str:
+        if self._fingerprint is None:
+            self._fingerprint = dataset_fingerprint(self.root)
+        return self._fingerprint
 
 
 def data_files(root: Path) -> list[Path]:

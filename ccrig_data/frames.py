@@ -15,7 +15,6 @@ while decoding.
 from __future__ import annotations
 
 import functools
-import hashlib
 import os
 import threading
 import warnings
@@ -26,14 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ccrig_data.dataset import (
-    check_version,
-    data_files,
-    episode_spans,
-    read_columns,
-    recover,
-    resolve_root,
-)
+from ccrig_data.dataset import Dataset, data_files, episode_spans
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import cache_dir as default_cache_dir
 
@@ -73,21 +65,6 @@ def pick_image_key(features: dict, image_key: str | None) -> str:
     raise CcrigError(
         f"the dataset has several image features; pick one with --image-key: {', '.join(candidates)}"
     )
-
-
-def dataset_fingerprint(root: Path) -> str:
-    """A short hash of info.json and the names, sizes and mtimes of the data and video files.
-
-    Appending episodes rewrites info.json and adds or grows files, so the cache is invalidated.
-    """
-    root = Path(root)
-    h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
-    for sub in ("data", "videos"):
-        for path in sorted((root / sub).rglob("*")) if (root / sub).is_dir() else []:
-            if path.is_file():
-                st = path.stat()
-                h.update(f"{path.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
-    return h.hexdigest()[:16]
 
 
 def resize_images(images: np.ndarray, size: int) -> np.ndarray:
@@ -316,7 +293,7 @@ def _first_frames(episode_index: np.ndarray, frame_index: np.ndarray) -> np.ndar
 
 
 def load_frames(
-    dataset: str | Path,
+    dataset: Dataset | str | Path,
     image_key: str | None = None,
     image_size: int = 48,
     cache_dir: Path | None = None,
@@ -325,15 +302,14 @@ def load_frames(
     """Open a v3.0 dataset's images as a memory-mapped uint8 array, decoding on first use."""
     from tqdm import tqdm
 
-    root = resolve_root(dataset)
-    recover(root)
-    info = check_version(root)
+    ds = Dataset.open(dataset)
+    root, info = ds.root, ds.info
     key = pick_image_key(info["features"], image_key)
     n = int(info["total_frames"])
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir("frames")
     cache_dir.mkdir(parents=True, exist_ok=True)
     safe_key = key.replace("/", "_")
-    path = cache_dir / f"{dataset_fingerprint(root)}-{safe_key}-{image_size}.npy"
+    path = cache_dir / f"{ds.fingerprint}-{safe_key}-{image_size}.npy"
     index_path = path.with_suffix(".index.npz")
     shape = (n, image_size, image_size, 3)
     if not (path.is_file() and index_path.is_file()):
@@ -344,7 +320,7 @@ def load_frames(
         try:
             with tqdm(total=n, desc=f"decoding {key}", unit="frame", disable=not progress) as bar:
                 if info["features"][key]["dtype"] == "video":
-                    cols = read_columns(root, INDEX_COLUMNS)
+                    cols = ds.columns(INDEX_COLUMNS)
                     index = cols["index"].astype(np.int64).reshape(-1)
                     _decode_video_feature(root, key, info, index, out, bar)
                     del out

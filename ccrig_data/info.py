@@ -8,21 +8,13 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ccrig_data.dataset import (
-    CONTEXT_PREFIX,
-    check_version,
-    non_finite,
-    read_columns,
-    recover,
-    resolve_root,
-)
+from ccrig_data.dataset import CONTEXT_FRAME_KEY, CONTEXT_PREFIX, Dataset, non_finite
 
 
-def dataset_summary(path_or_repo_id: str | Path) -> dict:
+def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
     """Episodes, frames, fps, features, tasks (episode counts), context statistics, disk size."""
-    root = resolve_root(path_or_repo_id)
-    recover(root)
-    info = check_version(root)
+    ds = Dataset.open(path_or_repo_id)
+    root, info = ds.root, ds.info
     task_counts: Counter[str] = Counter()
     for path in sorted((root / "meta" / "episodes").glob("*/*.parquet")):
         for tasks in pq.read_table(path, columns=["tasks"]).column("tasks").to_pylist():
@@ -34,7 +26,7 @@ def dataset_summary(path_or_repo_id: str | Path) -> dict:
     context_keys = [k for k in features if k.startswith(CONTEXT_PREFIX)]
     contexts = {}
     if context_keys and info["total_frames"] > 0:
-        columns = read_columns(root, context_keys + ["episode_index"])
+        columns = ds.columns(context_keys + ["episode_index"])
         _, first = np.unique(columns["episode_index"], return_index=True)
         for key in context_keys:
             per_episode = columns[key][first].reshape(len(first), -1)
@@ -46,7 +38,11 @@ def dataset_summary(path_or_repo_id: str | Path) -> dict:
                 "distinct_per_episode": int(len(np.unique(per_episode, axis=0))),
             }
     floats = [k for k, ft in info["features"].items() if ft["dtype"].startswith("float")]
-    bad = non_finite(root, read_columns(root, floats)) if floats and info["total_frames"] else {}
+    bad = non_finite(root, ds.columns(floats)) if floats and info["total_frames"] else {}
+    has_context_frames = CONTEXT_FRAME_KEY in features and info["total_frames"]
+    context_frames = (
+        int(ds.columns([CONTEXT_FRAME_KEY])[CONTEXT_FRAME_KEY].sum()) if has_context_frames else 0
+    )
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     return {
         "root": str(root),
@@ -54,6 +50,7 @@ def dataset_summary(path_or_repo_id: str | Path) -> dict:
         "robot_type": info.get("robot_type"),
         "episodes": info["total_episodes"],
         "frames": info["total_frames"],
+        "context_frames": context_frames,
         "fps": info["fps"],
         "features": features,
         "tasks": dict(task_counts),
@@ -68,7 +65,12 @@ def format_summary(summary: dict) -> str:
         f"dataset   {summary['root']} (LeRobot {summary['codebase_version']}, "
         f"robot_type={summary['robot_type']})",
         f"episodes  {summary['episodes']}",
-        f"frames    {summary['frames']}  at {summary['fps']} fps",
+        f"frames    {summary['frames']}  at {summary['fps']} fps"
+        + (
+            f" ({summary['context_frames']} of them context frames, s0 only)"
+            if summary["context_frames"]
+            else ""
+        ),
         f"disk      {summary['disk_bytes'] / 2**20:.2f} MiB",
         "features:",
     ]

@@ -28,12 +28,10 @@ import numpy as np
 from ccrig_data.collect import COLLECT_CONFIG, CollectConfig
 from ccrig_data.dataset import (
     EPISODE_RECORDS,
-    check_version,
+    Dataset,
     read_columns,
     read_episode_records,
-    recover,
     repo_id_for,
-    resolve_root,
 )
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import check_out_dir, read_json, replace_output, write_json, writer_lock
@@ -120,12 +118,10 @@ def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) ->
         raise CcrigError("ccrig merge needs at least two datasets to merge")
     out = Path(out)
     check_out_dir(out)
-    roots = [resolve_root(p) for p in inputs]
+    opened = [Dataset.open(p) for p in inputs]
+    roots, infos = [d.root for d in opened], [d.info for d in opened]
     if len({r.resolve() for r in roots}) != len(roots):
         raise CcrigError("cannot merge a dataset with itself: each input must be given once")
-    for root in roots:
-        recover(root)
-    infos = [check_version(root) for root in roots]
     configs = [_collect_config(root) for root in roots]
     _check_compatible(roots, infos, configs)
     order, whole = _shard_order(roots, infos, configs)

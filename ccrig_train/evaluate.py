@@ -301,12 +301,13 @@ def dataset_diagnostics(
     Held-out episodes are those the run set aside (`split.json`) when D is its training data,
     else all of D's episodes.
     """
-    from ccrig_data.dataset import episode_spans, resolve_root
+    from ccrig_data.dataset import Dataset, episode_spans
     from ccrig_train.latents import dataset_latents
 
-    root = resolve_root(dataset)
+    ds = Dataset.open(dataset)
+    root = ds.root
     vae_dir = Path(policy.vae_dir) if policy.vae_dir else None
-    latents = dataset_latents(root, policy.method, policy.observer.encoder, vae_dir)
+    latents = dataset_latents(ds, policy.method, policy.observer.encoder, vae_dir)
     split_path = Path(run_dir) / "split.json"
     heldout = None
     if split_path.is_file():

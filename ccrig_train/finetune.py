@@ -32,6 +32,7 @@ from ccrig_data.io import prepare_run_dir, read_json, save_config
 from ccrig_train.configs import FinetuneConfig
 
 if TYPE_CHECKING:
+    from ccrig_data.dataset import Dataset
     from ccrig_train.offline import OfflineRLConfig
 
 CURVE_CSV = "curve.csv"
@@ -152,7 +153,7 @@ def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from ccrig_data.dataset import resolve_root
+    from ccrig_data.dataset import Dataset, resolve_root
     from ccrig_data.io import writer_lock
     from ccrig_train.offline import OfflineRLConfig
 
@@ -163,25 +164,19 @@ def finetune(
     offline = OfflineRLConfig.from_dict(read_json(run / "config.json"))
     root = resolve_root(config.dataset)
     with writer_lock(root):  # one writer: a concurrent collect or finetune is refused
-        return _finetune(config, offline, root, resume, overwrite, progress)
+        return _finetune(config, offline, Dataset.open(root), resume, overwrite, progress)
 
 
 def _finetune(
     config: FinetuneConfig,
     offline: OfflineRLConfig,
-    root: Path,
+    ds: Dataset,
     resume: bool,
     overwrite: bool,
     progress: bool,
 ) -> Path:
-    from ccrig_data.dataset import (
-        POLICY_TASK,
-        DatasetAppender,
-        check_version,
-        image_size,
-        read_episode_records,
-        recover,
-    )
+    from ccrig_data.dataset import POLICY_TASK, DatasetAppender
+    from ccrig_data.envs import make_env
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
     from ccrig_train.latents import Observer, dataset_latents
@@ -189,17 +184,13 @@ def _finetune(
     from ccrig_train.offline import build_buffer
     from ccrig_train.td3 import TD3
 
-    recover(root)
-    info = check_version(root)
-    from ccrig_data.envs import make_env
-
-    env = make_env(config.env, image_size=image_size(info))
+    env = make_env(config.env, image_size=ds.image_size)
     try:
-        _check_features(env, info)
+        _check_features(env, ds.info)
         device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
-        inputs = (root, Path(config.run), *([Path(offline.vae)] if offline.vae else []))
+        inputs = (ds.root, Path(config.run), *([Path(offline.vae)] if offline.vae else []))
         out = prepare_run_dir(
             config.out, config, resume, overwrite, RESUMABLE, "finetune-run", inputs
         )
@@ -210,13 +201,13 @@ def _finetune(
 
             encoder = load_encoder(offline.vae, str(device))
         vae_dir = Path(offline.vae) if offline.vae else None
-        latents = dataset_latents(root, offline.method, encoder, vae_dir, progress=progress)
+        latents = dataset_latents(ds, offline.method, encoder, vae_dir, progress=progress)
         episodes = np.unique(latents.episode_index)
         buffer = build_buffer(
             latents, episodes, offline.method, offline.relabel, config.seed, device
         )
         run_id = str(out.resolve())
-        done = sum(r.get("finetune_run") == run_id for r in read_episode_records(root).values())
+        done = sum(r.get("finetune_run") == run_id for r in ds.records.values())
         has_checkpoint = resume and (out / "agent.json").is_file()
         agent, state = TD3.load(
             out if has_checkpoint else Path(config.run),
@@ -225,9 +216,9 @@ def _finetune(
         )
         env_steps = int(state.get("env_steps", 0)) if has_checkpoint else 0
         save_config(config, out)
-        write_policy_file(out, offline.method, offline.vae, image_size(info))
+        write_policy_file(out, offline.method, offline.vae, ds.image_size)
         policy = GoalReachingPolicy(
-            agent, Observer(offline.method, encoder), offline.vae, image_size(info)
+            agent, Observer(offline.method, encoder), offline.vae, ds.image_size
         )
         epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
         updates = config.updates_per_episode
@@ -297,7 +288,7 @@ def _finetune(
         )
         # commits only in save() (checkpoint order: dataset, then agent), so a kill -9 never leaves
         # the dataset with episodes the agent's checkpoint has not trained on: resume is exact
-        with DatasetAppender(root, flush_episodes=math.inf, flush_seconds=math.inf) as appender:
+        with DatasetAppender(ds.root, flush_episodes=math.inf, flush_seconds=math.inf) as appender:
             loop.fit(episode, save, evaluate)
         return out
     finally:

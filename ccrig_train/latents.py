@@ -20,18 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ccrig_data.dataset import (
-    ACTION_KEY,
-    CONTEXT_FRAME_KEY,
-    STATE_KEY,
-    check_finite,
-    check_version,
-    episode_spans,
-    read_columns,
-    read_episode_records,
-    recover,
-    resolve_root,
-)
+from ccrig_data.dataset import ACTION_KEY, CONTEXT_FRAME_KEY, STATE_KEY, Dataset, episode_spans
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import cache_dir as default_cache_dir
 from ccrig_data.io import read_json
@@ -98,21 +87,19 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     )
 
 
-def _cache_path(encoder: Any, root: Path, vae_dir: Path | None, cache_dir: Path | None) -> Path:
+def _cache_path(encoder: Any, ds: Dataset, vae_dir: Path | None, cache_dir: Path | None) -> Path:
     """cache_dir, else $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents."""
-    from ccrig_data.frames import dataset_fingerprint
-
     if cache_dir is None:
         if os.environ.get("CCRIG_CACHE") or vae_dir is None:
             cache_dir = default_cache_dir("latents")
         else:
             cache_dir = Path(vae_dir) / "latents"
-    return Path(cache_dir) / f"{encoder.fingerprint}-{dataset_fingerprint(root)}.npy"
+    return Path(cache_dir) / f"{encoder.fingerprint}-{ds.fingerprint}.npy"
 
 
 def encode_frames(
     encoder: Any,
-    root: Path,
+    dataset: Dataset | str | Path,
     vae_dir: Path | None = None,
     cache_dir: Path | None = None,
     progress: bool = False,
@@ -122,10 +109,11 @@ def encode_frames(
 
     from ccrig_data.frames import load_frames
 
-    path = _cache_path(encoder, root, vae_dir, cache_dir)
+    ds = Dataset.open(dataset)
+    path = _cache_path(encoder, ds, vae_dir, cache_dir)
     if path.is_file():
         return np.load(path)
-    frames = load_frames(root, image_size=encoder.image_size, progress=progress)
+    frames = load_frames(ds, image_size=encoder.image_size, progress=progress)
     out = np.empty((len(frames), encoder.latent_dim), np.float32)
     with tqdm(total=len(frames), desc="encoding", unit="frame", disable=not progress) as bar:
         for start in range(0, len(frames), ENCODE_BATCH):
@@ -141,14 +129,16 @@ def encode_frames(
     return out
 
 
-def _rollout_goals(root: Path, method: str, dim: int, fingerprint: str | None) -> dict:
+def _rollout_goals(
+    records: dict[int, dict], method: str, dim: int, fingerprint: str | None
+) -> dict:
     """Goals of on-policy episodes (meta/ccrig_episodes.jsonl) that live in this method's space.
 
     A latent goal is only meaningful for the encoder that produced it, so a record must name
     that encoder (`encoder`, its fingerprint); oracle runs use `goal_state`.
     """
     goals = {}
-    for episode, record in read_episode_records(root).items():
+    for episode, record in records.items():
         if method == "oracle":
             goal = record.get("goal_state")
         elif record.get("encoder") == fingerprint:
@@ -161,7 +151,7 @@ def _rollout_goals(root: Path, method: str, dim: int, fingerprint: str | None) -
 
 
 def dataset_latents(
-    dataset: str | Path,
+    dataset: Dataset | str | Path,
     method: str,
     encoder: Any | None = None,
     vae_dir: Path | None = None,
@@ -170,29 +160,26 @@ def dataset_latents(
 ) -> DatasetLatents:
     """Map a dataset into the method's observation space (see the module docstring)."""
     check_method(method, encoder)
-    root = resolve_root(dataset)
-    recover(root)
-    info = check_version(root)
-    features = info["features"]
+    ds = Dataset.open(dataset)
+    features = ds.features
     if ACTION_KEY not in features:
-        raise CcrigError(f"{root} has no {ACTION_KEY!r} feature; offline RL needs the actions")
+        raise CcrigError(f"{ds} has no {ACTION_KEY!r} feature; offline RL needs the actions")
     columns = ["episode_index", "frame_index", ACTION_KEY]
     if method == "oracle":
         if STATE_KEY not in features:
             raise CcrigError(
-                f"--method oracle needs {STATE_KEY!r} in the dataset; {root} has none "
+                f"--method oracle needs {STATE_KEY!r} in the dataset; {ds} has none "
                 "(use --method ccrig or rig with a VAE)"
             )
         columns.append(STATE_KEY)
     if CONTEXT_FRAME_KEY in features:
         columns.append(CONTEXT_FRAME_KEY)
-    cols = read_columns(root, columns)
-    check_finite(root, cols)
+    cols = ds.checked_columns(columns)
     if method == "oracle":
         obs = cols[STATE_KEY].astype(np.float32).reshape(len(cols[ACTION_KEY]), -1)
         context_dim, fingerprint = 0, None
     else:
-        obs = encode_frames(encoder, root, vae_dir, cache_dir, progress)
+        obs = encode_frames(encoder, ds, vae_dir, cache_dir, progress)
         context_dim, fingerprint = encoder.context_dim, encoder.fingerprint
     episode = cols["episode_index"].astype(np.int64).reshape(-1)
     frame = cols["frame_index"].astype(np.int64).reshape(-1)
@@ -201,17 +188,16 @@ def dataset_latents(
         order = order[~cols[CONTEXT_FRAME_KEY].reshape(-1)[order].astype(bool)]
     action = cols[ACTION_KEY].astype(np.float32).reshape(len(episode), -1)
     obs, episode = np.ascontiguousarray(obs[order]), episode[order]
-    records = read_episode_records(root)
     if fingerprint is not None:
-        _use_recorded_latents(obs, episode, records, fingerprint)
+        _use_recorded_latents(obs, episode, ds.records, fingerprint)
     return DatasetLatents(
         obs=obs,
         action=np.ascontiguousarray(action[order]),
         episode_index=episode,
         frame_index=frame[order],
         context_dim=context_dim,
-        rollout_goals=_rollout_goals(root, method, obs.shape[1], fingerprint),
-        online=set(records),
+        rollout_goals=_rollout_goals(ds.records, method, obs.shape[1], fingerprint),
+        online=set(ds.records),
     )
 
 

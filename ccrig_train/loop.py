@@ -59,23 +59,32 @@ class TrainingLoop:
         desc: str,
         progress: bool,
         x_axis: Callable[[], int] | None = None,
+        writes: bool = True,
     ) -> None:
-        """`x_axis` gives the TensorBoard step (default: the loop's step; finetune: env steps)."""
+        """`x_axis` gives the TensorBoard step (default: the loop's step; finetune: env steps).
+        `writes=False` (every process of a group but rank 0) steps and checks, and writes
+        nothing: no TensorBoard, progress bar, evaluation or checkpoint."""
         from torch.utils.tensorboard import SummaryWriter
 
         self.total, self.start, self.cadence, self.unit = total, start, cadence, unit
         self.step = start
         self._x = x_axis
-        self.tb = SummaryWriter(str(Path(out) / "tb"), purge_step=self.x() + 1 if start else None)
-        if not start:
+        self.writes = writes
+        self.tb = None
+        if writes:
+            purge = self.x() + 1 if start else None
+            self.tb = SummaryWriter(str(Path(out) / "tb"), purge_step=purge)
+        if writes and not start:
             text = json.dumps(_as_dict(config), indent=2, default=str)
             self.tb.add_text("config", f"```\n{text}\n```", 0)
-        self.progress, self.desc = progress, desc
+        self.progress, self.desc = progress and writes, desc
 
     def x(self) -> int:
         return self._x() if self._x is not None else self.step
 
     def log(self, prefix: str, scalars: Mapping[str, float]) -> None:
+        if self.tb is None:
+            return
         for key, value in scalars.items():
             self.tb.add_scalar(f"{prefix}/{key}", value, self.x())
 
@@ -89,6 +98,8 @@ class TrainingLoop:
         from tqdm import tqdm
 
         c = self.cadence
+        if not self.writes:
+            save, evaluate = (lambda _: None), None
         sums: dict[str, Any] = {}
         counts: dict[str, int] = {}
         saved = self.start
@@ -137,7 +148,8 @@ class TrainingLoop:
             raise
         finally:
             bar.close()
-            self.tb.close()
+            if self.tb is not None:
+                self.tb.close()
 
 
 def _as_dict(config: Any) -> Any:

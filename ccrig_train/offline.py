@@ -80,7 +80,7 @@ def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Train (or resume) an offline-rl run; returns RL_DIR."""
-    from ccrig_data.dataset import check_version, image_size, resolve_root
+    from ccrig_data.dataset import Dataset
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
@@ -89,7 +89,7 @@ def train_offline(
     config.validate()
     if config.vae is not None:  # absolute, so finetune and eval find it from any directory
         config = dataclasses.replace(config, vae=str(Path(config.vae).resolve()))
-    root = resolve_root(config.dataset)
+    ds = Dataset.open(config.dataset)  # before the run dir: a bad dataset writes nothing
     device = resolve_device(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -99,12 +99,12 @@ def train_offline(
 
         encoder = load_encoder(config.vae, str(device))
     check_method(config.method, encoder)
-    inputs = (root, *([Path(config.vae)] if config.vae else []))
+    inputs = (ds.root, *([Path(config.vae)] if config.vae else []))
     out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
     seed_everything(config.seed)
 
     latents = dataset_latents(
-        root,
+        ds,
         config.method,
         encoder,
         Path(config.vae) if config.vae else None,
@@ -115,7 +115,7 @@ def train_offline(
     if config.eval_env is not None:  # the env's box, else the dataset's stats
         low, high = _env_action_bounds(config.eval_env, action_dim)
     else:
-        low, high = action_bounds(root, action_dim)
+        low, high = action_bounds(ds.root, action_dim)
     train_eps, heldout_eps = split_episodes(latents.episode_index, config.holdout, config.seed)
     if config.holdout == 0.0:
         train_eps, heldout_eps = np.unique(latents.episode_index), np.zeros(0, np.int64)
@@ -140,12 +140,12 @@ def train_offline(
     write_json(
         out / "split.json",
         {
-            "dataset": str(root.resolve()),
+            "dataset": str(ds.root.resolve()),
             "train_episodes": train_eps.tolist(),
             "heldout_episodes": heldout_eps.tolist(),
         },
     )
-    size = image_size(check_version(root))
+    size = ds.image_size
     write_policy_file(out, config.method, config.vae, size)
 
     policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae, size)

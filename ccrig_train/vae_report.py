@@ -18,11 +18,15 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
 from ccrig_data.io import write_json
+
+if TYPE_CHECKING:
+    from ccrig_data.dataset import Dataset
 
 SATURATION = 0.2
 MIN_OBJECT_PIXELS = 4
@@ -53,14 +57,14 @@ def ridge_r2(*args: np.ndarray, lam: float = 1e-3) -> float:
     return float(np.nanmean(r2)) if np.isfinite(r2).any() else float("nan")
 
 
-def _targets(root: Path, features: dict) -> dict[str, np.ndarray]:
-    from ccrig_data.dataset import CONTEXT_PREFIX, STATE_KEY, read_columns
+def _targets(ds: Dataset) -> dict[str, np.ndarray]:
+    from ccrig_data.dataset import CONTEXT_PREFIX, STATE_KEY
 
-    names = [k for k in features if k.startswith(CONTEXT_PREFIX)]
-    names += [STATE_KEY] if STATE_KEY in features else []
+    names = [k for k in ds.features if k.startswith(CONTEXT_PREFIX)]
+    names += [STATE_KEY] if STATE_KEY in ds.features else []
     if not names:
         return {}
-    cols = read_columns(root, names)
+    cols = ds.columns(names)
     out = {}
     for name, values in cols.items():
         values = values.astype(np.float64).reshape(len(values), -1)
@@ -109,14 +113,14 @@ def vae_report(
     run_dir: str | Path, dataset: str | Path, device: str = "auto", seed: int = 0
 ) -> dict:
     """Compute the report, write RUN_DIR/report.json and return it."""
-    from ccrig_data.dataset import STATE_KEY, check_version, resolve_root
+    from ccrig_data.dataset import STATE_KEY, Dataset
     from ccrig_data.frames import load_frames, split_episodes
     from ccrig_train.encoder import load_encoder
 
     run_dir = Path(run_dir)
     encoder = load_encoder(run_dir, device)
-    root = resolve_root(dataset)
-    frames = load_frames(root, encoder.config.image_key, encoder.image_size)
+    ds = Dataset.open(dataset)
+    frames = load_frames(ds, encoder.config.image_key, encoder.image_size)
     parts, mse, mse0 = [], [], []
     model = encoder.model
     for i in range(0, len(frames), CHUNK):
@@ -135,7 +139,7 @@ def vae_report(
     train, test = np.isin(frames.episode_index, train_eps), np.isin(frames.episode_index, test_eps)
     report: dict = {
         "run": str(run_dir),
-        "dataset": str(root),
+        "dataset": str(ds),
         "kind": encoder.kind,
         "frames": len(frames),
         "probe_episodes": {"train": int(len(train_eps)), "test": int(len(test_eps))},
@@ -149,8 +153,8 @@ def vae_report(
         if encoder.kind == "ccvae"
         else {"z": latents}
     )
-    features = check_version(root)["features"]
-    targets = _targets(root, features)
+    features = ds.features
+    targets = _targets(ds)
     if targets and len(test_eps):
         report["probes"] = {
             name: {s: ridge_r2(x[train], y[train], x[test], y[test]) for s, x in sources.items()}

@@ -40,6 +40,7 @@ from ccrig_data.io import (
     write_atomic,
 )
 from ccrig_train.configs import VAETrainConfig
+from ccrig_train.distributed import ProcessGroup
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.models import build_model
 
@@ -53,11 +54,8 @@ ENV_DEFAULTS = {
 FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
 
 
-def resolve_defaults(config: VAETrainConfig, root: Path) -> VAETrainConfig:
-    """Fill the None fields from the dataset's env and the run length."""
-    from ccrig_data.dataset import check_version
-
-    robot = check_version(root).get("robot_type")
+def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfig:
+    """Fill the None fields from the dataset's robot type (its env) and the run length."""
     env = ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
     vae = config.model == "vae"
     z_dim = config.z_dim if config.z_dim is not None else env["vae_z_dim" if vae else "z_dim"]
@@ -150,9 +148,13 @@ def sample_batch(
     batch_size: int,
     device: torch.device,
     kind: str,
+    group: ProcessGroup | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor]:
-    """(s_t, s0) for `batch_size` random rows: one fancy-index gather each from the memmap."""
+    """(s_t, s0) for `batch_size` random rows: one fancy-index gather each from the memmap.
+    In a process group every process draws the same rows and keeps its own slice of them."""
     picked = rows[rng.integers(0, len(rows), batch_size)]
+    if group is not None:
+        picked = group.part(picked)
     s_t = to_tensor(frames.images[picked], device)
     if kind != "ccvae":
         return s_t, s_t  # the VAE ignores s0: skip the second gather
@@ -288,30 +290,41 @@ def train_vae(
     config: VAETrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = False
 ) -> Path:
     """Train and return the run directory (config.json, checkpoints/, tb/, figures/)."""
-    from ccrig_data.dataset import resolve_root
-    from ccrig_data.frames import dataset_fingerprint, load_frames, pair_rows, split_episodes
+    from ccrig_data.dataset import Dataset
+    from ccrig_data.frames import load_frames, pair_rows, split_episodes
     from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
-    from ccrig_train.device import resolve_device, seed_everything
+    from ccrig_train.device import seed_everything
+    from ccrig_train.distributed import process_group
 
+    group, device = process_group(config.device)  # one process, or one of a launcher's
     run_dir = Path(config.out)
-    root = resolve_root(config.dataset)  # fail on a bad dataset before touching the run dir
-    resuming = _prepare_run_dir(run_dir, resume, overwrite, root)
+    ds = Dataset.open(config.dataset)  # fail on a bad dataset before touching the run dir
+    resuming = group.share(
+        _prepare_run_dir(run_dir, resume, overwrite, ds.root) if group.main else None
+    )
     if resuming:  # the saved run decides everything but its length and where it runs
         saved = load_config(VAETrainConfig, run_dir / "config.json")
         config = dataclasses.replace(
             saved, steps=config.steps, device=config.device, out=config.out
         )
     else:
-        config = resolve_defaults(config, root)
+        config = resolve_defaults(config, ds.info.get("robot_type"))
     validate(config)
-    device = resolve_device(config.device)
+    if config.batch_size % group.world:
+        raise CcrigError(
+            f"--batch-size {config.batch_size} must split evenly over {group.world} processes"
+        )
+    if not group.main:
+        group.barrier()  # rank 0 decodes the frame cache first; the others then read it
     frames = load_frames(
-        root,
+        ds,
         config.image_key,
         config.image_size,
         Path(config.cache_dir) if config.cache_dir else None,
         progress=progress,
     )
+    if group.main:
+        group.barrier()
     config = dataclasses.replace(config, image_key=frames.image_key)
 
     seed_everything(config.seed)
@@ -324,11 +337,10 @@ def train_vae(
     if len(short):
         warnings.warn(f"skipping {len(short)} episodes with fewer than 2 frames", stacklevel=2)
     if len(train_rows) == 0:
-        raise CcrigError(
-            f"{root}: no training episode has 2 or more frames; a pair needs s0 and s_t"
-        )
+        raise CcrigError(f"{ds}: no training episode has 2 or more frames; a pair needs s0 and s_t")
     check_batch_size(config.batch_size, len(train_rows), "training frames")
-    save_config(config, run_dir)
+    if group.main:
+        save_config(config, run_dir)
     val_rows = pair_rows(frames, val_eps)
     val_rows = np.sort(np.random.default_rng(config.seed).permutation(val_rows)[: config.val_pairs])
     evaluator = Evaluator(model, frames, val_rows, config, device) if len(val_rows) else None
@@ -339,7 +351,7 @@ def train_vae(
         b, c, s, h = config.color_jitter
         jitter = v2.ColorJitter(brightness=b, contrast=c, saturation=s, hue=h)
 
-    fingerprint = dataset_fingerprint(root)
+    fingerprint = ds.fingerprint
     start = 0
     if resuming and latest_step(run_dir) is not None:
         state = load_checkpoint(run_dir, {"model": model}, {"opt": opt}, rng, device=device)
@@ -357,28 +369,34 @@ def train_vae(
             extra["cuda_rng"] = torch.cuda.get_rng_state().tolist()
         save_checkpoint(run_dir, step, {"model": model}, {"opt": opt}, extra=extra, rng=rng)
 
+    if group.rank:  # the other processes' noise and dropout must differ from rank 0's
+        torch.manual_seed(hash((config.seed, group.rank, start)) % 2**63)
+    train_model, train_opt = group.prepare(model, opt)
     threads = torch.get_num_threads()
     if config.threads > 0:  # on a busy CPU, 1 thread can be several times faster than 2
         torch.set_num_threads(config.threads)
     model.train()
 
     def step(done: int) -> dict[str, torch.Tensor | float]:
-        s_t, s0 = sample_batch(frames, train_rows, rng, config.batch_size, device, model.kind)
+        s_t, s0 = sample_batch(
+            frames, train_rows, rng, config.batch_size, device, model.kind, group
+        )
         if jitter is not None:
             s_t, s0 = jitter_pairs(jitter, s_t, s0)
         beta = beta_at(config, done - 1)
-        terms = vae_loss(model(s_t, s0), s_t, s0, beta, config.context_weight)
-        if not torch.isfinite(terms["loss"]):
+        terms = vae_loss(train_model(s_t, s0), s_t, s0, beta, config.context_weight)
+        train_opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()  # DDP all-reduces the gradients here
+        terms = group.mean({k: v.detach() for k, v in terms.items()})
+        if not torch.isfinite(terms["loss"]):  # the same verdict in every process
             kept = latest_step(run_dir)
             raise CcrigError(
                 f"loss became {terms['loss'].item()} at step {done - 1}; "
                 f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
                 "lower --lr or --beta-end and --resume or --overwrite"
             )
-        opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()
-        opt.step()
-        return {**{k: v.detach() for k, v in terms.items()}, "beta": beta}
+        train_opt.step()
+        return {**terms, "beta": beta}
 
     loop = TrainingLoop(
         run_dir,
@@ -389,6 +407,7 @@ def train_vae(
         unit="step",
         desc=config.model,
         progress=progress,
+        writes=group.main,
     )
     try:
         loop.fit(

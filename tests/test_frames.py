@@ -11,9 +11,9 @@ from conftest import collect_small
 
 from ccrig_data import frames as frames_mod
 from ccrig_data.collect import CollectConfig, collect
+from ccrig_data.dataset import dataset_fingerprint
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import (
-    dataset_fingerprint,
     load_frames,
     pair_rows,
     pick_image_key,

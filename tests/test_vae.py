@@ -262,3 +262,39 @@ def test_ctrl_c_before_the_first_checkpoint_keeps_the_progress(pusher, tmp_path,
     monkeypatch.setattr(vae_train, "vae_loss", real)
     train_vae(config, resume=True)
     assert latest_step(tmp_path / "run") == 20
+
+
+def test_two_processes_train_one_run_with_ddp(pusher, tmp_path):
+    """`torchrun --nproc-per-node 2 -m cli.main train-vae ...` (gloo on CPU, through
+    Accelerate): the run trains and resumes, its checkpoint loads, and only rank 0 writes."""
+    import os
+    import subprocess
+    import sys
+
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    out = tmp_path / "ddp"
+
+    def launch(steps: int, *extra: str) -> None:
+        cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc-per-node", "2",
+               "--master-port", "29517", "-m", "cli.main", "train-vae", "--dataset", str(pusher),
+               "--out", str(out), "--steps", str(steps), "--batch-size", "32", "--device", "cpu",
+               "--log-every", "10", "--save-every", "40", "--eval-every", "40", "--quiet",
+               "--cache-dir", str(tmp_path / "cache"), *extra]  # fmt: skip
+        env = {**os.environ, "OMP_NUM_THREADS": "1"}
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=600, env=env)
+        assert done.returncode == 0, done.stderr[-3000:]
+
+    launch(80)
+    events = sorted((out / "tb").glob("events.*"))
+    assert len(events) == 1  # rank 1 wrote no TensorBoard file of its own
+    acc = EventAccumulator(str(events[0]))
+    acc.Reload()
+    loss = [e.value for e in acc.Scalars("train/loss")]
+    assert len(loss) == 8 and loss[-1] < 0.8 * loss[0]
+    assert latest_step(out) == 80
+    launch(120, "--resume")
+    assert latest_step(out) == 120
+    encoder = load_encoder(out, device="cpu")
+    images = np.zeros((2, 48, 48, 3), np.uint8)
+    assert encoder.encode(images, images).shape == (2, encoder.latent_dim)
