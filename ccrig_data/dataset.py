@@ -36,6 +36,7 @@ logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
 import lerobot.datasets.compute_stats as _lerobot_stats  # noqa: E402
 import lerobot.datasets.dataset_writer as _lerobot_writer  # noqa: E402
+import lerobot.datasets.io_utils as _lerobot_io  # noqa: E402
 from datasets.table import embed_table_storage  # noqa: E402
 from lerobot.datasets.lerobot_dataset import LeRobotDataset  # noqa: E402
 
@@ -67,6 +68,21 @@ def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
     fmt = dataset.format
     dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=1000)
     return dataset.with_format(**fmt)
+
+
+def _to_parquet_with_hf_images_arrow(
+    df: Any, path: Path, features: datasets.Features | None = None
+) -> None:
+    """lerobot's `to_parquet_with_hf_images` for aggregation, built in arrow: the same table and
+    features (its frames already hold their PNG bytes), without `datasets` encoding each row in
+    Python, which merged ~300 frames/s. One row group per episode, as lerobot writes."""
+    import pyarrow as pa
+
+    schema = features.arrow_schema if features is not None else None
+    table = pa.Table.from_pandas(df, schema=schema, preserve_index=False)
+    if schema is not None:
+        table = table.replace_schema_metadata(schema.metadata)
+    _lerobot_io.write_table_one_row_group_per_episode(table, path)
 
 
 _lerobot_stats_update = _lerobot_stats.RunningQuantileStats.update
@@ -118,7 +134,7 @@ _speedup_depth = 0
 
 @contextlib.contextmanager
 def lerobot_speedups() -> Iterator[bool]:
-    """Swap in the faster image embedding and image statistics while ccrig's writer runs.
+    """Swap in the faster image embedding and image statistics while ccrig writes or merges.
 
     Only inside this context (re-entrant) and only on the verified lerobot version, so no other
     caller of lerobot in the process ever sees them. Yields whether they are active.
@@ -129,10 +145,18 @@ def lerobot_speedups() -> Iterator[bool]:
     if version("lerobot") != SPEEDUPS_VERIFIED_FOR:
         yield False
         return
+    import lerobot.datasets.aggregate as aggregate
+
     stats = _lerobot_stats.RunningQuantileStats
-    saved = _lerobot_writer.embed_images, stats.update
-    if _speedup_depth == 0:
-        _lerobot_writer.embed_images = _embed_images_batched
+    saved = (
+        _lerobot_writer.embed_images,
+        _lerobot_io.embed_images,
+        aggregate.to_parquet_with_hf_images,
+        stats.update,
+    )
+    if _speedup_depth == 0:  # the writer's and aggregation's image embedding, image stats
+        _lerobot_writer.embed_images = _lerobot_io.embed_images = _embed_images_batched
+        aggregate.to_parquet_with_hf_images = _to_parquet_with_hf_images_arrow
         stats.update = _stats_update_by_pixel_value
     _speedup_depth += 1
     try:
@@ -140,7 +164,12 @@ def lerobot_speedups() -> Iterator[bool]:
     finally:
         _speedup_depth -= 1
         if _speedup_depth == 0:
-            _lerobot_writer.embed_images, stats.update = saved
+            (
+                _lerobot_writer.embed_images,
+                _lerobot_io.embed_images,
+                aggregate.to_parquet_with_hf_images,
+                stats.update,
+            ) = saved
 
 
 def dataset_features(env: Any) -> dict[str, dict]:

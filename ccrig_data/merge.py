@@ -29,6 +29,7 @@ from ccrig_data.collect import COLLECT_CONFIG, CollectConfig
 from ccrig_data.dataset import (
     EPISODE_RECORDS,
     Dataset,
+    lerobot_speedups,
     read_columns,
     read_episode_records,
     repo_id_for,
@@ -139,9 +140,14 @@ def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) ->
         staging = out.parent / f".{out.name}.ccrig-merge"
         shutil.rmtree(staging, ignore_errors=True)  # a merge killed earlier
         try:
-            aggregate_datasets(
-                [repo_id_for(r) for r in roots], repo_id_for(out), roots=roots, aggr_root=staging
-            )
+            with lerobot_speedups():  # lerobot re-embeds every image row by row otherwise
+                aggregate_datasets(
+                    [repo_id_for(r) for r in roots],
+                    repo_id_for(out),
+                    roots=roots,
+                    aggr_root=staging,
+                    concatenate_data=False,  # appending re-reads the growing file: quadratic
+                )
             _write_metadata(staging, out, roots, infos, configs, whole)
             _fix_index_stats(staging)
             staging.replace(out)

@@ -373,20 +373,25 @@ def test_old_lerobot_versions_are_refused_with_conversion_advice(tmp_path, nav2d
 
 def test_lerobot_speedups_apply_only_inside_ccrigs_writer():
     """Outside ccrig's writer, every caller of lerobot in the process runs lerobot's own code."""
+    import lerobot.datasets.aggregate as aggregate
     import lerobot.datasets.compute_stats as cs
     import lerobot.datasets.dataset_writer as writer
     import lerobot.datasets.io_utils as io_utils
 
     from ccrig_data import dataset as ds_mod
 
-    assert writer.embed_images is io_utils.embed_images
+    lerobots = io_utils.embed_images
+    assert writer.embed_images is lerobots and lerobots is not ds_mod._embed_images_batched
     assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
     with ds_mod.lerobot_speedups() as active, ds_mod.lerobot_speedups():
         assert active  # the verified lerobot version is what pyproject pins
         assert writer.embed_images is ds_mod._embed_images_batched
+        assert io_utils.embed_images is ds_mod._embed_images_batched  # aggregation (merge)
+        assert aggregate.to_parquet_with_hf_images is ds_mod._to_parquet_with_hf_images_arrow
         assert cs.RunningQuantileStats.update is ds_mod._stats_update_by_pixel_value
-    assert writer.embed_images is io_utils.embed_images
+    assert writer.embed_images is lerobots and io_utils.embed_images is lerobots
     assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
+    assert aggregate.to_parquet_with_hf_images is io_utils.to_parquet_with_hf_images
 
 
 def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):

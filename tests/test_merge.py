@@ -158,3 +158,28 @@ def test_collect_from_a_goal_env_defined_outside_ccrig(tmp_path):
     assert broken.returncode == 2 and broken.stderr.count("\n") == 1
     assert "set_goal, render_goal" in broken.stderr and "protocol.py" in broken.stderr
     assert not (tmp_path / "broken").exists()
+
+
+def test_the_fast_merge_writes_what_lerobots_own_aggregation_writes(tmp_path):
+    """merge's scoped arrow writer against lerobot's `aggregate_datasets` run unpatched."""
+    import pyarrow.parquet as pq
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    from ccrig_data.dataset import repo_id_for
+
+    a = collect_small(tmp_path / "a", "pusher", 3, 5)
+    b = collect_small(tmp_path / "b", "pusher", 2, 5, seed=1)
+    ours = merge(tmp_path / "ours", [a, b])
+    theirs = tmp_path / "theirs"
+    ids = [repo_id_for(a), repo_id_for(b)]
+    aggregate_datasets(ids, "local/theirs", roots=[a, b], aggr_root=theirs, concatenate_data=False)
+    files = sorted(p.relative_to(theirs) for p in (theirs / "data").rglob("*.parquet"))
+    assert files == sorted(p.relative_to(ours) for p in (ours / "data").rglob("*.parquet"))
+    for rel in files:
+        mine, lerobots = pq.ParquetFile(ours / rel), pq.ParquetFile(theirs / rel)
+        assert mine.read().equals(lerobots.read())
+        assert mine.metadata.num_row_groups == lerobots.metadata.num_row_groups  # per episode
+        info = [
+            json.loads(f.schema_arrow.metadata[b"huggingface"])["info"] for f in (mine, lerobots)
+        ]
+        assert info[0] == info[1]
