@@ -218,17 +218,20 @@ def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig
     from ccrig_train.evaluate import EvalConfig, evaluate
 
     path = run / f"eval_{env}.json"
-    if not path.is_file():
-        evaluate(
-            EvalConfig(
-                run=str(run),
-                env=env,
-                episodes=scale.eval_episodes,
-                seed=1000 + seed,
-                device=cfg.device,
-            )
-        )
+    config = EvalConfig(
+        run=str(run), env=env, episodes=scale.eval_episodes, seed=1000 + seed, device=cfg.device
+    )
+    if not _same_eval(path, config):  # a missing file, or one a `ccrig eval` by hand overwrote
+        evaluate(config)
     return read_json(path)
+
+
+def _same_eval(path: Path, config: Any) -> bool:
+    """Whether `path` holds an evaluation made with `config`'s episodes, seed and env."""
+    if not path.is_file():
+        return False
+    stored = read_json(path).get("config", {})
+    return all(stored.get(k) == getattr(config, k) for k in ("env", "episodes", "seed"))
 
 
 def _finetune(

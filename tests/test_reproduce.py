@@ -82,3 +82,16 @@ def test_killing_reproduce_stops_its_worker_processes():
     for pid in alive:  # leave no sleeper behind when this fails
         os.kill(pid, signal.SIGKILL)
     assert not alive, f"worker processes {alive} outlived their reproduce"
+
+
+def test_an_evaluation_overwritten_by_hand_is_not_reused(tmp_path):
+    from ccrig_train.evaluate import EvalConfig
+    from ccrig_train.reproduce import _same_eval
+
+    config = EvalConfig(run=str(tmp_path), env="pusher", episodes=50, seed=1000)
+    path = tmp_path / "eval_pusher.json"
+    assert not _same_eval(path, config)
+    path.write_text(json.dumps({"config": {"env": "pusher", "episodes": 2, "seed": 1000}}))
+    assert not _same_eval(path, config)  # a quick 2-episode `ccrig eval` replaced it
+    path.write_text(json.dumps({"config": {"env": "pusher", "episodes": 50, "seed": 1000}}))
+    assert _same_eval(path, config)
