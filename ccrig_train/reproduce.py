@@ -47,6 +47,7 @@ class Scale:
     curve_points: int = 4  # evaluations during offline-rl
     finetune_episodes: int = 0
     finetune_evals: int = 2  # evaluations during finetune, besides the one at its start
+    curve_episodes: int | None = None  # episodes of each evaluation during training (eval / 2)
     hidden: tuple[int, ...] = (400, 300)
     vae_batch: int = 128
     relabel: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout / prior / future goals
@@ -75,8 +76,19 @@ SCALES: dict[str, dict[str, Scale]] = {
         "nav2d": Scale(
             1000, 20, 7500, 10_000, 50, (0, 1, 2), 2, finetune_episodes=1000, finetune_evals=10
         ),
+        # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
+        # (per-episode std 0.033); docs/reproduction.md, section 5
         "pusher": Scale(
-            1000, 50, 7500, 10_000, 50, (0, 1, 2), 2, finetune_episodes=600, finetune_evals=12
+            1000,
+            50,
+            7500,
+            10_000,
+            200,
+            (0, 1, 2),
+            2,
+            finetune_episodes=600,
+            finetune_evals=12,
+            curve_episodes=25,
         ),
     },
     "paper": {
@@ -207,7 +219,7 @@ def _offline(
         save_every=max(scale.rl_steps // scale.curve_points, 1),
         eval_env=env,
         eval_every=max(scale.rl_steps // scale.curve_points, 1),
-        eval_episodes=max(scale.eval_episodes // 2, 5),
+        eval_episodes=scale.curve_episodes or max(scale.eval_episodes // 2, 5),
         threads=cfg.threads,
     )
     with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}"):
@@ -249,7 +261,7 @@ def _finetune(
         seed=seed,
         device=cfg.device,
         eval_every=max(scale.finetune_episodes // scale.finetune_evals, 1),
-        eval_episodes=max(scale.eval_episodes // 2, 5),
+        eval_episodes=scale.curve_episodes or max(scale.eval_episodes // 2, 5),
         threads=cfg.threads,
     )
     done = (
