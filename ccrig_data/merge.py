@@ -70,15 +70,14 @@ def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> No
                     f"cannot merge {root} with {first}: {key} {info.get(key)!r} vs "
                     f"{first_info.get(key)!r}"
                 )
-    collected = [c for c in configs if c is not None]
-    for root, config in zip(roots, configs, strict=True):
-        if config is None or not collected:
-            continue
-        mine, theirs = collected[0].identity(), config.identity()
+    collected = [(r, c) for r, c in zip(roots, configs, strict=True) if c is not None]
+    for root, config in collected[1:]:
+        (base, base_config) = collected[0]
+        mine, theirs = base_config.identity(), config.identity()
         diff = [k for k in ("env", "image_size") if mine[k] != theirs[k]]
         if diff:
             raise CcrigError(
-                f"cannot merge {root} with {first}: collected with another {diff[0]} "
+                f"cannot merge {root} with {base}: collected with another {diff[0]} "
                 f"({theirs[diff[0]]!r} vs {mine[diff[0]]!r})"
             )
 

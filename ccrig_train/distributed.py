@@ -45,10 +45,14 @@ class ProcessGroup:
         return self.accelerator.prepare(model, opt)
 
     def mean(self, scalars: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
-        """Each scalar averaged over the processes (the same values in every process)."""
+        """Each scalar averaged over the processes (the same values in every process), in one
+        all-reduce per call: this runs every step."""
         if self.accelerator is None:
             return dict(scalars)
-        return {k: self.accelerator.reduce(v.detach().clone(), "mean") for k, v in scalars.items()}
+        stacked = self.accelerator.reduce(
+            torch.stack([v.detach() for v in scalars.values()]), "mean"
+        )
+        return dict(zip(scalars, stacked.unbind(), strict=True))
 
     def share(self, value: Any) -> Any:
         """Rank 0's value, in every process."""
