@@ -415,7 +415,10 @@ def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
             min(jobs, len(calls)), signal.signal, (signal.SIGTERM, _interrupt)
         ) as pool:
             pending = [pool.apply_async(fn, args) for fn, *args in calls]
-            return [p.get() for p in pending]
+            results = [p.get() for p in pending]
+            pool.close()  # done: let the workers exit on their own (terminate is for errors)
+            pool.join()
+            return results
     finally:
         signal.signal(signal.SIGTERM, previous)
 

@@ -84,6 +84,19 @@ def test_killing_reproduce_stops_its_worker_processes():
     assert not alive, f"worker processes {alive} outlived their reproduce"
 
 
+def test_parallel_stages_that_finish_leave_no_traceback():
+    """Workers that finished must exit on their own: terminating them raised the SIGTERM
+    handler's KeyboardInterrupt in their atexit hooks (torch has slow ones), printing tracebacks after a clean run."""
+    import subprocess
+    import sys
+
+    code = "from ccrig_train.reproduce import _in_processes as run; "
+    code += "print(run(2, [(exec, 'import torch'), (exec, 'import torch')]))"
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0 and done.stdout.strip() == "[None, None]"
+    assert "Traceback" not in done.stderr, done.stderr
+
+
 def test_an_evaluation_overwritten_by_hand_is_not_reused(tmp_path):
     from ccrig_train.evaluate import EvalConfig
     from ccrig_train.reproduce import _same_eval
