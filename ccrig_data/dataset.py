@@ -627,8 +627,9 @@ class DatasetAppender:
             index = self._writer.meta.total_episodes
             with open(self.staging / EPISODE_RECORDS, "a") as f:
                 f.write(json.dumps({"episode_index": index, **record}) + "\n")
-        if CONTEXT_FRAME_KEY not in self._writer.meta.features:  # a dataset from before it
-            frames = {k: v for k, v in frames.items() if k != CONTEXT_FRAME_KEY}
+        if CONTEXT_FRAME_KEY in frames and CONTEXT_FRAME_KEY not in self._writer.meta.features:
+            keep = ~frames[CONTEXT_FRAME_KEY].reshape(-1)  # a dataset from before the column:
+            frames = {k: v[keep] for k, v in frames.items() if k != CONTEXT_FRAME_KEY}  # drop s0
         length = len(next(iter(frames.values())))
         try:
             with lerobot_speedups(), _image_writer_errors_raised_later():

@@ -149,8 +149,8 @@ def rollout(
     same colour, walls, start and goal as the policy. `still` never moves: on the pusher it is
     what the task's start already scores (the policy must push to beat it).
     """
-    obs, _ = env.reset(seed=seed)
-    observer.reset(obs["image"])
+    obs, reset_info = env.reset(seed=seed)
+    observer.reset(reset_info.get("reset_observation", obs)["image"])
     goal_state = env.sample_goal()
     env.set_goal(goal_state)
     if goal_image is None:

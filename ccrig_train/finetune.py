@@ -91,7 +91,8 @@ def explore_episode(
     env_seed, noise_seed = seed_sequence.generate_state(2)
     rng = np.random.default_rng(noise_seed)
     obs, info = env.reset(seed=int(env_seed))
-    policy.observer.reset(obs["image"])
+    reset_obs = info.get("reset_observation")  # the episode's s0, stored as its context frame
+    policy.observer.reset((obs if reset_obs is None else reset_obs)["image"])
     latent = policy.observer.observe(obs["image"], obs["state"])
     goal, goal_state = _imagined_goal(method, latent, context_dim, env, rng)
     if goal_state is not None:
@@ -110,7 +111,7 @@ def explore_episode(
         latents.append(latent)
     n = len(actions)  # the final observation has no action: it is not a dataset frame
     return {
-        "frames": episode_frames(observations, actions, info["context"]),
+        "frames": episode_frames(observations, actions, info["context"], reset_obs),
         "obs": np.stack(latents[:n]),
         "action": np.stack(actions),
         "goal": goal,

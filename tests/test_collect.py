@@ -38,13 +38,13 @@ def test_dataset_opens_in_lerobot_with_the_frames_written(nav2d_dataset):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
     ds = LeRobotDataset("local/nav2d", root=nav2d_dataset)
-    assert ds.num_episodes == 24 and ds.num_frames == 240 and ds.fps == 10
+    assert ds.num_episodes == 24 and ds.num_frames == 24 * (1 + 10) and ds.fps == 10  # s0 + 10
     assert ds.meta.robot_type == "ccrig_point_robot"
     assert set(ds.meta.tasks.index) == {"random interaction"}
     env = make_env("nav2d", horizon=10)
     expected = rollout_random_episode(env, 3, CollectConfig(env="nav2d", horizon=10, seed=0))
-    for t in (0, 9):
-        item = ds[3 * 10 + t]
+    for t in (0, 1, 10):  # s0, the first and the last trajectory frame
+        item = ds[3 * 11 + t]
         assert int(item["episode_index"]) == 3 and int(item["frame_index"]) == t
         image = (item["observation.image"].permute(1, 2, 0).numpy() * 255).round().astype(np.uint8)
         np.testing.assert_array_equal(image, expected["observation.image"][t])  # lossless
@@ -230,7 +230,7 @@ def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tm
     proc.wait()
     ds = LeRobotDataset("local/killed", root=root)  # lerobot itself opens it, no repair step
     committed = ds.num_episodes
-    assert committed >= 20 and committed % 10 == 0 and ds.num_frames == 10 * committed
+    assert committed >= 20 and committed % 10 == 0 and ds.num_frames == 11 * committed
     assert len(ds.hf_dataset) == ds.num_frames
     before = image_bytes(root)
     target = committed + 5
@@ -257,7 +257,7 @@ def test_interrupted_commit_is_rolled_forward(tmp_path, nav2d_dataset):
     first = journal["files"][0]
     os.replace(appender.staging / first, root / first)  # crash after moving one file
     ds = open_dataset(root)
-    assert ds.num_episodes == 5 and ds.num_frames == 50
+    assert ds.num_episodes == 5 and ds.num_frames == 5 * 11
     assert not (root / "meta/ccrig_commit.json").exists()
 
 
@@ -331,7 +331,7 @@ def test_existing_output_is_never_overwritten_without_asking(tmp_path, nav2d_dat
 
 def test_info_summarises_ours_and_plain_lerobot_datasets(tmp_path, nav2d_dataset):
     summary = dataset_summary(nav2d_dataset)
-    assert summary["episodes"] == 24 and summary["frames"] == 240 and summary["fps"] == 10
+    assert summary["episodes"] == 24 and summary["frames"] == 24 * 11 and summary["fps"] == 10
     assert summary["tasks"] == {"random interaction": 24}
     assert summary["features"]["observation.image"] == {"dtype": "image", "shape": [48, 48, 3]}
     assert summary["contexts"]["context.color"]["distinct_per_episode"] == 24

@@ -297,6 +297,32 @@ def test_nav_render_goal_draws_ball_at_goal():
     assert np.abs(pixel(obs["image"], goal) - color).max() > 2
 
 
+def test_nav_s0_shows_the_context_with_the_ball_at_the_centre_whatever_the_start():
+    """The episode's s0 (`reset_observation`) holds colour and walls only: the start is elsewhere."""
+    env = MultiColorNav2DEnv()
+    for seed in range(5):
+        obs, info = env.reset(seed=seed)
+        s0 = info["reset_observation"]
+        np.testing.assert_array_equal(s0["state"], [0.0, 0.0])
+        np.testing.assert_array_equal(s0["image"], env.render_goal(np.zeros(2)))
+        assert not np.array_equal(obs["image"], s0["image"])
+
+
+def test_evaluation_takes_s0_from_the_reset_observation():
+    from ccrig_train.evaluate import rollout
+    from ccrig_train.latents import Observer
+
+    class RecordingObserver(Observer):
+        def reset(self, context_image: np.ndarray) -> None:
+            self.s0 = np.array(context_image)
+            super().reset(context_image)
+
+    observer = RecordingObserver("oracle")
+    rollout("still", make_env("nav2d"), 7, 2, np.random.default_rng(0), observer)
+    _, info = make_env("nav2d").reset(seed=7)
+    np.testing.assert_array_equal(observer.s0, info["reset_observation"]["image"])
+
+
 @pytest.mark.parametrize("name", NAMES)
 def test_render_goal_does_not_perturb_the_rollout(name):
     """A rollout with render_goal calls in between equals one without (physics state intact)."""

@@ -15,7 +15,13 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import collect_small, train_tiny_ccvae
 
-from ccrig_data.dataset import POLICY_TASK, RANDOM_TASK, open_dataset, read_episode_records
+from ccrig_data.dataset import (
+    POLICY_TASK,
+    RANDOM_TASK,
+    open_dataset,
+    read_columns,
+    read_episode_records,
+)
 from ccrig_train.finetune import FinetuneConfig, finetune
 from ccrig_train.latents import dataset_latents
 from ccrig_train.offline import OfflineRLConfig, train_offline
@@ -92,8 +98,15 @@ def test_rollouts_are_appended_and_earlier_episodes_never_change(offline_run, tm
         progress=False,
     )
     ds = open_dataset(data)  # lerobot opens the grown dataset
-    assert ds.num_episodes == 34 and ds.num_frames == 300 + 4 * 20  # nav2d horizon 20
+    assert ds.num_episodes == 34 and ds.num_frames == 30 * 11 + 4 * 21  # s0, then horizon 20
     assert frame_rows(data)[: len(before)] == before
+    cols = read_columns(
+        data, ["episode_index", "frame_index", "context_frame", "observation.state"]
+    )
+    new = cols["episode_index"].reshape(-1) >= 30  # each rollout starts from its s0, as collect's
+    s0 = cols["context_frame"].reshape(-1)[new]
+    np.testing.assert_array_equal(s0, cols["frame_index"].reshape(-1)[new] == 0)
+    np.testing.assert_array_equal(cols["observation.state"][new][s0], np.zeros((4, 2)))
     tasks = [ds.meta.episodes[i]["tasks"] for i in range(34)]
     assert tasks[:30] == [[RANDOM_TASK]] * 30 and tasks[30:] == [[POLICY_TASK]] * 4
     records = read_episode_records(data)

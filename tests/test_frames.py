@@ -54,7 +54,7 @@ def test_images_match_lerobot_and_pairs_index(nav2d, tmp_path):
     from ccrig_data.dataset import open_dataset
 
     f = load_frames(nav2d, cache_dir=tmp_path)
-    assert f.images.shape == (120, 48, 48, 3) and f.images.dtype == np.uint8
+    assert f.images.shape == (12 * 11, 48, 48, 3) and f.images.dtype == np.uint8
     assert isinstance(f.images, np.memmap)
     ds = open_dataset(nav2d)
     for i in range(len(ds)):  # every frame, across both data files
@@ -71,7 +71,7 @@ def test_parallel_tasks_place_every_row(nav2d, tmp_path, monkeypatch):
     whole = load_frames(nav2d, cache_dir=tmp_path / "whole")
     monkeypatch.setattr(frames_mod, "CHUNK", 7)  # tasks of 1-2 episodes, files split up
     tasks, total = frames_mod._row_group_tasks(data_files(nav2d))
-    assert total == 120 and len(tasks) > len(data_files(nav2d))
+    assert total == 12 * 11 and len(tasks) > len(data_files(nav2d))
     small = load_frames(nav2d, cache_dir=tmp_path / "small")
     np.testing.assert_array_equal(small.images, whole.images)
     cols = read_columns(nav2d, ["episode_index", "frame_index"])
@@ -116,15 +116,15 @@ def test_cache_reused_and_invalidated_on_append(nav2d, tmp_path, monkeypatch):
         raise AssertionError("decoded again although the cache is valid")
 
     monkeypatch.setattr(frames_mod, "_decode_image_feature", fail)
-    assert len(load_frames(root, cache_dir=tmp_path / "cache")) == 120
+    assert len(load_frames(root, cache_dir=tmp_path / "cache")) == 12 * 11
     monkeypatch.undo()
     before = dataset_fingerprint(root)
     config = CollectConfig(env="nav2d", episodes=13, horizon=10, out=str(root), workers=1)
     collect(config, resume=True, progress=False)
     assert dataset_fingerprint(root) != before
     f = load_frames(root, cache_dir=tmp_path / "cache")
-    assert len(f) == 130 and len(list((tmp_path / "cache").glob("*.npy"))) == 2
-    np.testing.assert_array_equal(f.images[:120], np.load(cached))
+    assert len(f) == 13 * 11 and len(list((tmp_path / "cache").glob("*.npy"))) == 2
+    np.testing.assert_array_equal(f.images[: 12 * 11], np.load(cached))
 
 
 def test_interrupted_decode_leaves_no_cache(nav2d, tmp_path, monkeypatch):
@@ -149,7 +149,7 @@ def test_undecodable_image_is_a_clear_error(tmp_path):
 def test_resize_to_64(nav2d, tmp_path):
     native = load_frames(nav2d, cache_dir=tmp_path)
     resized = load_frames(nav2d, image_size=64, cache_dir=tmp_path)
-    assert resized.images.shape == (120, 64, 64, 3)
+    assert resized.images.shape == (12 * 11, 64, 64, 3)
     np.testing.assert_array_equal(resized.images, frames_mod.resize_images(native.images, 64))
 
 

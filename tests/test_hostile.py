@@ -222,7 +222,7 @@ def _poison(root: Path, column: str, row: int, value: float) -> None:
 def test_non_finite_actions_are_reported_and_refused(nav2d_dataset, tmp_path, value):
     root = tmp_path / "poisoned"
     shutil.copytree(nav2d_dataset, root)
-    _poison(root, "action", 13, value)  # episode 1, frame 3 (10-frame episodes)
+    _poison(root, "action", 14, value)  # episode 1, frame 3 (s0 + 10 frames an episode)
 
     info = cli("info", str(root))
     assert info.exit_code == 0, info.output

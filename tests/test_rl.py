@@ -61,7 +61,8 @@ def test_transitions_never_cross_episodes(nav):
     row = a["row"]
     assert (lat.episode_index[row] == lat.episode_index[row + 1]).all()
     assert (lat.frame_index[row + 1] == lat.frame_index[row] + 1).all()
-    assert lat.frame_index[row].max() == 18  # the last frame (19) is never a transition start
+    assert lat.frame_index[row].min() == 1  # frame 0 is s0, the context frame: no transition
+    assert lat.frame_index[row].max() == 19  # the last frame (20) is never a transition start
     np.testing.assert_array_equal(a["next_obs"], lat.obs[row + 1])
     np.testing.assert_array_equal(a["action"], lat.action[row])
     # hindsight goals: a later frame of the same episode

@@ -47,7 +47,13 @@ def _padded_box(wall: str) -> np.ndarray:
 
 
 class MultiColorNav2DEnv(gym.Env):
-    """Navigate a random-colour ball to a goal position; the context is colour and wall layout."""
+    """Navigate a random-colour ball to a goal position; the context is colour and wall layout.
+
+    Every reset draws the scene with the ball at the centre first and returns that image as
+    `info["reset_observation"]`, the episode's s0, then moves the ball to its random start: s0
+    shows the colour and the walls, never where the ball happens to start (docs/reproduction.md,
+    nav2d).
+    """
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     metric_names = ("distance", "success")
@@ -91,11 +97,13 @@ class MultiColorNav2DEnv(gym.Env):
         walls = WALL_CONFIGS[self._config]
         self._boxes = [_padded_box(w) for w in walls]
         self._background = self._draw_walls(walls)
+        self._pos = np.zeros(2)  # the scene at reset: the ball at the centre, clear of any wall
+        reset_obs = self._observe()
         self._pos = self._free_position()
         self._goal = self.sample_goal()
         self._steps = 0
         obs = self._observe()
-        return obs, self._info()
+        return obs, {**self._info(), "reset_observation": reset_obs}
 
     def step(
         self, action: np.ndarray

@@ -7,10 +7,11 @@ A goal-reaching env is a gymnasium env whose
 - `reset(seed=...)` draws a new context (object colour, walls, ...) and is deterministic per seed;
   `reset(options={"random_start": True})` may start anywhere (random-interaction collection
   asks for it; a plain reset starts a task, as evaluation and finetuning do). An env that moves
-  the scene away from its task start there may return the observation it moved from as
-  `info["reset_observation"]`: collection stores it as the episode's context frame, so s0 shows
-  the context (colour, walls) at the task start, as evaluation's s0 does, rather than where the
-  objects happened to start (the authors' s0 at reset);
+  the scene away from where it set it up may return the observation it moved from as
+  `info["reset_observation"]` (the pusher on a random start; nav2d on every reset): it is then
+  the episode's s0, stored as the context frame by collection and finetuning and encoded as s0
+  by evaluation, so s0 shows the context (colour, walls) rather than where the objects happened
+  to start (the authors' s0 at reset);
 - `info` (from reset and step) carries `context` (a dict of float32 arrays, the per-episode
   descriptors that are stored in the dataset as `context.<name>`) and the true-state metrics
   named by `metric_names` (distances, `success`), measured against the current desired goal;
