@@ -49,7 +49,7 @@ from ccrig_train.models import build_model
 # Any other dataset (e.g. a user's real robot) gets the pusher's, the richer scene.
 ENV_DEFAULTS = {
     "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 0.0},
-    "ccrig_point_robot": {"z_dim": 2, "context_dim": 4, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
+    "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
 }
 FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
 
