@@ -1,21 +1,21 @@
-"""Collection throughput: `ccrig collect` frames/s against raw step+render with the same processes.
+"""Collection scaling: `ccrig collect --workers K` (K part writers, merged at the end) against one.
 
-The reference is the same random-policy episode loop (`rollout_random_episode`) in the same
-number of processes with nothing written, measured in the same run, so the ratio says what the
-dataset writer costs on this machine. Targets (issue 2): ratio >= 0.9, and a 1000 x 100 pusher
-collection in <= 3 minutes on the 2-core machine.
+rate(1) is one worker process stepping, rendering and writing its dataset; rate(K) is the whole
+`collect --workers K` (process start, K part writers, the merge), both measured in this run.
+Target (scale-out issue): rate(K) / (K x rate(1)) >= 0.9 with K = 2 here.
 
-    .venv/bin/python bench/collect.py                      # 1000 x 100 pusher, workers = cores
-    .venv/bin/python bench/collect.py --episodes 200       # quicker
+    .venv/bin/python bench/collect.py                     # 400 x 50 pusher, K = cores
+    .venv/bin/python bench/collect.py --episodes 200      # quicker
 
 It also prints where the writer's time goes: recorded episodes written again through
-`DatasetAppender` in this process alone, with lerobot's calls timed (ms per frame).
+`DatasetAppender` in this process alone, with lerobot's calls timed (ms per frame; target
+<= 0.3 ms in all).
 """
 
 from __future__ import annotations
 
 import argparse
-import multiprocessing as mp
+import dataclasses
 import os
 import shutil
 import tempfile
@@ -24,23 +24,43 @@ from pathlib import Path
 
 from ccrig_data.collect import (
     CollectConfig,
-    _init_worker,
+    _collect_part,
     _make_env,
-    _worker_rollout,
     collect,
     rollout_random_episode,
 )
 
 
-def raw_frames_per_second(config: CollectConfig, workers: int, episodes: int) -> float:
-    """Step+render+policy in `workers` spawned processes, results discarded."""
-    with mp.get_context("spawn").Pool(workers, _init_worker, (config,)) as pool:
-        pool.map(_worker_rollout, range(workers), chunksize=1)  # warm up: imports, GL contexts
+def one_worker_frames_per_second(config: CollectConfig) -> float:
+    """One part worker in this process: what each of K workers does, on one core."""
+    one = dataclasses.replace(config, shard="0/1", out=config.out + "-one")
+    start = time.perf_counter()
+    _collect_part(one)
+    return config.episodes * config.horizon / (time.perf_counter() - start)
+
+
+def k_workers(config: CollectConfig) -> tuple[float, float]:
+    """frames/s of the whole `collect --workers K`, and the seconds its merge took."""
+    import ccrig_data.merge as merge_mod
+
+    spent = [0.0]
+    merge_into = merge_mod.merge_into
+
+    def timed(*args, **kwargs):
         start = time.perf_counter()
-        for _ in pool.imap(_worker_rollout, range(episodes), chunksize=1):
-            pass
-        elapsed = time.perf_counter() - start
-    return episodes * config.horizon / elapsed
+        try:
+            return merge_into(*args, **kwargs)
+        finally:
+            spent[0] += time.perf_counter() - start
+
+    merge_mod.merge_into = timed
+    try:
+        start = time.perf_counter()
+        collect(config, progress=False)
+        wall = time.perf_counter() - start
+    finally:
+        merge_mod.merge_into = merge_into
+    return config.episodes * config.horizon / wall, spent[0]
 
 
 def writer_breakdown(config: CollectConfig, episodes: int) -> dict[str, float]:
@@ -98,10 +118,9 @@ def writer_breakdown(config: CollectConfig, episodes: int) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env", default="pusher")
-    parser.add_argument("--episodes", type=int, default=1000)
-    parser.add_argument("--horizon", type=int, default=100)
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--raw-episodes", type=int, default=100)
+    parser.add_argument("--episodes", type=int, default=400)
+    parser.add_argument("--horizon", type=int, default=50)
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1, help="K")
     parser.add_argument("--writer-episodes", type=int, default=100, help="0: no breakdown")
     args = parser.parse_args()
 
@@ -113,23 +132,20 @@ def main() -> None:
         out=str(out),
         workers=args.workers,
     )
-    raw = raw_frames_per_second(config, args.workers, args.raw_episodes)
-    start = time.perf_counter()
-    collect(config, progress=False)
-    wall = time.perf_counter() - start
-    ours = args.episodes * args.horizon / wall
-    shutil.rmtree(out.parent)
-
-    print(f"env={args.env} episodes={args.episodes} horizon={args.horizon} workers={args.workers}")
-    print(f"raw step+render   {raw:8.0f} frames/s")
-    print(f"ccrig collect     {ours:8.0f} frames/s  (wall {wall:.1f} s, process start included)")
-    print(f"ratio collect/raw {ours / raw:8.2f}  (target >= 0.9)")
-    if (args.env, args.episodes, args.horizon) == ("pusher", 1000, 100):
-        print(f"1000 x 100 pusher wall time {wall:.0f} s (target <= 180 s)")
+    try:
+        one = one_worker_frames_per_second(config)
+        many, merge_s = k_workers(config)
+    finally:
+        shutil.rmtree(out.parent)
+    ratio = many / (args.workers * one)
+    print(f"env={args.env} episodes={args.episodes} horizon={args.horizon}")
+    print(f"1 worker          {one:8.0f} frames/s")
+    print(f"{args.workers} workers         {many:8.0f} frames/s  (merge {merge_s:.1f} s of it)")
+    print(f"scaling ratio     {ratio:8.2f}  rate(K) / (K x rate(1)), target >= 0.9")
     if args.writer_episodes:
         parts = writer_breakdown(config, args.writer_episodes)
         print(f"writer alone, ms per frame ({args.writer_episodes} episodes, one process):")
-        print("  " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))
+        print("  " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()) + "  (target <= 0.3)")
 
 
 if __name__ == "__main__":

@@ -3,8 +3,14 @@
 Episode i is generated from `SeedSequence([seed, i])` alone, so a collection that was killed
 and resumed equals an uninterrupted one, and `--shard I/N` (one contiguous block of the episode
 indices, in a dataset of its own) can run anywhere: `ccrig merge` joins the N shards into the
-unsharded collection. Episodes are stepped and rendered in `workers` processes; the parent is
-the single writer (`DatasetAppender`), which keeps the dataset readable at every moment.
+unsharded collection.
+
+A new collection with `--workers K` (K >= 2) runs K worker processes that each step, render and
+write shard i/K of it through lerobot's writer into `.<out>.ccrig-parts/` beside the output, then
+merges the parts into the output (`ccrig merge`'s code): no single writer process, the same
+design as a cluster's shards. Otherwise (one worker, a `--shard`, or growing an existing dataset)
+episodes are stepped in `workers` env processes and this process is the single writer
+(`DatasetAppender`), which keeps the dataset readable at every moment.
 """
 
 from __future__ import annotations
@@ -41,7 +47,9 @@ class CollectConfig:
     )
     out: str = option("datasets/pusher", "dataset directory to write", required=True)
     seed: int = option(0, "seed of the collection (episode i is seeded from (seed, i))")
-    workers: int = option(0, "env processes (0: one per CPU core)")
+    workers: int = option(
+        0, "worker processes (0: one per CPU core); 2+ write a part each, merged at the end"
+    )
     image_size: int = option(48, "rendered image size in pixels (square)")
     ou_theta: float = option(0.15, "Ornstein-Uhlenbeck noise: mean reversion (authors: 0.15)")
     ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
@@ -177,13 +185,20 @@ def _worker_rollout(index: int) -> dict[str, np.ndarray]:
 
 def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict[str, np.ndarray]]:
     """The episodes of `todo` (global indices) in order, stepped and rendered in `workers`
-    processes.
+    processes (0: in this one, as a part worker does: it has one core, not two).
 
     Even one worker is its own process, so stepping overlaps the writer in this one (in-process,
     env and writer would take turns: 300 against 437 frames/s for one pusher process here). At
     most `IN_FLIGHT_PER_WORKER` episodes per worker are ahead of the writer, so a writer slower
     than the envs holds a few episodes in memory, not the whole collection.
     """
+    if workers == 0:
+        env = _make_env(config)
+        try:
+            yield from (rollout_random_episode(env, i, config) for i in todo)
+        finally:
+            env.close()
+        return
     ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
     indices = iter(todo)
     with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
@@ -198,6 +213,11 @@ def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict
             yield episode
 
 
+def _parts_dir(root: Path) -> Path:
+    """Where the workers of a parallel collection write their parts (hidden, beside `root`)."""
+    return root.parent / f".{root.name}.ccrig-parts"
+
+
 def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite: bool) -> int:
     """Check the output path and return the number of episodes already collected."""
     from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
@@ -205,8 +225,19 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
 
     root = Path(config.out)
     check_out_dir(root)
+    parts = _parts_dir(root)
+    if parts.exists() and not root.exists():  # a parallel collection stopped before its merge
+        if overwrite:
+            shutil.rmtree(parts)
+        elif not resume:
+            raise CcrigError(
+                f"{root} has the parts of an interrupted collection ({parts}); pass --resume to"
+                " continue it or --overwrite to start over"
+            )
     if not root.exists():
         return 0
+    if parts.exists():  # leftovers of a merge that completed: the output holds them
+        shutil.rmtree(parts)
     if resume:
         if not (root / COLLECT_CONFIG).is_file():
             raise CcrigError(f"{root} was not written by `ccrig collect`; cannot --resume it")
@@ -243,6 +274,17 @@ def collect(
 ) -> Path:
     """Collect the random episodes of `config.episode_range()` into `config.out` (all of
     them, or one shard's block); returns the dataset root."""
+    return _collect(config, resume, overwrite, progress, part_worker=False)
+
+
+def _collect_part(config: CollectConfig) -> None:
+    """A part worker of a parallel collection: its shard, stepped and written in this process."""
+    _collect(config, resume=True, overwrite=False, progress=False, part_worker=True)
+
+
+def _collect(
+    config: CollectConfig, resume: bool, overwrite: bool, progress: bool, part_worker: bool
+) -> Path:
     config.validate()  # before importing lerobot (seconds): bad input fails fast
     from ccrig_data.dataset import dataset_features
     from ccrig_data.io import writer_lock
@@ -255,28 +297,99 @@ def collect(
     root = Path(config.out)
     with writer_lock(root):  # before anything is checked or replaced: one writer at a time
         todo = config.episode_range()[_prepare_out(config, features, resume, overwrite) :]
-        if todo:
-            _append_episodes(config, root, todo, features, robot_type, progress)
+        workers = 0 if part_worker else min(config.workers or os.cpu_count() or 1, len(todo) or 1)
+        parts = _parts_dir(root)
+        whole = config.shard is None and len(todo) == config.episodes  # a new collection
+        if parts.exists() or (workers > 1 and whole):
+            _collect_in_parts(config, root, parts, workers, progress)
+        elif todo:
+            _append_episodes(config, root, todo, features, robot_type, workers, progress)
     return root
 
 
-def _append_episodes(
-    config: CollectConfig, root: Path, todo: range, features: dict, robot_type: str, progress: bool
-) -> None:
+def _progress_bar(config: CollectConfig, done: int, progress: bool):
     from tqdm import tqdm
 
-    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender
-
-    workers = min(config.workers or os.cpu_count() or 1, len(todo))
-    everything = config.episode_range()
-    bar = tqdm(
-        total=len(everything),
-        initial=len(everything) - len(todo),
+    return tqdm(
+        total=len(config.episode_range()),
+        initial=done,
         unit="episode",
         desc=f"collect {config.env}",
         disable=not progress,
         dynamic_ncols=True,
     )
+
+
+def _die_with_parent() -> None:
+    """Pool initializer: a part worker dies with its parent (kill -9 included), so no orphan
+    goes on writing its part, and holding its lock, against the next `--resume` (Linux)."""
+    import ctypes
+    import signal
+
+    try:
+        ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except (OSError, AttributeError):
+        pass
+
+
+def _collect_in_parts(
+    config: CollectConfig, root: Path, parts: Path, workers: int, progress: bool
+) -> None:
+    """Shard i/K of the collection into `parts` by K workers at once, then merge them into
+    `root`. Every part resumes on its own, so a killed collection continues where each part
+    stopped; the parts' K is the one they were started with (`parts/workers`)."""
+    import time
+
+    from ccrig_data.io import read_json, write_json
+    from ccrig_data.merge import merge_into
+
+    parts.mkdir(parents=True, exist_ok=True)
+    manifest = parts / "workers"
+    if manifest.exists():
+        workers = int(manifest.read_text())
+    else:
+        write_json(manifest, workers)
+    part_configs = [
+        dataclasses.replace(
+            config, shard=f"{i}/{workers}", out=str(parts / f"shard-{i}-of-{workers}"), workers=1
+        )
+        for i in range(workers)
+    ]
+
+    def collected() -> int:
+        infos = [Path(c.out) / "meta/info.json" for c in part_configs]
+        return sum(read_json(p)["total_episodes"] for p in infos if p.is_file())
+
+    bar = _progress_bar(config, collected(), progress)
+    with mp.get_context("spawn").Pool(workers, _die_with_parent) as pool:
+        pending = pool.map_async(_collect_part, part_configs, chunksize=1)
+        while not pending.ready():
+            pending.wait(0.5)
+            bar.update(collected() - bar.n)
+        pending.get()
+        pool.close()
+        pool.join()
+    bar.update(collected() - bar.n)
+    bar.close()
+    start = time.perf_counter()
+    merge_into(root, [Path(c.out) for c in part_configs], collection=config)
+    if progress:
+        print(f"merged {workers} parts in {time.perf_counter() - start:.1f} s")
+    shutil.rmtree(parts)
+
+
+def _append_episodes(
+    config: CollectConfig,
+    root: Path,
+    todo: range,
+    features: dict,
+    robot_type: str,
+    workers: int,
+    progress: bool,
+) -> None:
+    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender
+
+    bar = _progress_bar(config, len(config.episode_range()) - len(todo), progress)
     with DatasetAppender(
         root,
         features,

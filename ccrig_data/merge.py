@@ -110,14 +110,9 @@ def _shard_order(
     return order, None
 
 
-def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) -> Path:
-    """Merge `inputs` into a new dataset at `out` (see the module docstring); returns its root."""
-    from lerobot.datasets.aggregate import aggregate_datasets
-
-    if len(inputs) < 2:
-        raise CcrigError("ccrig merge needs at least two datasets to merge")
-    out = Path(out)
-    check_out_dir(out)
+def _plan(inputs: list[str | Path]) -> tuple[list[Path], list[dict], list, CollectConfig | None]:
+    """The inputs checked and in merge order, with the unsharded config when they are exactly
+    the N shards of one collection."""
     opened = [Dataset.open(p) for p in inputs]
     roots, infos = [d.root for d in opened], [d.info for d in opened]
     if len({r.resolve() for r in roots}) != len(roots):
@@ -125,35 +120,57 @@ def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) ->
     configs = [_collect_config(root) for root in roots]
     _check_compatible(roots, infos, configs)
     order, whole = _shard_order(roots, infos, configs)
-    roots, infos, configs = (
-        [roots[i] for i in order],
-        [infos[i] for i in order],
-        [configs[i] for i in order],
-    )
+    pick = [roots[i] for i in order], [infos[i] for i in order], [configs[i] for i in order]
+    return (*pick, whole)
+
+
+def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) -> Path:
+    """Merge `inputs` into a new dataset at `out` (see the module docstring); returns its root."""
+    if len(inputs) < 2:
+        raise CcrigError("ccrig merge needs at least two datasets to merge")
+    out = Path(out)
+    check_out_dir(out)
+    roots, infos, configs, whole = _plan(inputs)
     out.parent.mkdir(parents=True, exist_ok=True)
     with writer_lock(out):
         if out.exists():
             if not overwrite:
                 raise CcrigError(f"{out} already exists; pass --overwrite to replace it")
             replace_output(out, "dataset", tuple(roots))
-        staging = out.parent / f".{out.name}.ccrig-merge"
-        shutil.rmtree(staging, ignore_errors=True)  # a merge killed earlier
-        try:
-            with lerobot_speedups():  # lerobot re-embeds every image row by row otherwise
-                aggregate_datasets(
-                    [repo_id_for(r) for r in roots],
-                    repo_id_for(out),
-                    roots=roots,
-                    aggr_root=staging,
-                    concatenate_data=False,  # appending re-reads the growing file: quadratic
-                )
-            _write_metadata(staging, out, roots, infos, configs, whole)
-            _fix_index_stats(staging)
-            staging.replace(out)
-        except BaseException:
-            shutil.rmtree(staging, ignore_errors=True)
-            raise
+        _build(out, roots, infos, configs, whole)
     return out
+
+
+def merge_into(out: Path, parts: list[Path], collection: CollectConfig) -> None:
+    """`ccrig collect --workers K`: merge its K complete parts into `out` (absent; the caller
+    holds its lock), recording the user's `collection` config."""
+    roots, infos, configs, whole = _plan(parts)
+    if whole is None or whole.identity() != {**collection.identity(), "shard": None}:
+        raise CcrigError(f"the parts of {out} are not one whole collection; rerun with --overwrite")
+    _build(out, roots, infos, configs, collection)
+
+
+def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> None:
+    """lerobot's aggregation into a staging dir beside `out`, ccrig's metadata, then a rename."""
+    from lerobot.datasets.aggregate import aggregate_datasets
+
+    staging = out.parent / f".{out.name}.ccrig-merge"
+    shutil.rmtree(staging, ignore_errors=True)  # a merge killed earlier
+    try:
+        with lerobot_speedups():  # lerobot re-embeds every image row by row otherwise
+            aggregate_datasets(
+                [repo_id_for(r) for r in roots],
+                repo_id_for(out),
+                roots=roots,
+                aggr_root=staging,
+                concatenate_data=False,  # appending re-reads the growing file: quadratic
+            )
+        _write_metadata(staging, out, roots, infos, configs, whole)
+        _fix_index_stats(staging)
+        staging.replace(out)
+    except BaseException:
+        shutil.rmtree(staging, ignore_errors=True)
+        raise
 
 
 def _fix_index_stats(root: Path) -> None:

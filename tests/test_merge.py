@@ -85,6 +85,51 @@ def test_the_merge_of_three_shards_is_the_unsharded_collection(shards, tmp_path)
     assert json.loads((merged / "meta/info.json").read_text())["total_episodes"] == 8
 
 
+def test_collect_with_workers_writes_parts_and_merges_them_into_the_same_collection(
+    shards, tmp_path
+):
+    whole, _ = shards
+    out = tmp_path / "parallel"
+    done = ccrig(*collect_args(out)[:-3], "--workers", "3", "--out", str(out), "--quiet")
+    assert done.returncode == 0, done.stderr
+    want, got = frames(whole), frames(out)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)  # pixel for pixel
+    config = json.loads((out / "meta/ccrig_collect.json").read_text())
+    assert config["workers"] == 3 and config["shard"] is None and config["out"] == str(out)
+    assert not list(tmp_path.glob(".parallel*"))  # parts, staging and lock are gone
+
+
+@pytest.mark.slow
+def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupted_one(tmp_path):
+    out = tmp_path / "killed"
+    args = ["collect", "--env", "nav2d", "--episodes", "400", "--horizon", "10", "--out", str(out),
+            "--workers", "2", "--quiet"]  # fmt: skip
+    proc = subprocess.Popen([*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    infos = [tmp_path / ".killed.ccrig-parts" / f"shard-{i}-of-2/meta/info.json" for i in (0, 1)]
+    deadline = time.monotonic() + 120
+    while time.monotonic() < deadline and proc.poll() is None:
+        if all(p.exists() and json.loads(p.read_text())["total_episodes"] >= 20 for p in infos):
+            break
+        time.sleep(0.02)
+    assert proc.poll() is None, "collection finished before it could be killed"
+    os.kill(proc.pid, signal.SIGKILL)  # the parent only: its part workers must die with it
+    proc.wait()
+    assert not out.exists()
+    again = ccrig(*args)
+    assert again.returncode == 2 and "pass --resume to continue it" in again.stderr
+    resumed = ccrig(*args, "--resume")  # fails on a part's lock if a worker outlived its parent
+    assert resumed.returncode == 0, resumed.stderr
+    fresh = collect_small(tmp_path / "fresh", "nav2d", 400, 10)
+    want, got = read_columns(fresh, COLUMNS), read_columns(out, COLUMNS)
+    for key in want:
+        np.testing.assert_array_equal(got[key], want[key], err_msg=key)
+    from test_collect import image_bytes
+
+    assert image_bytes(out) == image_bytes(fresh)
+    assert not (tmp_path / ".killed.ccrig-parts").exists()
+
+
 def test_a_mismatched_or_unfinished_merge_is_one_line_and_writes_nothing(shards, tmp_path):
     whole, parts = shards
     nav2d = collect_small(tmp_path / "nav2d", "nav2d", 2, 5)
