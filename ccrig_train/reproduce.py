@@ -155,11 +155,11 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
 
     root = work / f"{env}-random"
     config = CollectConfig(env=env, episodes=scale.episodes, horizon=scale.horizon, out=str(root))
-    resume = (root / COLLECT_CONFIG).is_file()
-    if resume and read_json(root / "meta" / "info.json")["total_episodes"] >= scale.episodes:
+    done = (root / COLLECT_CONFIG).is_file()
+    if done and read_json(root / "meta" / "info.json")["total_episodes"] >= scale.episodes:
         return root
     with _stage(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}"):
-        return collect(config, resume=resume, progress=False)
+        return collect(config, resume=True, progress=False)  # starts it, or its parts, afresh
 
 
 def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
