@@ -73,8 +73,18 @@ SCALES: dict[str, dict[str, Scale]] = {
     # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
     # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
     "cpu": {
+        # nav2d evaluates cheaply (20 steps, OpenCV): 200 episodes as for the pusher
         "nav2d": Scale(
-            1000, 20, 7500, 10_000, 50, (0, 1, 2), 2, finetune_episodes=1000, finetune_evals=10
+            1000,
+            20,
+            7500,
+            10_000,
+            200,
+            (0, 1, 2),
+            2,
+            finetune_episodes=1000,
+            finetune_evals=10,
+            curve_episodes=25,  # as run (eval / 2 when it evaluated 50)
         ),
         # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
         # (per-episode std 0.033); docs/reproduction.md, section 5
