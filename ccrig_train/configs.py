@@ -34,7 +34,9 @@ class VAETrainConfig:
     image_key: str | None = option(None, "image or video feature (default: the dataset's only one)")
     image_size: int = option(48, "model input size in pixels (48, 64, 84, ...)")
     z_dim: int | None = option(None, "z_t size (VAE: latent size); default per env (pusher 6/4)")
-    context_dim: int | None = option(None, "z_c size of the CC-VAE (default 4)")
+    context_dim: int | None = option(
+        None, "z_c size of the CC-VAE (default per env: pusher 4, nav2d 8)"
+    )
     channels: list[int] = option(list(CONV_CHANNELS), "conv channels of the encoders")
     hidden: list[int] = option(list(ENCODER_HIDDEN), "fully connected sizes after the convs")
     context_dropout: float = option(0.1, "dropout on e0(s0) before z_c")

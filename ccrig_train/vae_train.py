@@ -8,7 +8,8 @@ jitter), and evaluation uses its own generator, so `--resume` equals an uninterr
 Defaults, and where they leave the authors' settings (docs/original-settings.md), measured on
 300-episode pusher/nav2d datasets, 48 px, batch 64, 500-2000 steps on CPU:
 - Latent sizes follow the dataset's `robot_type`: pusher (z_t, z_c) = (6, 4), VAE 4; nav2d
-  (2, 4), VAE 6; any other dataset (a real robot) gets the pusher's. `--z-dim/--context-dim`
+  (2, 8), VAE 6 (the authors' z_c of 4 held the walls but not the ball's hue: docs/
+  reproduction.md, section 6); any other dataset (a real robot) gets the pusher's. `--z-dim/--context-dim`
   override them. Adam lr 1e-3 for both envs (the pusher's 1e-4 barely moves in short runs).
 - The loss keeps the authors' form: per-pixel mean MSE plus beta times the KL summed over dims.
   With that scaling, their beta (1 -> 50) outweighs the reconstruction by orders of magnitude,
