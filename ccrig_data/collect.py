@@ -53,7 +53,7 @@ class CollectConfig:
     image_size: int = option(48, "rendered image size in pixels (square)")
     ou_theta: float = option(0.15, "Ornstein-Uhlenbeck noise: mean reversion (authors: 0.15)")
     ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
-    flush_episodes: int = option(10, "commit the dataset every N episodes")
+    flush_episodes: int = option(50, "commit the dataset every N episodes")
     flush_seconds: float = option(30.0, "... or every N seconds, whichever comes first")
     shard: str | None = option(
         None, "I/N: write only shard I (0-based) of N, a contiguous block of the episodes"

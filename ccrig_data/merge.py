@@ -16,7 +16,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import itertools
 import json
 import shutil
@@ -147,7 +149,8 @@ def merge_into(out: Path, parts: list[Path], collection: CollectConfig) -> None:
     roots, infos, configs, whole = _plan(parts)
     if whole is None or whole.identity() != {**collection.identity(), "shard": None}:
         raise CcrigError(f"the parts of {out} are not one whole collection; rerun with --overwrite")
-    _build(out, roots, infos, configs, collection)
+    with contextlib.redirect_stderr(io.StringIO()):  # lerobot's progress bars: collect has its own
+        _build(out, roots, infos, configs, collection)
 
 
 def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> None:
