@@ -4,9 +4,11 @@ Per env: collect one random dataset; train a CC-VAE and a VAE on it (seed 0, sha
 seeds) and report their probes; for each method (ccrig, rig, oracle) and seed, run offline-rl
 with periodic evaluation (the learning curves), evaluate the final policy on goal images, and
 optionally finetune online. Results land in OUT/<env>/: table.md (mean ± std over seeds of each
-seed's mean over eval episodes; offline and finetuned), curves.png, samples.png (contexts /
-CC-VAE samples / VAE samples), vae_report.json and results.json. Every stage is skipped when its
-output is already complete, so an interrupted reproduction continues where it stopped.
+seed's mean over eval episodes; offline and finetuned), curves.png (the online learning
+curves when the profile finetunes, beside offline_curves.png; else the offline ones),
+samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and results.json.
+Every stage is skipped when its output is already complete, so an interrupted reproduction
+continues where it stopped.
 
 Scales: `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per env), `medium`
 (small with 3x the VAE steps and no finetune), `paper` (the authors' sizes: 1000 x 100 random
@@ -467,10 +469,12 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
             ft_runs.setdefault(method, []).append(unit["finetune_run"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
-    _curves(env, runs, "eval.csv", "offline TD3 updates", out / "curves.png")
+    # curves.png: the online learning curves (the paper's figure) when the profile finetunes
+    offline_png = out / ("offline_curves.png" if ft_runs else "curves.png")
+    _curves(env, runs, "eval.csv", "offline TD3 updates", offline_png)
     if ft_runs:
         x = "online env steps (after offline pretraining)"
-        _curves(env, ft_runs, CURVE_CSV, x, out / "finetune_curves.png")
+        _curves(env, ft_runs, CURVE_CSV, x, out / "curves.png")
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})

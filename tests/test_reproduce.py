@@ -44,7 +44,7 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
             assert len(results[method][stage]) == 2  # one metrics dict per seed
             assert all("mean" in r["distance"] for r in results[method][stage])
     assert set(results) == {"random", "still", "ccrig", "rig", "oracle"}
-    for name in ("table.md", "curves.png", "finetune_curves.png", "samples.png"):
+    for name in ("table.md", "curves.png", "offline_curves.png", "samples.png"):
         assert (out / name).is_file(), name
     assert "| still | - |" in (out / "table.md").read_text()
     assert "offline-rl oracle seed 1" in first and " s\n" in first  # stages print wall times
