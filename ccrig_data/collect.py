@@ -346,7 +346,7 @@ def _collect_in_parts(
     parts.mkdir(parents=True, exist_ok=True)
     manifest = parts / "workers"
     if manifest.exists():
-        workers = int(manifest.read_text())
+        workers = read_json(manifest)
     else:
         write_json(manifest, workers)
     part_configs = [
