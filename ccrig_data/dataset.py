@@ -85,6 +85,47 @@ def _to_parquet_with_hf_images_arrow(
     _lerobot_io.write_table_one_row_group_per_episode(table, path)
 
 
+def _aggregate_metadata_one_file_per_input(
+    src_meta: Any, dst_meta: Any, meta_idx: dict, data_idx: dict, videos_idx: dict
+) -> dict:
+    """lerobot's `aggregate_metadata` writing each input's episode rows to a file of its own.
+
+    lerobot 0.6.1 appends every input file's rows to one growing parquet file, re-reading and
+    rewriting it each time until it reaches 100 MB: quadratic (a 1M-frame merge of 20 copies took
+    2,057 s, each copy slower than the last). Here each input is read once and written once, the
+    same rows in the same order, and their `meta/episodes/*` indices name the file that holds them
+    (lerobot's name the input's file index shifted, which need not exist in the output).
+    """
+    import lerobot.datasets.aggregate as aggregate
+    import pandas as pd
+
+    def episodes_path(root: Path, chunk: int, file: int) -> Path:
+        return root / aggregate.DEFAULT_EPISODES_PATH.format(chunk_index=chunk, file_index=file)
+
+    where = src_meta.episodes
+    files = zip(where["meta/episodes/chunk_index"], where["meta/episodes/file_index"], strict=True)
+    df = pd.concat(
+        [pd.read_parquet(episodes_path(src_meta.root, *cf)) for cf in sorted(set(files))]
+    )
+    df = aggregate.update_meta_data(
+        df.reset_index(drop=True), dst_meta, meta_idx, data_idx, videos_idx
+    )
+    if episodes_path(dst_meta.root, meta_idx["chunk"], meta_idx["file"]).exists():
+        meta_idx["chunk"], meta_idx["file"] = aggregate.update_chunk_file_indices(
+            meta_idx["chunk"], meta_idx["file"], aggregate.DEFAULT_CHUNK_SIZE
+        )
+    df["meta/episodes/chunk_index"], df["meta/episodes/file_index"] = (
+        meta_idx["chunk"],
+        meta_idx["file"],
+    )
+    path = episodes_path(dst_meta.root, meta_idx["chunk"], meta_idx["file"])
+    path.parent.mkdir(parents=True, exist_ok=True)
+    df.to_parquet(path)
+    for video in videos_idx.values():
+        video["latest_duration"] += video["episode_duration"]
+    return meta_idx
+
+
 _lerobot_stats_update = _lerobot_stats.RunningQuantileStats.update
 
 
@@ -152,11 +193,13 @@ def lerobot_speedups() -> Iterator[bool]:
         _lerobot_writer.embed_images,
         _lerobot_io.embed_images,
         aggregate.to_parquet_with_hf_images,
+        aggregate.aggregate_metadata,
         stats.update,
     )
     if _speedup_depth == 0:  # the writer's and aggregation's image embedding, image stats
         _lerobot_writer.embed_images = _lerobot_io.embed_images = _embed_images_batched
         aggregate.to_parquet_with_hf_images = _to_parquet_with_hf_images_arrow
+        aggregate.aggregate_metadata = _aggregate_metadata_one_file_per_input
         stats.update = _stats_update_by_pixel_value
     _speedup_depth += 1
     try:
@@ -168,6 +211,7 @@ def lerobot_speedups() -> Iterator[bool]:
                 _lerobot_writer.embed_images,
                 _lerobot_io.embed_images,
                 aggregate.to_parquet_with_hf_images,
+                aggregate.aggregate_metadata,
                 stats.update,
             ) = saved
 

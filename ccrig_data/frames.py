@@ -187,6 +187,23 @@ def _write_all(fd: int, data: np.ndarray, offset: int) -> None:
         view, offset = view[written:], offset + written
 
 
+def read_rows(images: np.ndarray, rows: slice) -> np.ndarray:
+    """`images[rows]` as a fresh array; from a memory-mapped cache with pread, not through the map.
+
+    A pass over the whole cache through the map leaves every page of it resident in the process
+    (encoding 1M frames peaked at 7.74 GB RSS, the whole cache); read this way, only the chunk is.
+    """
+    if not isinstance(images, np.memmap):
+        return np.array(images[rows])
+    out = np.empty((rows.stop - rows.start, *images.shape[1:]), images.dtype)
+    view, offset = memoryview(out).cast("B"), images.offset + rows.start * out[:1].nbytes
+    with open(images.filename, "rb") as f:
+        while view:
+            read = os.preadv(f.fileno(), [view], offset)
+            view, offset = view[read:], offset + read
+    return out
+
+
 def _decode_image_feature(
     root: Path, key: str, target: Path, data_offset: int, shape: tuple, threads: int, bar
 ) -> dict[str, np.ndarray]:

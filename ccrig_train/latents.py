@@ -107,7 +107,7 @@ def encode_frames(
     """zbar of every frame of the dataset (dataset order), from the cache when it is there."""
     from tqdm import tqdm
 
-    from ccrig_data.frames import load_frames
+    from ccrig_data.frames import load_frames, read_rows
 
     ds = Dataset.open(dataset)
     path = _cache_path(encoder, ds, vae_dir, cache_dir)
@@ -119,7 +119,7 @@ def encode_frames(
         for start in range(0, len(frames), ENCODE_BATCH):
             rows = slice(start, min(start + ENCODE_BATCH, len(frames)))
             context = frames.images[frames.first_frame[rows]] if encoder.context_dim else None
-            images = np.array(frames.images[rows])  # a writable copy of the memmap chunk
+            images = read_rows(frames.images, rows)
             out[rows] = encoder.encode(images, context).cpu().numpy()
             bar.update(rows.stop - rows.start)
     path.parent.mkdir(parents=True, exist_ok=True)

@@ -388,10 +388,12 @@ def test_lerobot_speedups_apply_only_inside_ccrigs_writer():
         assert writer.embed_images is ds_mod._embed_images_batched
         assert io_utils.embed_images is ds_mod._embed_images_batched  # aggregation (merge)
         assert aggregate.to_parquet_with_hf_images is ds_mod._to_parquet_with_hf_images_arrow
+        assert aggregate.aggregate_metadata is ds_mod._aggregate_metadata_one_file_per_input
         assert cs.RunningQuantileStats.update is ds_mod._stats_update_by_pixel_value
     assert writer.embed_images is lerobots and io_utils.embed_images is lerobots
     assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
     assert aggregate.to_parquet_with_hf_images is io_utils.to_parquet_with_hf_images
+    assert aggregate.aggregate_metadata.__module__ == aggregate.__name__
 
 
 def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):

@@ -17,6 +17,7 @@ from ccrig_data.frames import (
     load_frames,
     pair_rows,
     pick_image_key,
+    read_rows,
     split_episodes,
 )
 
@@ -208,3 +209,23 @@ def test_non_v3_dataset_gets_conversion_advice(nav2d, tmp_path):
     (root / "meta" / "info.json").write_text(json.dumps(info))
     with pytest.raises(CcrigError, match="convert_dataset_v21_to_v30"):
         load_frames(root, cache_dir=tmp_path)
+
+
+def test_read_rows_reads_the_cache_without_keeping_it_resident(tmp_path):
+    """encode_frames walks the whole frame cache; through the map, all of it would stay resident."""
+
+    def resident_file_mb() -> float:
+        status = open("/proc/self/status").read()
+        return int(status.split("RssFile:")[1].split()[0]) / 1024
+
+    path = tmp_path / "cache.npy"
+    images = np.lib.format.open_memmap(path, mode="w+", dtype=np.uint8, shape=(1024, 64, 64, 16))
+    images[:] = (np.arange(1024) % 251).astype(np.uint8)[:, None, None, None]  # 64 MiB
+    del images
+    images = np.load(path, mmap_mode="r")
+    before = resident_file_mb()
+    chunks = [read_rows(images, slice(s, min(s + 100, 1024))) for s in range(0, 1024, 100)]
+    assert resident_file_mb() - before < 16
+    np.testing.assert_array_equal(np.concatenate(chunks), images)  # reads through the map
+    assert resident_file_mb() - before > 48  # which the measure above would have seen
+    np.testing.assert_array_equal(read_rows(np.asarray(images), slice(3, 5)), images[3:5])

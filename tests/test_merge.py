@@ -212,7 +212,7 @@ def test_the_fast_merge_writes_what_lerobots_own_aggregation_writes(tmp_path):
 
     from ccrig_data.dataset import repo_id_for
 
-    a = collect_small(tmp_path / "a", "pusher", 3, 5)
+    a = collect_small(tmp_path / "a", "pusher", 3, 5, flush_episodes=1)  # 3 episodes files
     b = collect_small(tmp_path / "b", "pusher", 2, 5, seed=1)
     ours = merge(tmp_path / "ours", [a, b])
     theirs = tmp_path / "theirs"
@@ -228,3 +228,21 @@ def test_the_fast_merge_writes_what_lerobots_own_aggregation_writes(tmp_path):
             json.loads(f.schema_arrow.metadata[b"huggingface"])["info"] for f in (mine, lerobots)
         ]
         assert info[0] == info[1]
+
+    # meta/episodes: lerobot's rows (but each input in a file of its own, not appended to one
+    # growing file), their meta/episodes indices naming the file that holds them
+    def episodes(root: Path) -> list:
+        return [(p, pq.read_table(p).to_pandas()) for p in sorted(root.glob("meta/episodes/*/*"))]
+
+    mine, lerobots = episodes(ours), episodes(theirs)
+    assert [len(df) for _, df in mine] == [3, 2] and [len(df) for _, df in lerobots] == [5]
+    import pandas as pd
+
+    for path, df in mine:
+        assert (df["meta/episodes/file_index"] == int(path.stem.split("-")[1])).all()
+    where = ["meta/episodes/chunk_index", "meta/episodes/file_index"]
+    rows = pd.concat([df for _, df in mine], ignore_index=True).drop(columns=where)
+    assert rows.to_json() == lerobots[0][1].drop(columns=where).to_json()
+    again = merge(tmp_path / "again", [ours, a])  # a merged dataset merges again
+    total = [json.loads((r / "meta/info.json").read_text())["total_frames"] for r in (ours, a)]
+    assert len(read_columns(again, ["index"])["index"]) == sum(total) == 48
