@@ -187,21 +187,33 @@ def _write_all(fd: int, data: np.ndarray, offset: int) -> None:
         view, offset = view[written:], offset + written
 
 
-def read_rows(images: np.ndarray, rows: slice) -> np.ndarray:
+def read_rows(images: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
     """`images[rows]` as a fresh array; from a memory-mapped cache with pread, not through the map.
 
     A pass over the whole cache through the map leaves every page of it resident in the process
     (encoding 1M frames peaked at 7.74 GB RSS, the whole cache); read this way, only the chunk is.
+    Even a few rows per episode through the map (the s0 of each) made the kernel map ~all of it.
     """
     if not isinstance(images, np.memmap):
         return np.array(images[rows])
-    out = np.empty((rows.stop - rows.start, *images.shape[1:]), images.dtype)
-    view, offset = memoryview(out).cast("B"), images.offset + rows.start * out[:1].nbytes
+    if isinstance(rows, slice):
+        starts, counts = np.array([rows.start]), np.array([rows.stop - rows.start])
+        inverse = None
+    else:
+        starts, inverse = np.unique(rows, return_inverse=True)
+        counts = np.ones(len(starts), np.int64)
+    out = np.empty((int(counts.sum()), *images.shape[1:]), images.dtype)
+    row_bytes = out[0].nbytes if len(out) else 0
     with open(images.filename, "rb") as f:
-        while view:
-            read = os.preadv(f.fileno(), [view], offset)
-            view, offset = view[read:], offset + read
-    return out
+        at = 0
+        for start, count in zip(starts.tolist(), counts.tolist(), strict=True):
+            view = memoryview(out[at : at + count]).cast("B")
+            offset = images.offset + start * row_bytes
+            while view:
+                read = os.preadv(f.fileno(), [view], offset)
+                view, offset = view[read:], offset + read
+            at += count
+    return out if inverse is None else out[inverse.reshape(-1)]
 
 
 def _decode_image_feature(

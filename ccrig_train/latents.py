@@ -118,7 +118,9 @@ def encode_frames(
     with tqdm(total=len(frames), desc="encoding", unit="frame", disable=not progress) as bar:
         for start in range(0, len(frames), ENCODE_BATCH):
             rows = slice(start, min(start + ENCODE_BATCH, len(frames)))
-            context = frames.images[frames.first_frame[rows]] if encoder.context_dim else None
+            context = None
+            if encoder.context_dim:
+                context = read_rows(frames.images, frames.first_frame[rows])
             images = read_rows(frames.images, rows)
             out[rows] = encoder.encode(images, context).cpu().numpy()
             bar.update(rows.stop - rows.start)

@@ -225,7 +225,10 @@ def test_read_rows_reads_the_cache_without_keeping_it_resident(tmp_path):
     images = np.load(path, mmap_mode="r")
     before = resident_file_mb()
     chunks = [read_rows(images, slice(s, min(s + 100, 1024))) for s in range(0, 1024, 100)]
+    firsts = np.repeat(np.arange(0, 1024, 8), 3)  # a few rows per "episode", repeated
+    picked = read_rows(images, firsts)
     assert resident_file_mb() - before < 16
+    np.testing.assert_array_equal(picked, images[firsts])
     np.testing.assert_array_equal(np.concatenate(chunks), images)  # reads through the map
     assert resident_file_mb() - before > 48  # which the measure above would have seen
     np.testing.assert_array_equal(read_rows(np.asarray(images), slice(3, 5)), images[3:5])
