@@ -27,15 +27,18 @@ from pathlib import Path
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.storage.backends import parse_url
-from ccrig_data.storage.install import PushResult, check_destination
-from ccrig_data.storage.transfer import pull_revision, push_revision
+from ccrig_data.storage.transfer import PushResult, check_destination, pull_revision, push_revision
 
 __all__ = ["PushResult", "pull", "push", "push_revision"]
 
 
-def _hub_has_no_endpoint(endpoint_url: str | None) -> None:
+def _hub(endpoint_url: str | None):  # -> the ccrig_data.storage.hf module
+    """The Hub backend, imported on first use; it takes HF_ENDPOINT, never --endpoint-url."""
     if endpoint_url:
         raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
+    from ccrig_data.storage import hf
+
+    return hf
 
 
 def push(
@@ -45,15 +48,11 @@ def push(
     endpoint_url: str | None = None,
     verify: bool = False,
 ) -> PushResult:
-    """Push a dataset or run directory to `url` (s3://, file:// or hf://) as a new revision.
-
-    `verify` re-hashes the objects a push would skip and resends damaged ones (s3:// and
+    """Push a dataset or run directory to `url` (s3://, file:// or hf://) as a new revision;
+    `verify` re-hashes the stored objects a push would skip and resends damaged ones (s3:// and
     file://; the Hub checks content itself on upload)."""
     if parse_url(url).scheme == "hf":
-        from ccrig_data.storage.hf import push_hf
-
-        _hub_has_no_endpoint(endpoint_url)
-        return push_hf(Path(path), url, tag=tag)
+        return _hub(endpoint_url).push_hf(Path(path), url, tag=tag)
     return push_revision(Path(path), url, tag=tag, endpoint_url=endpoint_url, verify=verify)
 
 
@@ -69,8 +68,5 @@ def pull(
     scheme = parse_url(url).scheme
     out = check_destination(Path(out), overwrite)
     if scheme == "hf":
-        from ccrig_data.storage.hf import pull_hf
-
-        _hub_has_no_endpoint(endpoint_url)
-        return pull_hf(url, out, revision)
+        return _hub(endpoint_url).pull_hf(url, out, revision)
     return pull_revision(url, out, revision, endpoint_url)

@@ -1,8 +1,9 @@
 """Object stores behind `s3://` and `file://` URLs, with one small interface and plain errors.
 
-Both hold the same layout (see `ccrig_data.storage`); a store only needs whole-object writes
-that appear atomically (S3 PUT and multipart complete do; the local store writes a temp file
-and renames it), so a killed push never leaves a partial object under a final key.
+Both hold the same layout (see `ccrig_data.storage`), under '/'-separated keys relative to the
+store's root; missing objects read as None. A store only needs whole-object writes that appear
+atomically (S3 PUT and multipart complete do; the local store writes a temp file and renames
+it), so a killed push never leaves a partial object under a final key.
 """
 
 from __future__ import annotations
@@ -71,20 +72,6 @@ def parse_url(url: str) -> Location:
     )
 
 
-class Store(Protocol):
-    """Keys are '/'-separated, relative to the store's root; missing objects read as None."""
-
-    url: str
-
-    def check(self) -> None: ...
-    def sizes(self, folder: str) -> dict[str, int]: ...
-    def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None: ...
-    def put_bytes(self, key: str, data: bytes) -> None: ...
-    def get_bytes(self, key: str) -> bytes | None: ...
-    def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]: ...
-    def list(self, folder: str) -> list[str]: ...
-
-
 class LocalStore:
     """A directory with the store layout: a mounted share, a USB disk, a test fixture."""
 
@@ -92,18 +79,16 @@ class LocalStore:
         self.url = location.url
         self.root = Path(location.root)
 
-    def _path(self, key: str) -> Path:
-        return safe_join(self.root, key)
-
     def check(self) -> None:
         if self.root.exists() and not self.root.is_dir():
             raise CcrigError(f"{self.root} is a file, not a store directory; pick another path")
 
     def sizes(self, folder: str) -> dict[str, int]:
-        path = self._path(folder)
+        path = safe_join(self.root, folder)
         if not path.is_dir():
             return {}
-        return {p.name: p.stat().st_size for p in path.iterdir() if not p.name.startswith(".")}
+        files = [p for p in path.iterdir() if p.is_file() and not p.name.startswith(".")]
+        return {p.name: p.stat().st_size for p in files}
 
     def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None:
         """Copy the pairs as they arrive (e.g. as they are hashed), LOCAL_WORKERS at a time."""
@@ -111,7 +96,7 @@ class LocalStore:
             list(pool.map(lambda pair: self._put_file(*pair), pairs))
 
     def _put_file(self, local: Path, key: str) -> None:
-        target = self._path(key)
+        target = safe_join(self.root, key)
         target.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(dir=target.parent, prefix=f".{target.name}.", suffix=".tmp")
         os.close(fd)
@@ -123,10 +108,10 @@ class LocalStore:
             raise
 
     def put_bytes(self, key: str, data: bytes) -> None:
-        write_atomic(self._path(key), data)
+        write_atomic(safe_join(self.root, key), data)
 
     def get_bytes(self, key: str) -> bytes | None:
-        path = self._path(key)
+        path = safe_join(self.root, key)
         return path.read_bytes() if path.is_file() else None
 
     def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]:
@@ -135,7 +120,7 @@ class LocalStore:
             return list(pool.map(lambda pair: self._get_file(*pair), pairs))
 
     def _get_file(self, key: str, local: Path) -> tuple[int, str]:
-        source = self._path(key)
+        source = safe_join(self.root, key)
         if not source.is_file():
             raise CcrigError(f"object {key} is missing from {self.url}; push the revision again")
         digest, size = hashlib.sha256(), 0
@@ -146,14 +131,6 @@ class LocalStore:
                 size += len(chunk)
         return size, digest.hexdigest()
 
-    def list(self, prefix: str) -> list[str]:
-        folder = self._path(prefix)
-        if not folder.is_dir():
-            return []
-        return sorted(
-            p.name for p in folder.iterdir() if p.is_file() and not p.name.startswith(".")
-        )
-
 
 class S3Store:
     """An S3-compatible bucket via s3fs; endpoint and credentials come the standard AWS ways."""
@@ -162,12 +139,8 @@ class S3Store:
         self.url = location.url
         self.bucket = location.root
         self.prefix = location.prefix
-        self.endpoint = (
-            endpoint_url
-            or os.environ.get("AWS_ENDPOINT_URL_S3")
-            or os.environ.get("AWS_ENDPOINT_URL")
-            or "the default AWS endpoint"
-        )
+        from_env = os.environ.get("AWS_ENDPOINT_URL_S3") or os.environ.get("AWS_ENDPOINT_URL")
+        self.endpoint = endpoint_url or from_env or "the default AWS endpoint"
         self.fs = _client(endpoint_url)
 
     def _full(self, key: str) -> str:
@@ -176,21 +149,12 @@ class S3Store:
     @contextlib.contextmanager
     def _errors(self) -> Iterator[None]:
         """Turn s3fs/botocore failures into one-line messages that name the fix (never a secret)."""
-        from botocore.exceptions import (
-            BotoCoreError,
-            ClientError,
-            ConnectionError,
-            HTTPClientError,
-            NoCredentialsError,
-            PartialCredentialsError,
-        )
+        from botocore import exceptions as boto
         from fsspec.exceptions import FSTimeoutError
 
         try:
             yield
-        except CcrigError:
-            raise
-        except (NoCredentialsError, PartialCredentialsError):
+        except (boto.NoCredentialsError, boto.PartialCredentialsError):
             raise CcrigError(
                 f"no AWS credentials for {self.url}: set AWS_ACCESS_KEY_ID and "
                 "AWS_SECRET_ACCESS_KEY, or AWS_PROFILE"
@@ -202,12 +166,12 @@ class S3Store:
             ) from None
         except FileNotFoundError as exc:
             raise CcrigError(f"{self.url}: {_one_line(exc)}; check the bucket and prefix") from None
-        except (ConnectionError, HTTPClientError, FSTimeoutError) as exc:
+        except (boto.ConnectionError, boto.HTTPClientError, FSTimeoutError) as exc:
             raise CcrigError(
                 f"cannot reach S3 endpoint {self.endpoint} ({_one_line(exc)}): check "
                 "AWS_ENDPOINT_URL / --endpoint-url and that the server is up"
             ) from None
-        except (BotoCoreError, ClientError) as exc:
+        except (boto.BotoCoreError, boto.ClientError) as exc:
             raise CcrigError(f"S3 request to {self.endpoint} failed: {_one_line(exc)}") from None
 
     def check(self) -> None:
@@ -280,15 +244,10 @@ class S3Store:
 
         async def every() -> list[tuple[int, str]]:
             gate = asyncio.Semaphore(S3_GET_BATCH)
-
-            async def one(key: str, local: Path) -> tuple[int, str]:
-                async with gate:
-                    return await self._get_hashed(self._full(key), local)
-
-            results = await asyncio.gather(*(one(*pair) for pair in pairs), return_exceptions=True)
-            for result in results:
-                if isinstance(result, BaseException):
-                    raise result
+            jobs = (self._get_hashed(gate, self._full(key), local) for key, local in pairs)
+            results = await asyncio.gather(*jobs, return_exceptions=True)
+            if failed := [r for r in results if isinstance(r, BaseException)]:
+                raise failed[0]
             return results
 
         with self._errors():
@@ -300,40 +259,38 @@ class S3Store:
                     "push the revision again"
                 ) from None
 
-    async def _get_hashed(self, path: str, local: Path) -> tuple[int, str]:
-        """Stream one object to `local`, hashing it; a dropped connection resumes at its offset
-        (as s3fs's own `_get_file` does), up to RETRIES times."""
+    async def _get_hashed(self, gate: asyncio.Semaphore, path: str, local: Path) -> tuple[int, str]:
+        """Once `gate` lets it, stream one object to `local`, hashing it; a dropped connection
+        resumes at its offset (as s3fs's own `_get_file` does), up to RETRIES times."""
         from botocore.exceptions import ClientError
         from s3fs.core import S3_RETRYABLE_ERRORS
         from s3fs.errors import translate_boto_error
 
-        bucket, key, _ = self.fs.split_path(path)
-        client = await self.fs.set_session()  # s3fs's own aiobotocore client, created once
-        digest, size, failures = hashlib.sha256(), 0, 0
-        with open(local, "wb") as f:
-            while True:
-                extra = {"Range": f"bytes={size}-"} if size else {}
-                try:
-                    resp = await client.get_object(Bucket=bucket, Key=key, **extra)
-                except ClientError as exc:
-                    raise translate_boto_error(exc) from None
-                body = resp["Body"]
-                try:
-                    while chunk := await body.read(CHUNK_BYTES):
-                        digest.update(chunk)
-                        f.write(chunk)
-                        size += len(chunk)
-                    return size, digest.hexdigest()
-                except S3_RETRYABLE_ERRORS:
-                    failures += 1
-                    if failures > RETRIES:
-                        raise
-                    await asyncio.sleep(min(1.7**failures * 0.1, 15))
-                finally:
-                    body.close()
-
-    def list(self, folder: str) -> list[str]:
-        return sorted(self.sizes(folder))
+        async with gate:
+            bucket, key, _ = self.fs.split_path(path)
+            client = await self.fs.set_session()  # s3fs's own aiobotocore client, created once
+            digest, size, failures = hashlib.sha256(), 0, 0
+            with open(local, "wb") as f:
+                while True:
+                    extra = {"Range": f"bytes={size}-"} if size else {}
+                    try:
+                        resp = await client.get_object(Bucket=bucket, Key=key, **extra)
+                    except ClientError as exc:
+                        raise translate_boto_error(exc) from None
+                    body = resp["Body"]
+                    try:
+                        while chunk := await body.read(CHUNK_BYTES):
+                            digest.update(chunk)
+                            f.write(chunk)
+                            size += len(chunk)
+                        return size, digest.hexdigest()
+                    except S3_RETRYABLE_ERRORS:
+                        failures += 1
+                        if failures > RETRIES:
+                            raise
+                        await asyncio.sleep(min(1.7**failures * 0.1, 15))
+                    finally:
+                        body.close()
 
 
 _CLIENTS: dict[str, object] = {}
@@ -349,21 +306,13 @@ def _client(endpoint_url: str | None):  # -> s3fs.S3FileSystem, imported lazily
     """
     import s3fs  # imported here: the CLI should start fast when no S3 URL is involved
 
-    names = (
-        "AWS_ACCESS_KEY_ID",
-        "AWS_SECRET_ACCESS_KEY",
-        "AWS_SESSION_TOKEN",
-        "AWS_PROFILE",
-        "AWS_ENDPOINT_URL",
-        "AWS_ENDPOINT_URL_S3",
-        "AWS_CONFIG_FILE",
-        "AWS_SHARED_CREDENTIALS_FILE",
-    )
+    names = """AWS_ACCESS_KEY_ID AWS_SECRET_ACCESS_KEY AWS_SESSION_TOKEN AWS_PROFILE AWS_ENDPOINT_URL
+        AWS_ENDPOINT_URL_S3 AWS_CONFIG_FILE AWS_SHARED_CREDENTIALS_FILE""".split()
     identity = json.dumps([endpoint_url, *(os.environ.get(n) for n in names)])
     cache_key = hashlib.sha256(identity.encode()).hexdigest()  # no secret kept in the clear
     with _CLIENTS_LOCK:
         if cache_key not in _CLIENTS:
-            fs = s3fs.S3FileSystem(
+            fs = _CLIENTS[cache_key] = s3fs.S3FileSystem(
                 endpoint_url=endpoint_url,
                 skip_instance_cache=True,  # fsspec's cache ignores credentials from the env
                 config_kwargs={
@@ -373,12 +322,24 @@ def _client(endpoint_url: str | None):  # -> s3fs.S3FileSystem, imported lazily
                 },
             )
             fs.retries = RETRIES
-            _CLIENTS[cache_key] = fs
         return _CLIENTS[cache_key]
 
 
 def _one_line(exc: BaseException) -> str:
     return " ".join(str(exc).split()) or type(exc).__name__
+
+
+class Store(Protocol):
+    """What every backend offers (keys and layout: the module docstring)."""
+
+    url: str
+
+    def check(self) -> None: ...
+    def sizes(self, folder: str) -> dict[str, int]: ...
+    def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None: ...
+    def put_bytes(self, key: str, data: bytes) -> None: ...
+    def get_bytes(self, key: str) -> bytes | None: ...
+    def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]: ...
 
 
 def open_store(location: Location, endpoint_url: str | None = None) -> Store:

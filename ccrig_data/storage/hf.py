@@ -8,9 +8,8 @@ Hub, and its upload dedupes content that is already there, which is what an inte
 resumes from. Pull downloads the snapshot beside the destination, checks every file against
 the manifest and moves only the manifest's files into place.
 
-No live Hub is reachable from the CI machine, so this path is tested against a stand-in for
-`HfApi`/`snapshot_download` only; the manifest, verification and install steps are the ones the
-S3 tests exercise.
+No live Hub is reachable from CI: tests use a stand-in for `HfApi`/`snapshot_download`, while
+the manifest, verification and install steps are the ones the S3 tests exercise.
 """
 
 from __future__ import annotations
@@ -27,16 +26,14 @@ from pathlib import Path
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import safe_join
 from ccrig_data.storage.backends import parse_url
-from ccrig_data.storage.install import HASH_WORKERS, PushResult, install_tree, push_refs
 from ccrig_data.storage.manifest import (
     FileEntry,
+    check_content,
     decode_manifest,
-    describe_tree,
     encode_manifest,
     hash_file,
-    scan_tree,
-    verify_file,
 )
+from ccrig_data.storage.transfer import HASH_WORKERS, PushResult, install_tree, plan_push
 
 MANIFEST_PATH = ".ccrig/manifest.json"
 
@@ -49,8 +46,6 @@ def _hub_errors(url: str) -> Iterator[None]:
 
     try:
         yield
-    except CcrigError:
-        raise
     except (errors.RevisionNotFoundError, errors.RemoteEntryNotFoundError) as exc:
         raise CcrigError(f"{url}: {_first_line(exc)}; check --revision / the tag") from None
     except errors.RepositoryNotFoundError:
@@ -76,37 +71,26 @@ def push_hf(path: Path, url: str, tag: str | None = None) -> PushResult:
     import huggingface_hub as hub
 
     repo_id = parse_url(url).root
-    files = scan_tree(path)
-    source_kind, codebase_version = describe_tree(path)
-    tags = [name for name in push_refs(tag, codebase_version) if name != "main"]
+    files, source_kind, codebase_version, refs = plan_push(path, tag)
     with ThreadPoolExecutor(max_workers=HASH_WORKERS) as pool:
-        hashes = list(pool.map(hash_file, [local for _, local in files]))
-    entries = [
-        FileEntry(rel, size, digest) for (rel, _), (size, digest) in zip(files, hashes, strict=True)
-    ]
+        entries = list(pool.map(lambda file: FileEntry(file[0], *hash_file(file[1])), files))
     revision, manifest = encode_manifest(entries, source_kind, codebase_version)
-    ops: list = [
-        hub.CommitOperationAdd(path_in_repo=rel, path_or_fileobj=str(p)) for rel, p in files
-    ]
-    ops.append(hub.CommitOperationAdd(path_in_repo=MANIFEST_PATH, path_or_fileobj=manifest))
+    adds = [(rel, str(local)) for rel, local in files] + [(MANIFEST_PATH, manifest)]
+    ops: list = [hub.CommitOperationAdd(path_in_repo=rel, path_or_fileobj=src) for rel, src in adds]
     keep = {rel for rel, _ in files} | {MANIFEST_PATH, ".gitattributes"}
     api = hub.HfApi()
     with _hub_errors(url):
         api.create_repo(repo_id, repo_type="dataset", exist_ok=True)
         stale = set(api.list_repo_files(repo_id, repo_type="dataset")) - keep
         ops += [hub.CommitOperationDelete(path_in_repo=p) for p in sorted(stale)]
-        commit = api.create_commit(
-            repo_id,
-            ops,
-            commit_message=f"ccrig push: revision {revision}",
-            repo_type="dataset",
-        )
-        for name in tags:
+        message = f"ccrig push: revision {revision}"
+        commit = api.create_commit(repo_id, ops, commit_message=message, repo_type="dataset")
+        for name in refs[1:]:  # main moves with the commit itself
             with contextlib.suppress(hub.errors.RevisionNotFoundError):
                 api.delete_tag(repo_id, tag=name, repo_type="dataset")
             api.create_tag(repo_id, tag=name, revision=commit.oid, repo_type="dataset")
     total = sum(e.size for e in entries)
-    return PushResult(commit.oid, ("main", *tags), len(files), len(files), 0, total, total)
+    return PushResult(commit.oid, refs, len(files), len(files), 0, total, total)
 
 
 def pull_hf(url: str, out: Path, revision: str | None) -> Path:
@@ -137,7 +121,7 @@ def pull_hf(url: str, out: Path, revision: str | None) -> Path:
                 source = safe_join(snapshot, entry.path)
                 if not source.is_file():
                     raise CcrigError(f"{entry.path} is missing from {location.url}; push again")
-                verify_file(source, entry)
+                check_content(entry, *hash_file(source))
                 target = safe_join(staging, entry.path)
                 target.parent.mkdir(parents=True, exist_ok=True)
                 os.replace(source, target)

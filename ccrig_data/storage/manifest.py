@@ -1,21 +1,18 @@
 """Revision manifests: what a push records and what a pull checks, for every backend.
 
-A manifest is canonical JSON (sorted keys, no spaces) listing every file's relative POSIX path,
-size and sha256, plus when it was made, what kind of tree it is and the LeRobot
-`codebase_version` when there is one. Its revision id is the sha256 of those exact bytes, so a
-manifest read back from a store proves itself: a pull recomputes the id before trusting any
-path or hash in it.
+A manifest is canonical JSON (sorted keys, no spaces; its fields are listed in
+`ccrig_data.storage`) whose revision id is the sha256 of those exact bytes, so a manifest read
+back from a store proves itself: a pull recomputes the id before trusting any path or hash in it.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import hashlib
 import json
 import os
 import re
 import sys
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from datetime import UTC, datetime
 from pathlib import Path, PurePosixPath
 
@@ -44,22 +41,11 @@ class Manifest:
     codebase_version: str | None
     files: tuple[FileEntry, ...]
 
-    @property
-    def total_size(self) -> int:
-        return sum(f.size for f in self.files)
-
 
 def hash_file(path: Path) -> tuple[int, str]:
     """(size, sha256 hex) of a file, streamed so big parquet/video files never sit in memory."""
     with open(path, "rb") as f:
-        size = os.fstat(f.fileno()).st_size
-        digest = hashlib.file_digest(f, "sha256").hexdigest()
-    return size, digest
-
-
-def verify_file(path: Path, entry: FileEntry) -> None:
-    """Refuse a downloaded file whose size or sha256 differs from the manifest's."""
-    check_content(entry, *hash_file(path))
+        return os.fstat(f.fileno()).st_size, hashlib.file_digest(f, "sha256").hexdigest()
 
 
 def check_content(entry: FileEntry, size: int, digest: str) -> None:
@@ -110,9 +96,7 @@ def describe_tree(root: Path) -> tuple[str, str | None]:
         except (OSError, ValueError, AttributeError) as exc:
             raise CcrigError(f"{info} is not valid JSON ({exc}); fix or remove it") from None
         return "lerobot-dataset", str(version) if version else None
-    if (Path(root) / "config.json").is_file():
-        return "run", None
-    return "directory", None
+    return ("run" if (Path(root) / "config.json").is_file() else "directory"), None
 
 
 def encode_manifest(
@@ -125,10 +109,7 @@ def encode_manifest(
         "source_kind": source_kind,
         "codebase_version": codebase_version,
         "total_size": sum(f.size for f in files),
-        "files": [
-            {"path": f.path, "size": f.size, "sha256": f.sha256}
-            for f in sorted(files, key=lambda f: f.path)
-        ],
+        "files": [asdict(f) for f in sorted(files, key=lambda f: f.path)],
     }
     data = json.dumps(body, sort_keys=True, separators=(",", ":")).encode() + b"\n"
     return hashlib.sha256(data).hexdigest(), data
@@ -145,58 +126,42 @@ def decode_manifest(revision: str, data: bytes, where: str) -> Manifest:
         files = tuple(
             FileEntry(str(f["path"]), int(f["size"]), str(f["sha256"])) for f in body["files"]
         )
-        manifest = Manifest(
-            revision=revision,
-            created=str(body["created"]),
-            source_kind=str(body["source_kind"]),
-            codebase_version=body.get("codebase_version"),
-            files=files,
-        )
+        header = str(body["created"]), str(body["source_kind"]), body.get("codebase_version")
     except (ValueError, KeyError, TypeError, AttributeError) as exc:
         raise CcrigError(
             f"revision {revision} at {where} has an unreadable manifest: {exc}"
         ) from None
-    check_paths(manifest, where)
-    return _without_journal(manifest, where)
+    return Manifest(revision, *header, _deliverable(files, revision, where))
 
 
-def _without_journal(manifest: Manifest, where: str) -> Manifest:
-    """A pulled dataset is a committed one: a commit journal in a revision is never delivered
-    (an older ccrig could push one), since opening a dataset acts on it."""
+def _deliverable(files: tuple[FileEntry, ...], revision: str, where: str) -> tuple[FileEntry, ...]:
+    """The files a pull delivers. Refuses paths that escape the destination, collide, or name a
+    file and a folder at once; drops a commit journal (an older ccrig could push one), since a
+    pulled dataset is a committed one and opening a dataset acts on it."""
     probe = Path("/ccrig-destination")
-    kept = tuple(f for f in manifest.files if safe_join(probe, f.path) != probe / PENDING_JOURNAL)
-    if len(kept) < len(manifest.files):
-        print(
-            f"ccrig: revision {manifest.revision} at {where} holds a pending commit journal "
-            f"({PENDING_JOURNAL}); not delivering it",
-            file=sys.stderr,
-        )
-    return dataclasses.replace(manifest, files=kept)
-
-
-def check_paths(manifest: Manifest, where: str) -> None:
-    """Refuse paths that escape the destination, collide, or name a file and a folder at once."""
-    probe = Path("/ccrig-destination")
-    seen: set[str] = set()
-    for entry in manifest.files:
+    seen: dict[str, FileEntry] = {}  # normalised path -> entry, in manifest order
+    for entry in files:
         if not _SHA256.fullmatch(entry.sha256) or entry.size < 0:
-            raise CcrigError(f"revision {manifest.revision} at {where}: bad entry {entry}")
+            raise CcrigError(f"revision {revision} at {where}: bad entry {entry}")
         plain = "\0" not in entry.path and "\\" not in entry.path
         target = safe_join(probe, entry.path) if plain else probe
         if target == probe:
-            raise CcrigError(
-                f"path {entry.path!r} in revision {manifest.revision} is not a file path"
-            )
+            raise CcrigError(f"path {entry.path!r} in revision {revision} is not a file path")
         seen_as = target.relative_to(probe).as_posix()
         if seen_as in seen:
-            raise CcrigError(f"path {entry.path!r} appears twice in revision {manifest.revision}")
-        seen.add(seen_as)
+            raise CcrigError(f"path {entry.path!r} appears twice in revision {revision}")
+        seen[seen_as] = entry
     for name in seen:
         for parent in PurePosixPath(name).parents:
             if str(parent) in seen:
-                raise CcrigError(
-                    f"{parent} is both a file and a folder in revision {manifest.revision}"
-                )
+                raise CcrigError(f"{parent} is both a file and a folder in revision {revision}")
+    if PENDING_JOURNAL in seen:
+        print(
+            f"ccrig: revision {revision} at {where} holds a pending commit journal "
+            f"({PENDING_JOURNAL}); not delivering it",
+            file=sys.stderr,
+        )
+    return tuple(entry for name, entry in seen.items() if name != PENDING_JOURNAL)
 
 
 def check_ref(name: str, what: str = "tag") -> str:
