@@ -269,6 +269,45 @@ class EvalLog:
         return row
 
 
+def plot_curves(
+    runs: dict[str, list[Path]], csv_name: str, path: Path, x: str, names: list[str] | None = None
+) -> None:
+    """Evaluation curves (`csv_name` of each run: offline eval.csv, finetune curve.csv) against
+    `x`: per label the mean over its runs, the min-max band shaded, beside the baselines (random
+    dashed, still dotted). `names`: the metrics (default: every policy metric of the CSV)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tables = {}
+    for label, label_runs in runs.items():
+        tables[label] = []
+        for run in label_runs:
+            with open(run / csv_name, newline="") as f:
+                tables[label].append(list(csv.DictReader(f)))
+    first = next(iter(tables.values()))[0][0]
+    names = names or [k.split("/", 1)[1] for k in first if k.startswith("policy/")]
+    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3), squeeze=False)
+    for label, label_tables in tables.items():
+        n = min(len(t) for t in label_tables)
+        steps = [int(float(r["step"])) for r in label_tables[0][:n]]
+        for ax, name in zip(axes[0], names, strict=True):
+            values = np.array([[float(r[f"policy/{name}"]) for r in t[:n]] for t in label_tables])
+            ax.plot(steps, values.mean(0), marker=".", label=label)
+            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
+    for ax, name in zip(axes[0], names, strict=True):
+        for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
+            if first.get(f"{baseline}/{name}"):
+                ax.axhline(float(first[f"{baseline}/{name}"]), ls=style, c="grey", label=baseline)
+        ax.set_title(f"final {name}")
+        ax.set_xlabel(x)
+    axes[0][0].legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
 class PeriodicEval:
     """`evaluate_env` during training: the baselines once (they never change), every row kept in
     a CSV (`EvalLog`); returns the row's policy and baseline means for TensorBoard."""

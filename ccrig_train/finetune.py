@@ -120,36 +120,6 @@ def explore_episode(
     }
 
 
-def plot_curve(csv_path: Path, png_path: Path) -> None:
-    """Eval metrics against env steps, the policy solid, the baselines grey (random dashed)."""
-    import csv
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from ccrig_train.evaluate import BASELINES
-
-    with open(csv_path, newline="") as f:
-        rows = list(csv.DictReader(f))
-    names = [k.split("/", 1)[1] for k in rows[0] if k.startswith("policy/")]
-    fig, axes = plt.subplots(1, len(names), figsize=(3.2 * len(names), 2.8), squeeze=False)
-    steps = [float(r["step"]) for r in rows]  # env steps
-    for ax, name in zip(axes[0], names, strict=True):
-        ax.plot(steps, [float(r[f"policy/{name}"]) for r in rows], marker="o", label="policy")
-        for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
-            if rows[0].get(f"{baseline}/{name}"):
-                value = float(rows[0][f"{baseline}/{name}"])
-                ax.axhline(value, ls=style, c="grey", label=baseline)
-        ax.set_title(name)
-        ax.set_xlabel("env steps")
-    axes[0][0].legend()
-    fig.tight_layout()
-    fig.savefig(png_path, dpi=100)
-    plt.close(fig)
-
-
 def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
@@ -179,7 +149,12 @@ def _finetune(
     from ccrig_data.dataset import POLICY_TASK, DatasetAppender
     from ccrig_data.envs import make_env
     from ccrig_train.device import resolve_device, seed_everything
-    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
+    from ccrig_train.evaluate import (
+        GoalReachingPolicy,
+        PeriodicEval,
+        plot_curves,
+        write_policy_file,
+    )
     from ccrig_train.latents import Observer, dataset_latents
     from ccrig_train.loop import Cadence, TrainingLoop
     from ccrig_train.offline import build_buffer
@@ -236,7 +211,7 @@ def _finetune(
 
         def evaluate(_: int) -> dict[str, float]:
             row = periodic(env_steps, {"episodes": done})
-            plot_curve(out / CURVE_CSV, out / CURVE_PNG)
+            plot_curves({"policy": [out]}, CURVE_CSV, out / CURVE_PNG, "env steps")
             return row
 
         def episode(_: int) -> dict[str, Any]:

@@ -314,44 +314,6 @@ def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int,
     return "\n".join(lines) + "\n"
 
 
-def _curves(env: str, runs: dict[str, list[Path]], csv_name: str, x: str, path: Path) -> None:
-    """Each method's evaluation curve (`csv_name` of its runs: offline eval.csv or finetune
-    curve.csv), mean over seeds with the min-max band shaded, beside the baselines (dashed
-    random, dotted still): the paper's learning-curve figure."""
-    import csv
-
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    names = [OBJECT_METRIC[env], "success"]
-    fig, axes = plt.subplots(1, len(names), figsize=(4.5 * len(names), 3.2))
-    first: dict[str, str] = {}
-    for method, method_runs in runs.items():
-        tables = []
-        for run in method_runs:
-            with open(run / csv_name, newline="") as f:
-                tables.append(list(csv.DictReader(f)))
-        n = min(len(t) for t in tables)
-        first = first or tables[0][0]
-        steps = [int(r["step"]) for r in tables[0][:n]]
-        for ax, name in zip(axes, names, strict=True):
-            values = np.array([[float(r[f"policy/{name}"]) for r in t[:n]] for t in tables])
-            ax.plot(steps, values.mean(0), marker=".", label=method)
-            ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
-    for ax, name in zip(axes, names, strict=True):
-        for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
-            if first.get(f"{baseline}/{name}"):
-                ax.axhline(float(first[f"{baseline}/{name}"]), ls=style, c="grey", label=baseline)
-        ax.set_title(f"{env}: final {name}")
-        ax.set_xlabel(x)
-    axes[0].legend()
-    fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-
-
 def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -> None:
     """The paper's figure: contexts s0 / CC-VAE samples with that z_c / VAE prior samples."""
     import torch
@@ -441,6 +403,7 @@ def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
 
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
+    from ccrig_train.evaluate import plot_curves
     from ccrig_train.finetune import CURVE_CSV
 
     scale = cfg.scale_for(env)
@@ -470,11 +433,12 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
     # curves.png: the online learning curves (the paper's figure) when the profile finetunes
+    names = [OBJECT_METRIC[env], "success"]
     offline_png = out / ("offline_curves.png" if ft_runs else "curves.png")
-    _curves(env, runs, "eval.csv", "offline TD3 updates", offline_png)
+    plot_curves(runs, "eval.csv", offline_png, f"{env}: offline TD3 updates", names)
     if ft_runs:
-        x = "online env steps (after offline pretraining)"
-        _curves(env, ft_runs, CURVE_CSV, x, out / "curves.png")
+        x = f"{env}: online env steps (after offline pretraining)"
+        plot_curves(ft_runs, CURVE_CSV, out / "curves.png", x, names)
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
