@@ -9,7 +9,8 @@ Target (scale-out issue): rate(K) / (K x rate(1)) >= 0.9 with K = 2 here.
 
 It also prints where the writer's time goes: recorded episodes written again through
 `DatasetAppender` in this process alone, with lerobot's calls timed (ms per frame; target
-<= 0.3 ms in all).
+<= 0.3 ms in all), for each setting of lerobot's image-writer knobs (threads, processes: PNGs
+written in the background; lerobot's batch_encoding_size is for video features only).
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ from ccrig_data.collect import (
     collect,
     rollout_random_episode,
 )
+
+# (threads, processes), lerobot's default first; each process runs its own `threads` threads
+IMAGE_WRITER_KNOBS = [(0, 0), (1, 0), (4, 0), (1, 1), (4, 1)]
 
 
 def one_worker_frames_per_second(config: CollectConfig) -> float:
@@ -63,9 +67,11 @@ def k_workers(config: CollectConfig) -> tuple[float, float]:
     return config.episodes * config.horizon / wall, spent[0]
 
 
-def writer_breakdown(config: CollectConfig, episodes: int) -> dict[str, float]:
+def writer_breakdown(
+    config: CollectConfig, episodes: int, image_writer: tuple[int, int]
+) -> dict[str, float]:
     """ms per frame of the writer alone and of the lerobot calls inside it (nested: stats
-    are part of save_episode)."""
+    are part of save_episode), with lerobot's (image_writer_threads, image_writer_processes)."""
     import lerobot.datasets.dataset_writer as writer_mod
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
@@ -103,7 +109,7 @@ def writer_breakdown(config: CollectConfig, episodes: int) -> dict[str, float]:
     out = Path(tempfile.mkdtemp(prefix="ccrig-bench-writer-")) / "ds"
     try:
         start = time.perf_counter()
-        with DatasetAppender(out, features, robot_type) as appender:
+        with DatasetAppender(out, features, robot_type, image_writer=image_writer) as appender:
             for i in range(episodes):
                 appender.add_episode(recorded[i % len(recorded)], RANDOM_TASK)
         spent = {"writer in all": time.perf_counter() - start, **spent}
@@ -143,9 +149,12 @@ def main() -> None:
     print(f"{args.workers} workers         {many:8.0f} frames/s  (merge {merge_s:.1f} s of it)")
     print(f"scaling ratio     {ratio:8.2f}  rate(K) / (K x rate(1)), target >= 0.9")
     if args.writer_episodes:
-        parts = writer_breakdown(config, args.writer_episodes)
-        print(f"writer alone, ms per frame ({args.writer_episodes} episodes, one process):")
-        print("  " + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()) + "  (target <= 0.3)")
+        print(f"writer alone, ms per frame ({args.writer_episodes} episodes, one process;"
+              " target <= 0.3 in all):")  # fmt: skip
+        for knobs in IMAGE_WRITER_KNOBS:
+            parts = writer_breakdown(config, args.writer_episodes, knobs)
+            print(f"  threads {knobs[0]} processes {knobs[1]}: "
+                  + ", ".join(f"{k} {v:.2f}" for k, v in parts.items()))  # fmt: skip
 
 
 if __name__ == "__main__":

@@ -593,7 +593,9 @@ class DatasetAppender:
     commits every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first
     (`math.inf` for both: only when `flush()` is called, e.g. beside a training checkpoint).
     `metadata` maps a relative path to a JSON object written into a newly created dataset
-    (e.g. the collection config).
+    (e.g. the collection config). `image_writer` is lerobot's (threads, processes) for writing
+    frames' PNGs in the background (its default (0, 0): in `add_frame`; bench/collect.py
+    measures both).
     """
 
     def __init__(
@@ -605,8 +607,12 @@ class DatasetAppender:
         flush_episodes: float = 10,
         flush_seconds: float = 30.0,
         metadata: dict[str, Any] | None = None,
+        image_writer: tuple[int, int] = (0, 0),
     ) -> None:
+        if image_writer[1] and not image_writer[0]:  # its processes would start no thread
+            raise CcrigError("lerobot's image-writer processes need at least one thread each")
         self.root = Path(root)
+        self.image_writer = image_writer
         self.staging = _staging_dir(self.root)
         self.features = features
         self.robot_type = robot_type
@@ -642,6 +648,8 @@ class DatasetAppender:
         if self.staging.exists():
             shutil.rmtree(self.staging)
         repo_id = repo_id_for(self.root)
+        threads, processes = self.image_writer
+        knobs = {"image_writer_threads": threads, "image_writer_processes": processes}
         if not self.root.exists():
             writer = LeRobotDataset.create(
                 repo_id,
@@ -650,12 +658,13 @@ class DatasetAppender:
                 root=self.staging,
                 robot_type=self.robot_type,
                 use_videos=False,
+                **knobs,
             )
             for rel, obj in self.metadata.items():
                 write_json(self.staging / rel, obj)
             return writer
         _stage_metadata(self.root, self.staging)
-        return LeRobotDataset.resume(repo_id, root=self.staging)
+        return LeRobotDataset.resume(repo_id, root=self.staging, **knobs)
 
     def add_episode(
         self, frames: dict[str, np.ndarray], task: str, record: dict[str, Any] | None = None
