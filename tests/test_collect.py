@@ -407,3 +407,26 @@ def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):
     monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.7.0")
     with ds_mod.lerobot_speedups() as active:
         assert not active and writer.embed_images is io_utils.embed_images
+
+
+def test_lerobots_image_writer_threads_write_the_same_dataset(tmp_path):
+    """bench/collect.py measures lerobot's image-writer knobs; each writes the same bytes."""
+    from ccrig_data.dataset import dataset_features
+    from ccrig_data.errors import CcrigError
+
+    env = make_env("nav2d", horizon=10)
+    config = CollectConfig(env="nav2d", horizon=10)
+    episodes = [rollout_random_episode(env, i, config) for i in range(2)]
+    features, robot = dataset_features(env.unwrapped), env.unwrapped.robot_type
+    env.close()
+    written = []
+    for knobs in ((0, 0), (2, 0)):
+        root = tmp_path / f"threads-{knobs[0]}"
+        with DatasetAppender(root, features, robot, image_writer=knobs) as appender:
+            for episode in episodes:
+                appender.add_episode(episode, "random interaction")
+        written.append(image_bytes(root))
+    assert written[0] == written[1] and len(written[0]) == 2 * 11
+    with pytest.raises(CcrigError, match="at least one thread"):
+        DatasetAppender(tmp_path / "none", features, robot, image_writer=(0, 1))
+    assert not (tmp_path / "none").exists()
