@@ -7,51 +7,37 @@ imported, hence before the env modules are.
 from __future__ import annotations
 
 import importlib
+import inspect
 import os
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
 
+from ccrig_data.envs.protocol import GoalEnv  # noqa: E402
 from ccrig_data.errors import CcrigError  # noqa: E402
 
 ENV_IDS = {"pusher": "ccrig/MultiColorPusher-v0", "nav2d": "ccrig/MultiColorNav2D-v0"}
-_ENTRY_POINTS = {
-    "pusher": "ccrig_data.envs.pusher:MultiColorPusherEnv",
-    "nav2d": "ccrig_data.envs.nav2d:MultiColorNav2DEnv",
-}
+_CLASSES = {"pusher": "MultiColorPusherEnv", "nav2d": "MultiColorNav2DEnv"}
 
 for _name, _env_id in ENV_IDS.items():
     if _env_id not in gym.registry:
         # The envs truncate themselves at their own `horizon`, so no TimeLimit wrapper.
-        gym.register(id=_env_id, entry_point=_ENTRY_POINTS[_name], max_episode_steps=None)
+        entry_point = f"ccrig_data.envs.{_name}:{_CLASSES[_name]}"
+        gym.register(id=_env_id, entry_point=entry_point, max_episode_steps=None)
 
 
 def _takes(env_id: str):
     """Which keyword arguments the env's constructor accepts (ours take image_size and horizon;
     a user's env gets them only if its signature names them)."""
-    import inspect
-
-    from gymnasium.envs.registration import load_env_creator
-
     entry = gym.spec(env_id).entry_point
-    creator = load_env_creator(entry) if isinstance(entry, str) else entry
+    creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
     params = inspect.signature(creator).parameters
     anything = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     return lambda name: anything or name in params
 
 
-GOAL_API = (
-    "sample_goal",
-    "set_goal",
-    "render_goal",
-    "horizon",
-    "fps",
-    "robot_type",
-    "state_names",
-    "metric_names",
-    "context_names",
-)  # fmt: skip  (protocol.py)
+GOAL_API = ("sample_goal", "set_goal", "render_goal", *GoalEnv.__annotations__)
 
 
 def make_env(

@@ -13,6 +13,8 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
+from ccrig_data.envs.protocol import ImageGoalEnv
+
 BOUND = 4.0
 BALL_RADIUS = 1.2
 VIEW_BOUND = 5.2
@@ -46,7 +48,7 @@ def _padded_box(wall: str) -> np.ndarray:
     )
 
 
-class MultiColorNav2DEnv(gym.Env):
+class MultiColorNav2DEnv(ImageGoalEnv):
     """Navigate a random-colour ball to a goal position; the context is colour and wall layout.
 
     Every reset draws the scene with the ball at the centre first and returns that image as
@@ -55,36 +57,20 @@ class MultiColorNav2DEnv(gym.Env):
     nav2d).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     metric_names = ("distance", "success")
     context_names = ("color", "walls")
     state_names = ["x", "y"]
     robot_type = "ccrig_point_robot"
-    fps = 10
 
     def __init__(
         self, image_size: int = 48, horizon: int = 20, render_mode: str | None = None
     ) -> None:
-        self.image_size = image_size
-        self.horizon = horizon
-        self.render_mode = render_mode
         space = gym.spaces.Box(-BOUND, BOUND, (2,), np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.observation_space = gym.spaces.Dict(
-            {
-                "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
-                "state": space,
-                "achieved_goal": space,
-                "desired_goal": space,
-            }
-        )
+        super().__init__(image_size, horizon, render_mode, space)
         self._pos = np.zeros(2)
-        self._goal = np.zeros(2, np.float32)
-        self._color = np.zeros(3, np.float32)
         self._config = 0
         self._boxes: list[np.ndarray] = []
         self._background = np.full((image_size, image_size, 3), 255, np.uint8)
-        self._steps = 0
         self._image = self._background
 
     # --- gymnasium API -------------------------------------------------------------------
@@ -103,28 +89,11 @@ class MultiColorNav2DEnv(gym.Env):
         self._goal = self.sample_goal()
         self._steps = 0
         obs = self._observe()
-        return obs, {**self._info(), "reset_observation": reset_obs}
-
-    def step(
-        self, action: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        delta = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        self._pos = self._move(self._pos, delta)
-        self._steps += 1
-        obs = self._observe()
-        info = self._info()
-        truncated = self._steps >= self.horizon
-        return obs, -info["distance"], False, truncated, info
-
-    def render(self) -> np.ndarray:
-        return self._image.copy()
+        return obs, {**self._info(obs["state"]), "reset_observation": reset_obs}
 
     # --- goal API (ccrig_data.envs.protocol.GoalEnv) -------------------------------------
     def sample_goal(self) -> np.ndarray:
         return self._free_position().astype(np.float32)
-
-    def set_goal(self, goal: np.ndarray) -> None:
-        self._goal = np.asarray(goal, np.float32).reshape(2).copy()
 
     def render_goal(self, goal: np.ndarray) -> np.ndarray:
         return self._draw(np.asarray(goal, np.float64).reshape(2))
@@ -139,13 +108,13 @@ class MultiColorNav2DEnv(gym.Env):
             pos = self.np_random.uniform(-BOUND, BOUND, 2)
         return pos
 
-    def _move(self, pos: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    def _act(self, delta: np.ndarray) -> None:
         """Move one axis at a time, stopping at the first padded wall box the move would enter.
 
         Per-axis handling lets the ball slide along a wall (as multiworld's point mass does).
         The ball is never strictly inside a box, so the stopping point is the box's near face.
         """
-        pos = pos.copy()
+        pos = self._pos.copy()
         for axis in (0, 1):
             other = 1 - axis
             start = pos[axis]
@@ -158,7 +127,7 @@ class MultiColorNav2DEnv(gym.Env):
                 elif end < hi[axis] <= start:
                     end = hi[axis]
             pos[axis] = end
-        return pos
+        self._pos = pos
 
     def _to_pixels(self, xy: np.ndarray, scale: float) -> tuple[float, float]:
         """World (y up, +-VIEW_BOUND) to image coordinates (row down) at `scale` pixels/unit."""
@@ -169,16 +138,9 @@ class MultiColorNav2DEnv(gym.Env):
         scale = self.image_size / (2 * VIEW_BOUND)
         thickness = max(1, round(self.image_size / 48))
         for wall in walls:
-            x0, y0, x1, y1 = WALL_SEGMENTS[wall]
-            p0 = self._to_pixels(np.array([x0, y0]), scale)
-            p1 = self._to_pixels(np.array([x1, y1]), scale)
-            cv2.line(
-                image,
-                (round(p0[0]), round(p0[1])),
-                (round(p1[0]), round(p1[1])),
-                (0, 0, 0),
-                thickness,
-            )
+            segment = WALL_SEGMENTS[wall]
+            ends = [self._to_pixels(np.array(xy), scale) for xy in (segment[:2], segment[2:])]
+            cv2.line(image, *[(round(x), round(y)) for x, y in ends], (0, 0, 0), thickness)
         return image
 
     def _draw(self, pos: np.ndarray) -> np.ndarray:
@@ -192,23 +154,16 @@ class MultiColorNav2DEnv(gym.Env):
         cv2.circle(image, centre, round(BALL_RADIUS * scale * f), color, -1, cv2.LINE_AA, _SHIFT)
         return image
 
-    def _observe(self) -> dict[str, np.ndarray]:
-        state = self._pos.astype(np.float32)
-        self._image = self._draw(self._pos)
-        return {
-            "image": self._image,
-            "state": state,
-            "achieved_goal": state.copy(),
-            "desired_goal": self._goal.copy(),
-        }
+    def _state(self) -> np.ndarray:
+        return self._pos.astype(np.float32)
 
-    def _info(self) -> dict[str, Any]:
-        distance = float(np.linalg.norm(self._pos.astype(np.float32) - self._goal))
+    def _render(self) -> np.ndarray:
+        return self._draw(self._pos)
+
+    def _info(self, state: np.ndarray) -> dict[str, Any]:
+        distance = float(np.linalg.norm(state - self._goal))
         return {
-            "context": {
-                "color": self._color.copy(),
-                "walls": np.array([self._config], np.float32),
-            },
+            "context": {"color": self._color.copy(), "walls": np.array([self._config], np.float32)},
             "distance": distance,
             "success": float(distance < SUCCESS_THRESHOLD),
         }

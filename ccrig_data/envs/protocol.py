@@ -27,8 +27,9 @@ Evaluation and finetuning use only this protocol, so a real-robot env that imple
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
+import gymnasium as gym
 import numpy as np
 
 
@@ -46,3 +47,51 @@ class GoalEnv(Protocol):
     def set_goal(self, goal: np.ndarray) -> None: ...
 
     def render_goal(self, goal: np.ndarray) -> np.ndarray: ...
+
+
+class ImageGoalEnv(gym.Env):
+    """What the built-in envs share (a user's env need not derive from it): 2-D actions in [-1, 1],
+    the observation dict, goals in state space, the distance reward, truncation at `horizon`.
+    A subclass provides `_act(action)`, `_state()`, `_render()` and `_info(state)`."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+    fps = 10
+
+    def __init__(
+        self, image_size: int, horizon: int, render_mode: str | None, state_space: gym.Space
+    ) -> None:
+        self.image_size, self.horizon, self.render_mode = image_size, horizon, render_mode
+        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
+        image_space = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
+        goal_keys = ("state", "achieved_goal", "desired_goal")
+        spaces = {"image": image_space, **dict.fromkeys(goal_keys, state_space)}
+        self.observation_space = gym.spaces.Dict(spaces)
+        self._goal = np.zeros(state_space.shape, np.float32)
+        self._color = np.zeros(3, np.float32)
+        self._steps = 0
+
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+        self._act(np.clip(np.asarray(action, np.float64), -1.0, 1.0))
+        self._steps += 1
+        obs = self._observe()
+        reward = -float(np.linalg.norm(obs["state"] - self._goal))
+        truncated = self._steps >= self.horizon
+        return obs, reward, False, truncated, self._info(obs["state"])
+
+    def render(self) -> np.ndarray:
+        return self._image.copy()
+
+    def set_goal(self, goal: np.ndarray) -> None:
+        self._goal = np.asarray(goal, np.float32).reshape(self._goal.shape).copy()
+
+    def _observe(self) -> dict[str, np.ndarray]:
+        state = self._state()
+        self._image = self._render()
+        return {
+            "image": self._image,
+            "state": state,
+            "achieved_goal": state.copy(),
+            "desired_goal": self._goal.copy(),
+        }

@@ -12,6 +12,8 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from ccrig_data.envs.protocol import ImageGoalEnv
+
 TIMESTEP = 0.002
 SUBSTEPS = 50
 # The hand is moved towards its target in this many equal increments per env step, so it sweeps
@@ -22,22 +24,17 @@ HAND_Z = 0.06
 HAND_RADIUS = 0.015
 PUCK_RADIUS = 0.05
 PUCK_HALF_HEIGHT = 0.015
-HAND_LOW = np.array([-0.1, 0.5])
-HAND_HIGH = np.array([0.1, 0.7])
-PUCK_LOW = np.array([-0.19, 0.51])
-PUCK_HIGH = np.array([0.19, 0.69])
+HAND_LOW, HAND_HIGH = np.array([-0.1, 0.5]), np.array([0.1, 0.7])
+PUCK_LOW, PUCK_HIGH = np.array([-0.19, 0.51]), np.array([0.19, 0.69])
 # Tasks (reset without `random_start`, as evaluation and finetuning do): the authors' start, the
 # puck at (0, 0.6) and the hand below it, and puck goals the hand can push the puck to. The hand
 # (|x| <= 0.1, radius 0.015) touches a puck of radius 0.05 only while the puck's centre is
 # within |x| <= 0.165, so the authors' goal range |x| <= 0.19 made ~24% of tasks unsolvable.
 PUCK_START = np.array([0.0, 0.6])
 HAND_START = np.array([0.0, 0.5])
-PUCK_GOAL_LOW = np.array([-0.15, 0.51])
-PUCK_GOAL_HIGH = np.array([0.15, 0.69])
-HAND_GOAL_LOW = np.array([-0.05, 0.55])
-HAND_GOAL_HIGH = np.array([0.05, 0.65])
-TABLE_LOW = np.array([-1.2, -0.6])
-TABLE_HIGH = np.array([1.2, 1.8])
+PUCK_GOAL_LOW, PUCK_GOAL_HIGH = np.array([-0.15, 0.51]), np.array([0.15, 0.69])
+HAND_GOAL_LOW, HAND_GOAL_HIGH = np.array([-0.05, 0.55]), np.array([0.05, 0.65])
+TABLE_LOW, TABLE_HIGH = np.array([-1.2, -0.6]), np.array([1.2, 1.8])
 SETTLE_SUBSTEPS = 25
 SUCCESS_THRESHOLD = 0.06
 
@@ -75,7 +72,7 @@ _XML = f"""
 """
 
 
-class MultiColorPusherEnv(gym.Env):
+class MultiColorPusherEnv(ImageGoalEnv):
     """Push a random-colour puck; goals are hand and puck positions, the context is the colour.
 
     `reset()` starts a task from the authors' fixed start; `reset(options={"random_start":
@@ -84,40 +81,23 @@ class MultiColorPusherEnv(gym.Env):
     `info["reset_observation"]`, the episode's context s0 (the authors' s0 at reset).
     """
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     metric_names = ("hand_distance", "puck_distance", "hand_puck_distance", "success")
     context_names = ("color",)
     state_names = ["hand_x", "hand_y", "puck_x", "puck_y"]
     robot_type = "ccrig_mocap_hand"
-    fps = 10
 
     def __init__(
         self, image_size: int = 48, horizon: int = 100, render_mode: str | None = None
     ) -> None:
-        self.image_size = image_size
-        self.horizon = horizon
-        self.render_mode = render_mode
+        state_low = np.concatenate([HAND_LOW, TABLE_LOW]).astype(np.float32)
+        state_high = np.concatenate([HAND_HIGH, TABLE_HIGH]).astype(np.float32)
+        space = gym.spaces.Box(state_low, state_high, dtype=np.float32)
+        super().__init__(image_size, horizon, render_mode, space)
         self.model = mujoco.MjModel.from_xml_string(_XML)
         self.data = mujoco.MjData(self.model)
         self._puck_geom = self.model.geom("puck").id
         self._puck_qpos = self.model.jnt_qposadr[self.model.joint("puck").id]
         self._renderer: mujoco.Renderer | None = None
-
-        state_low = np.concatenate([HAND_LOW, TABLE_LOW]).astype(np.float32)
-        state_high = np.concatenate([HAND_HIGH, TABLE_HIGH]).astype(np.float32)
-        state_space = gym.spaces.Box(state_low, state_high, dtype=np.float32)
-        self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
-        self.observation_space = gym.spaces.Dict(
-            {
-                "image": gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8),
-                "state": state_space,
-                "achieved_goal": state_space,
-                "desired_goal": state_space,
-            }
-        )
-        self._color = np.zeros(3, np.float32)
-        self._goal = np.zeros(4, np.float32)
-        self._steps = 0
         self._image = np.zeros((image_size, image_size, 3), np.uint8)
 
     # --- gymnasium API -------------------------------------------------------------------
@@ -146,24 +126,6 @@ class MultiColorPusherEnv(gym.Env):
             info = {**self._info(obs["state"]), "reset_observation": reset_obs}
         return obs, info
 
-    def step(
-        self, action: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
-        action = np.clip(np.asarray(action, np.float64), -1.0, 1.0)
-        start = self.data.mocap_pos[0, :2].copy()
-        target = np.clip(start + action * ACTION_SCALE, HAND_LOW, HAND_HIGH)
-        for i in range(1, MOVE_CHUNKS + 1):
-            self.data.mocap_pos[0, :2] = start + (target - start) * (i / MOVE_CHUNKS)
-            mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS // MOVE_CHUNKS)
-        self._steps += 1
-        obs = self._observe()
-        reward = -float(np.linalg.norm(obs["state"] - self._goal))
-        truncated = self._steps >= self.horizon
-        return obs, reward, False, truncated, self._info(obs["state"])
-
-    def render(self) -> np.ndarray:
-        return self._image.copy()
-
     def close(self) -> None:
         if self._renderer is not None:
             self._renderer.close()
@@ -174,9 +136,6 @@ class MultiColorPusherEnv(gym.Env):
         hand = self.np_random.uniform(HAND_GOAL_LOW, HAND_GOAL_HIGH)
         puck = self.np_random.uniform(PUCK_GOAL_LOW, PUCK_GOAL_HIGH)
         return np.concatenate([hand, puck]).astype(np.float32)
-
-    def set_goal(self, goal: np.ndarray) -> None:
-        self._goal = np.asarray(goal, np.float32).reshape(4).copy()
 
     def render_goal(self, goal: np.ndarray) -> np.ndarray:
         """Render hand and puck at `goal`, then restore the exact physics state."""
@@ -190,6 +149,13 @@ class MultiColorPusherEnv(gym.Env):
         return image
 
     # --- internals ------------------------------------------------------------------------
+    def _act(self, action: np.ndarray) -> None:
+        start = self.data.mocap_pos[0, :2].copy()
+        target = np.clip(start + action * ACTION_SCALE, HAND_LOW, HAND_HIGH)
+        for i in range(1, MOVE_CHUNKS + 1):
+            self.data.mocap_pos[0, :2] = start + (target - start) * (i / MOVE_CHUNKS)
+            mujoco.mj_step(self.model, self.data, nstep=SUBSTEPS // MOVE_CHUNKS)
+
     def _place(self, hand: np.ndarray, puck: np.ndarray) -> None:
         """Put the hand and a resting, upright puck at the given xy positions."""
         self.data.mocap_pos[0] = (hand[0], hand[1], HAND_Z)
@@ -200,25 +166,14 @@ class MultiColorPusherEnv(gym.Env):
 
     def _state(self) -> np.ndarray:
         q = self._puck_qpos
-        return np.concatenate([self.data.mocap_pos[0, :2], self.data.qpos[q : q + 2]]).astype(
-            np.float32
-        )
+        state = np.concatenate([self.data.mocap_pos[0, :2], self.data.qpos[q : q + 2]])
+        return state.astype(np.float32)
 
     def _render(self) -> np.ndarray:
         if self._renderer is None:
             self._renderer = mujoco.Renderer(self.model, self.image_size, self.image_size)
         self._renderer.update_scene(self.data, camera="topview")
         return self._renderer.render()
-
-    def _observe(self) -> dict[str, np.ndarray]:
-        state = self._state()
-        self._image = self._render()
-        return {
-            "image": self._image,
-            "state": state,
-            "achieved_goal": state.copy(),
-            "desired_goal": self._goal.copy(),
-        }
 
     def _info(self, state: np.ndarray) -> dict[str, Any]:
         hand_distance = float(np.linalg.norm(state[:2] - self._goal[:2]))
