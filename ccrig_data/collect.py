@@ -15,6 +15,7 @@ episodes are stepped in `workers` env processes and this process is the single w
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import itertools
 import multiprocessing as mp
@@ -107,11 +108,8 @@ class OUNoisePolicy:
         self.state = np.zeros_like(low)
 
     def __call__(self) -> np.ndarray:
-        self.state = (
-            self.state
-            + self.theta * -self.state
-            + self.sigma * self.rng.standard_normal(self.state.shape)
-        )
+        noise = self.sigma * self.rng.standard_normal(self.state.shape)
+        self.state = self.state + self.theta * -self.state + noise
         action = self.rng.uniform(self.low, self.high) + self.state
         return np.clip(action, self.low, self.high).astype(np.float32)
 
@@ -158,8 +156,7 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
     observations, actions = [obs], []
     for _ in range(env.unwrapped.horizon):
         actions.append(policy())
-        obs, _, _, _, _ = env.step(actions[-1])
-        observations.append(obs)
+        observations.append(env.step(actions[-1])[0])
     return episode_frames(observations, actions, info["context"], info.get("reset_observation"))
 
 
@@ -193,11 +190,8 @@ def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict
     than the envs holds a few episodes in memory, not the whole collection.
     """
     if workers == 0:
-        env = _make_env(config)
-        try:
+        with contextlib.closing(_make_env(config)) as env:
             yield from (rollout_random_episode(env, i, config) for i in todo)
-        finally:
-            env.close()
         return
     ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
     indices = iter(todo)
@@ -250,23 +244,20 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
                 f"{', '.join(sorted(features))}: collect a new dataset (or --overwrite)"
             )
         stored = read_json(root / COLLECT_CONFIG)
-        mine = config.identity()
-        diff = {k: (stored.get(k), v) for k, v in mine.items() if stored.get(k) != v}
+        diff = {k: (stored.get(k), v) for k, v in config.identity().items() if stored.get(k) != v}
         if diff:
             detail = ", ".join(f"{k}: stored {a!r} vs given {b!r}" for k, (a, b) in diff.items())
             raise CcrigError(f"--resume with different settings ({detail}); use the stored ones")
         return read_json(root / "meta/info.json")["total_episodes"]
-    if overwrite:
-        if not is_lerobot_dataset(root) and any(root.iterdir()):
-            raise CcrigError(f"refusing to --overwrite {root}: it is not a LeRobot dataset")
-        shutil.rmtree(root)
-        return 0
-    if root.is_dir() and not any(root.iterdir()):
-        root.rmdir()
-        return 0
-    raise CcrigError(
-        f"{root} already exists; pass --resume to continue it or --overwrite to replace it"
-    )
+    empty = not any(root.iterdir())  # a directory: check_out_dir refused a file
+    if not (overwrite or empty):
+        raise CcrigError(
+            f"{root} already exists; pass --resume to continue it or --overwrite to replace it"
+        )
+    if not (empty or is_lerobot_dataset(root)):
+        raise CcrigError(f"refusing to --overwrite {root}: it is not a LeRobot dataset")
+    shutil.rmtree(root)
+    return 0
 
 
 def collect(
@@ -301,9 +292,9 @@ def _collect(
         parts = _parts_dir(root)
         whole = config.shard is None and len(todo) == config.episodes  # a new collection
         if parts.exists() or (workers > 1 and whole):
-            _collect_in_parts(config, root, parts, workers, progress)
+            _collect_in_parts(config, workers, progress)
         elif todo:
-            _append_episodes(config, root, todo, features, robot_type, workers, progress)
+            _append_episodes(config, todo, features, robot_type, workers, progress)
     return root
 
 
@@ -326,38 +317,35 @@ def _die_with_parent() -> None:
     import ctypes
     import signal
 
-    try:
+    with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
-    except (OSError, AttributeError):
-        pass
 
 
-def _collect_in_parts(
-    config: CollectConfig, root: Path, parts: Path, workers: int, progress: bool
-) -> None:
-    """Shard i/K of the collection into `parts` by K workers at once, then merge them into
-    `root`. Every part resumes on its own, so a killed collection continues where each part
-    stopped; the parts' K is the one they were started with (`parts/workers`)."""
+def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> None:
+    """Shard i/K of the collection into its parts directory by K workers at once, then merge
+    them into `config.out`. Every part resumes on its own, so a killed collection continues where
+    each part stopped; the parts' K is the one they were started with (`parts/workers`)."""
     import time
 
     from ccrig_data.io import read_json, write_json
     from ccrig_data.merge import merge_into
 
+    root = Path(config.out)
+    parts = _parts_dir(root)
     parts.mkdir(parents=True, exist_ok=True)
     manifest = parts / "workers"
     if manifest.exists():
         workers = read_json(manifest)
     else:
         write_json(manifest, workers)
+    outs = [parts / f"shard-{i}-of-{workers}" for i in range(workers)]
     part_configs = [
-        dataclasses.replace(
-            config, shard=f"{i}/{workers}", out=str(parts / f"shard-{i}-of-{workers}"), workers=1
-        )
-        for i in range(workers)
+        dataclasses.replace(config, shard=f"{i}/{workers}", out=str(out), workers=1)
+        for i, out in enumerate(outs)
     ]
 
     def collected() -> int:
-        infos = [Path(c.out) / "meta/info.json" for c in part_configs]
+        infos = [out / "meta/info.json" for out in outs]
         return sum(read_json(p)["total_episodes"] for p in infos if p.is_file())
 
     bar = _progress_bar(config, collected(), progress)
@@ -372,7 +360,7 @@ def _collect_in_parts(
     bar.update(collected() - bar.n)
     bar.close()
     start = time.perf_counter()
-    merge_into(root, [Path(c.out) for c in part_configs], collection=config)
+    merge_into(root, outs, collection=config)
     if progress:
         print(f"merged {workers} parts in {time.perf_counter() - start:.1f} s")
     shutil.rmtree(parts)
@@ -380,7 +368,6 @@ def _collect_in_parts(
 
 def _append_episodes(
     config: CollectConfig,
-    root: Path,
     todo: range,
     features: dict,
     robot_type: str,
@@ -391,7 +378,7 @@ def _append_episodes(
 
     bar = _progress_bar(config, len(config.episode_range()) - len(todo), progress)
     with DatasetAppender(
-        root,
+        Path(config.out),
         features,
         robot_type,
         flush_episodes=config.flush_episodes,

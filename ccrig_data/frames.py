@@ -143,13 +143,9 @@ def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
 
     blobs = col.field("bytes")
     if blobs.null_count:
-        paths = col.field("path").to_pylist()
+        rows = zip(blobs.to_pylist(), col.field("path").to_pylist(), strict=True)
         blobs = pa.array(
-            [
-                b if b is not None else (root / p).read_bytes()
-                for b, p in zip(blobs.to_pylist(), paths, strict=True)
-            ],
-            pa.large_binary(),
+            [b if b is not None else (root / p).read_bytes() for b, p in rows], pa.large_binary()
         )
     kind = np.int64 if pa.types.is_large_binary(blobs.type) else np.int32
     _, offsets_buf, data_buf = blobs.buffers()
@@ -240,9 +236,8 @@ def _decode_image_feature(
         if not hasattr(buffers, "images"):
             buffers.images = np.empty((CHUNK, *shape[1:]), np.uint8)
         parts = []
-        for batch in pq.ParquetFile(path).iter_batches(
-            CHUNK, groups, columns=[key, *INDEX_COLUMNS]
-        ):
+        batches = pq.ParquetFile(path).iter_batches(CHUNK, groups, columns=[key, *INDEX_COLUMNS])
+        for batch in batches:
             data, offsets = _png_buffer(batch.column(key), root)
             images = buffers.images[: batch.num_rows]
             _decode_into(data, offsets, images)
@@ -269,16 +264,9 @@ def _decode_video_feature(
     import av
     import pyarrow.parquet as pq
 
-    fps = info["fps"]
-    size = out.shape[1]
-    cols = [
-        "episode_index",
-        "length",
-        "dataset_from_index",
-        f"videos/{key}/chunk_index",
-        f"videos/{key}/file_index",
-        f"videos/{key}/from_timestamp",
-    ]
+    fps, size = info["fps"], out.shape[1]
+    video_cols = [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
+    cols = ["episode_index", "length", "dataset_from_index", *video_cols]
     episodes = [
         pq.read_table(p, columns=cols).to_pydict()
         for p in sorted((root / "meta" / "episodes").glob("*/*.parquet"))
@@ -306,10 +294,9 @@ def _decode_video_feature(
                     out[r] = resize_images(frame.to_ndarray(format="rgb24")[None], size)[0]
                     filled[r] = True
                     bar.update(1)
-    if not filled.all():
-        raise CcrigError(
-            f"{root}: {int((~filled).sum())} frames of {key!r} missing from the videos"
-        )
+    missing = int((~filled).sum())
+    if missing:
+        raise CcrigError(f"{root}: {missing} frames of {key!r} missing from the videos")
 
 
 def _first_frames(episode_index: np.ndarray, frame_index: np.ndarray) -> np.ndarray:
@@ -337,8 +324,7 @@ def load_frames(
     n = int(info["total_frames"])
     cache_dir = Path(cache_dir) if cache_dir is not None else default_cache_dir("frames")
     cache_dir.mkdir(parents=True, exist_ok=True)
-    safe_key = key.replace("/", "_")
-    path = cache_dir / f"{ds.fingerprint}-{safe_key}-{image_size}.npy"
+    path = cache_dir / f"{ds.fingerprint}-{key.replace('/', '_')}-{image_size}.npy"
     index_path = path.with_suffix(".index.npz")
     shape = (n, image_size, image_size, 3)
     if not (path.is_file() and index_path.is_file()):
@@ -383,9 +369,8 @@ def split_episodes(
     """Seeded split of unique episode ids into (train, val); val gets at least one when possible."""
     unique = np.unique(episodes)
     perm = np.random.default_rng(seed).permutation(unique)
-    n_val = (
-        min(max(1, round(val_fraction * len(unique))), len(unique) - 1) if len(unique) > 1 else 0
-    )
+    n = len(unique)
+    n_val = min(max(1, round(val_fraction * n)), n - 1) if n > 1 else 0
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 

@@ -28,21 +28,18 @@ def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
     if context_keys and info["total_frames"] > 0:
         columns = ds.columns(context_keys + ["episode_index"])
         _, first = np.unique(columns["episode_index"], return_index=True)
+        stats = ("mean", "std", "min", "max")
         for key in context_keys:
             per_episode = columns[key][first].reshape(len(first), -1)
             contexts[key] = {
-                "mean": per_episode.mean(0).astype(float).round(4).tolist(),
-                "std": per_episode.std(0).astype(float).round(4).tolist(),
-                "min": per_episode.min(0).astype(float).round(4).tolist(),
-                "max": per_episode.max(0).astype(float).round(4).tolist(),
-                "distinct_per_episode": int(len(np.unique(per_episode, axis=0))),
+                s: getattr(per_episode, s)(0).astype(float).round(4).tolist() for s in stats
             }
+            contexts[key]["distinct_per_episode"] = int(len(np.unique(per_episode, axis=0)))
     floats = [k for k, ft in info["features"].items() if ft["dtype"].startswith("float")]
     bad = non_finite(root, ds.columns(floats)) if floats and info["total_frames"] else {}
-    has_context_frames = CONTEXT_FRAME_KEY in features and info["total_frames"]
-    context_frames = (
-        int(ds.columns([CONTEXT_FRAME_KEY])[CONTEXT_FRAME_KEY].sum()) if has_context_frames else 0
-    )
+    context_frames = 0
+    if CONTEXT_FRAME_KEY in features and info["total_frames"]:
+        context_frames = int(ds.columns([CONTEXT_FRAME_KEY])[CONTEXT_FRAME_KEY].sum())
     size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     return {
         "root": str(root),
@@ -61,25 +58,21 @@ def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
 
 
 def format_summary(summary: dict) -> str:
+    n_context = summary["context_frames"]
+    of_them = f" ({n_context} of them context frames, s0 only)" if n_context else ""
     lines = [
         f"dataset   {summary['root']} (LeRobot {summary['codebase_version']}, "
         f"robot_type={summary['robot_type']})",
         f"episodes  {summary['episodes']}",
-        f"frames    {summary['frames']}  at {summary['fps']} fps"
-        + (
-            f" ({summary['context_frames']} of them context frames, s0 only)"
-            if summary["context_frames"]
-            else ""
-        ),
+        f"frames    {summary['frames']}  at {summary['fps']} fps{of_them}",
         f"disk      {summary['disk_bytes'] / 2**20:.2f} MiB",
         "features:",
     ]
-    width = max(len(k) for k in summary["features"])
-    for name, ft in summary["features"].items():
-        lines.append(f"  {name:<{width}}  {ft['dtype']:<8} {tuple(ft['shape'])}")
+    features = summary["features"].items()
+    width = max(len(k) for k, _ in features)
+    lines += [f"  {k:<{width}}  {ft['dtype']:<8} {tuple(ft['shape'])}" for k, ft in features]
     lines.append("tasks (episodes):")
-    for task, count in summary["tasks"].items():
-        lines.append(f"  {count:>6}  {task}")
+    lines += [f"  {count:>6}  {task}" for task, count in summary["tasks"].items()]
     if summary["contexts"]:
         lines.append("contexts (over episodes):")
         for key, st in summary["contexts"].items():

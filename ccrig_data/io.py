@@ -41,9 +41,8 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 
 def write_json(path: Path, obj: Any) -> None:
-    write_atomic(
-        Path(path), (json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n").encode()
-    )
+    text = json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n"
+    write_atomic(Path(path), text.encode())
 
 
 def read_json(path: Path) -> Any:
@@ -172,11 +171,6 @@ def prepare_run_dir(
 _held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant), by lock path
 
 
-def _lock_path(root: Path) -> Path:
-    root = Path(root).absolute()
-    return root.parent / f".{root.name}.ccrig-lock"
-
-
 @contextlib.contextmanager
 def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
     """Hold the one-writer lock of a dataset or pull destination (collect, finetune, pull).
@@ -187,7 +181,8 @@ def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
     writer gets a one-line error naming the pid that holds it; with `wait=True` nothing is
     raised and the context yields whether it got the lock.
     """
-    path = _lock_path(root)
+    where = Path(root).absolute()
+    path = where.parent / f".{where.name}.ccrig-lock"
     if path in _held_locks:
         _held_locks[path] += 1
         try:
@@ -210,11 +205,10 @@ def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
                 f"{root} is being written by another ccrig process (pid {pid}); "
                 "wait for it to finish, or write to another dataset"
             ) from None
-        try:  # the file we locked must still be the one at `path` (its holder deletes it)
+        # the file we locked must still be the one at `path` (its holder deletes it)
+        with contextlib.suppress(FileNotFoundError):
             if os.stat(path).st_ino == os.fstat(fd).st_ino:
                 break
-        except FileNotFoundError:
-            pass
         os.close(fd)
     try:
         os.ftruncate(fd, 0)
