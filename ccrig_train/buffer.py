@@ -67,8 +67,7 @@ class ReplayBuffer:
         self.relabel = relabel or RelabelConfig()
         self.relabel.validate()
         self.obs_dim, self.action_dim, self.context_dim = obs_dim, action_dim, context_dim
-        self.prior = prior
-        self.capacity = capacity
+        self.prior, self.capacity = prior, capacity
         self.device = torch.device(device)
         self.rng = np.random.default_rng(seed)
         self._size = 0
@@ -96,11 +95,7 @@ class ReplayBuffer:
         """
         obs = np.asarray(obs, np.float32)
         action = np.asarray(action, np.float32)
-        if (
-            obs.ndim != 2
-            or obs.shape[1] != self.obs_dim
-            or action.shape != (len(obs), self.action_dim)
-        ):
+        if obs.shape[1:] != (self.obs_dim,) or action.shape != (len(obs), self.action_dim):
             raise CcrigError(
                 f"episode shapes {obs.shape}, {action.shape} do not match the buffer's "
                 f"obs_dim {self.obs_dim} / action_dim {self.action_dim}"
@@ -134,10 +129,9 @@ class ReplayBuffer:
     def _evict(self, frames: int) -> None:
         """Drop the oldest whole episodes covering at least `frames` rows (FIFO)."""
         cut = int(self._end[frames - 1]) + 1  # first row after the episode holding row frames-1
-        keep = slice(cut, self._size)
         for name in ("_obs", "_action", "_episode", "_end"):
             arr = getattr(self, name)
-            arr[: self._size - cut] = arr[keep]
+            arr[: self._size - cut] = arr[cut : self._size]
         self._end[: self._size - cut] -= cut
         self._size -= cut
 
@@ -148,8 +142,7 @@ class ReplayBuffer:
 
     @property
     def num_transitions(self) -> int:
-        offline, online = self._transition_rows()
-        return len(offline) + len(online)
+        return sum(map(len, self._transition_rows()))
 
     def _transition_rows(self) -> tuple[np.ndarray, np.ndarray]:
         """Rows that have a successor in their episode, split offline / online."""
@@ -167,12 +160,8 @@ class ReplayBuffer:
             rows = np.concatenate([offline, online]) if len(online) else offline
             return rows[self.rng.integers(len(rows), size=batch_size)]
         n_online = int(round(online_fraction * batch_size))
-        return np.concatenate(
-            [
-                offline[self.rng.integers(len(offline), size=batch_size - n_online)],
-                online[self.rng.integers(len(online), size=n_online)],
-            ]
-        )
+        from_offline = offline[self.rng.integers(len(offline), size=batch_size - n_online)]
+        return np.concatenate([from_offline, online[self.rng.integers(len(online), size=n_online)]])
 
     def sample_arrays(
         self, batch_size: int, online_fraction: float | None = None

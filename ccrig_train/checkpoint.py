@@ -37,17 +37,16 @@ def latest_step(run_dir: Path) -> int | None:
     return step if (checkpoint_dir(run_dir) / f"{step:08d}" / "state.json").is_file() else None
 
 
-def _flatten_optimizer(name: str, opt: torch.optim.Optimizer) -> tuple[dict, dict]:
+def _flatten_optimizer(name: str, opt: torch.optim.Optimizer, tensors: dict) -> dict:
+    """The optimizer's state without its tensors, which go into `tensors` as `name.pid.key`."""
     state = opt.state_dict()
-    tensors, plain = {}, {"param_groups": state["param_groups"], "state": {}}
+    plain = {"param_groups": state["param_groups"], "state": {}}
     for pid, entries in state["state"].items():
-        plain["state"][str(pid)] = {}
+        plain["state"][str(pid)] = {k: v for k, v in entries.items() if not torch.is_tensor(v)}
         for key, value in entries.items():
             if torch.is_tensor(value):
                 tensors[f"{name}.{pid}.{key}"] = value.detach().cpu().contiguous()
-            else:
-                plain["state"][str(pid)][key] = value
-    return tensors, plain
+    return plain
 
 
 def _unflatten_optimizer(name: str, tensors: dict, plain: dict) -> dict:
@@ -73,8 +72,7 @@ def save_checkpoint(
     root = checkpoint_dir(run_dir)
     final = root / f"{step:08d}"
     tmp = root / f".tmp-{step:08d}"
-    if tmp.exists():
-        shutil.rmtree(tmp)
+    shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir(parents=True)
     weights = {
         f"{name}.{key}": value.detach().cpu().contiguous()
@@ -83,11 +81,9 @@ def save_checkpoint(
     }
     save_file(weights, str(tmp / "model.safetensors"))
     opt_tensors: dict[str, torch.Tensor] = {"torch_rng": torch.get_rng_state()}
-    opt_plain = {}
-    for name, opt in (optimizers or {}).items():
-        tensors, plain = _flatten_optimizer(name, opt)
-        opt_tensors.update(tensors)
-        opt_plain[name] = plain
+    opt_plain = {
+        name: _flatten_optimizer(name, opt, opt_tensors) for name, opt in (optimizers or {}).items()
+    }
     save_file(opt_tensors, str(tmp / "training_state.safetensors"))
     state = {
         "step": step,
@@ -97,8 +93,7 @@ def save_checkpoint(
         "extra": extra or {},
     }
     write_json(tmp / "state.json", state)
-    if final.exists():
-        shutil.rmtree(final)
+    shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     write_atomic(root / "last", f"{step}\n".encode())
     steps = sorted(int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
@@ -113,10 +108,8 @@ def load_weights(
     """Load `<name>.<param>` tensors from a safetensors file into the named modules."""
     weights = load_file(str(path), device=str(device))
     for name, module in modules.items():
-        prefix = f"{name}."
-        module.load_state_dict(
-            {k[len(prefix) :]: v for k, v in weights.items() if k.startswith(prefix)}
-        )
+        n = len(name) + 1
+        module.load_state_dict({k[n:]: v for k, v in weights.items() if k.startswith(f"{name}.")})
 
 
 def load_checkpoint(

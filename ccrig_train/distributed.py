@@ -40,19 +40,15 @@ class ProcessGroup:
 
     def prepare(self, model: torch.nn.Module, opt: torch.optim.Optimizer) -> tuple[Any, Any]:
         """(the module to call for training, the optimizer): DDP-wrapped when there are several."""
-        if self.accelerator is None:
-            return model, opt
-        return self.accelerator.prepare(model, opt)
+        return (model, opt) if self.accelerator is None else self.accelerator.prepare(model, opt)
 
     def mean(self, scalars: Mapping[str, torch.Tensor]) -> dict[str, torch.Tensor]:
         """Each scalar averaged over the processes (the same values in every process), in one
         all-reduce per call: this runs every step."""
         if self.accelerator is None:
             return dict(scalars)
-        stacked = self.accelerator.reduce(
-            torch.stack([v.detach() for v in scalars.values()]), "mean"
-        )
-        return dict(zip(scalars, stacked.unbind(), strict=True))
+        stacked = torch.stack([v.detach() for v in scalars.values()])
+        return dict(zip(scalars, self.accelerator.reduce(stacked, "mean").unbind(), strict=True))
 
     def share(self, value: Any) -> Any:
         """Rank 0's value, in every process."""

@@ -35,13 +35,10 @@ class Encoder:
         self.context_dim: int = config.context_dim
         self.latent_dim: int = self.z_dim + self.context_dim
         self.image_size: int = config.image_size
-        self.device = device
-        self.fingerprint = fingerprint
+        self.device, self.fingerprint = device, fingerprint
 
     def _prepare(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
-        if torch.is_tensor(images):
-            images = images.cpu().numpy()
-        images = np.asarray(images)
+        images = images.cpu().numpy() if torch.is_tensor(images) else np.asarray(images)
         if images.ndim == 3:
             images = images[None]
         if images.dtype != np.uint8 or images.ndim != 4 or images.shape[-1] != 3:
@@ -61,11 +58,9 @@ class Encoder:
         CC-VAE needs `context_images` (each row's s0; one image is broadcast to all rows).
         """
         images = self._prepare(images)
+        if self.kind == "ccvae" and context_images is None:
+            raise CcrigError("a CC-VAE encoder needs context_images (the episode's first frame)")
         if self.kind == "ccvae":
-            if context_images is None:
-                raise CcrigError(
-                    "a CC-VAE encoder needs context_images (the episode's first frame)"
-                )
             context_images = self._prepare(context_images)
             if len(context_images) == 1 and len(images) > 1:
                 context_images = np.broadcast_to(context_images, images.shape)
@@ -73,9 +68,8 @@ class Encoder:
                 raise CcrigError(f"{len(images)} images but {len(context_images)} context images")
         out = []
         for i in range(0, len(images), BATCH):
-            s_t = to_tensor(
-                np.array(images[i : i + BATCH]), self.device
-            )  # copy: memmaps are read-only
+            # np.array copies: memmaps are read-only
+            s_t = to_tensor(np.array(images[i : i + BATCH]), self.device)
             if self.kind == "ccvae":
                 s0 = to_tensor(np.array(context_images[i : i + BATCH]), self.device)
                 z_c = self.model.encode_context(s0)
@@ -88,9 +82,8 @@ class Encoder:
     @torch.no_grad()
     def decode(self, zbar: torch.Tensor | np.ndarray) -> np.ndarray:
         """(N, latent_dim) -> uint8 (N, S, S, 3) images (goal pictures, sample figures)."""
-        zbar = torch.as_tensor(zbar, dtype=torch.float32, device=self.device).reshape(
-            -1, self.latent_dim
-        )
+        zbar = torch.as_tensor(zbar, dtype=torch.float32, device=self.device)
+        zbar = zbar.reshape(-1, self.latent_dim)
         if self.kind == "ccvae":
             return to_uint8(self.model.decode(zbar[:, : self.z_dim], zbar[:, self.z_dim :]))
         return to_uint8(self.model.decode(zbar))

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import csv
 import dataclasses
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -50,8 +51,7 @@ class GoalReachingPolicy:
         vae_dir: str | None = None,
         image_size: int | None = None,
     ) -> None:
-        self.agent = agent
-        self.observer = observer
+        self.agent, self.observer = agent, observer
         self.method = observer.method
         self.vae_dir = vae_dir  # where the VAE run (and its latent cache) lives
         self.image_size = image_size  # of the data it learned from; None: the env's default
@@ -62,6 +62,7 @@ class GoalReachingPolicy:
     ) -> GoalReachingPolicy:
         """The policy of an `offline-rl` (or `finetune`) run directory, newest checkpoint."""
         from ccrig_train.device import resolve_device
+        from ccrig_train.encoder import load_encoder
 
         run_dir = Path(run_dir)
         if not (run_dir / POLICY_FILE).is_file():
@@ -70,11 +71,7 @@ class GoalReachingPolicy:
             )
         spec = read_json(run_dir / POLICY_FILE)
         dev = resolve_device(device)
-        encoder = None
-        if spec["vae"] is not None:
-            from ccrig_train.encoder import load_encoder
-
-            encoder = load_encoder(spec["vae"], str(dev))
+        encoder = load_encoder(spec["vae"], str(dev)) if spec["vae"] is not None else None
         agent, _ = TD3.load(run_dir, dev, step=step)
         return cls(agent, Observer(spec["method"], encoder), spec["vae"], spec.get("image_size"))
 
@@ -175,17 +172,18 @@ def rollout(
     return {"metrics": result, "frames": frames}
 
 
+def _stats(x: np.ndarray) -> dict[str, float]:
+    return {"mean": float(np.mean(x)), "std": float(np.std(x))}
+
+
 def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
-    names = list(per_episode[0])
-    out: dict[str, Any] = {}
-    for name in names:
-        values = np.array([m[name] for m in per_episode])
-        out[name] = {
-            "mean": float(values.mean()),
-            "std": float(values.std()),
-            "per_episode": values.tolist(),
-        }
-    return out
+    values = {name: np.array([m[name] for m in per_episode]) for name in per_episode[0]}
+    return {name: {**_stats(v), "per_episode": v.tolist()} for name, v in values.items()}
+
+
+def _read_csv(path: Path) -> list[dict[str, str]]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
 
 
 def evaluate_env(
@@ -220,8 +218,7 @@ def evaluate_env(
             )
         steps = env.horizon
         results: dict[str, Any] = {}
-        actors = [("policy", policy), *((b, b) for b in BASELINES if baseline)]
-        for name, actor in actors:
+        for name, actor in [("policy", policy), *((b, b) for b in BASELINES if baseline)]:
             rng = np.random.default_rng(seed)
             per_episode = []
             for i in range(episodes):
@@ -238,15 +235,13 @@ def evaluate_env(
 
 class EvalLog:
     """Appends periodic evaluation rows to a CSV (offline eval.csv, finetune curve.csv), kept
-    across --resume."""
+    across --resume: rows after `start` (evaluated after the checkpoint a resume starts from) are
+    dropped, and all of them for a run that starts again from step 0 (it evaluates step 0 again)."""
 
     def __init__(self, path: Path, start: int) -> None:
-        """Rows after `start` (evaluated after the checkpoint a resume starts from) are dropped,
-        and all of them for a run that starts again from step 0 (it evaluates step 0 again)."""
         self.path = path
         if path.is_file():
-            with open(path, newline="") as f:
-                rows = [r for r in csv.DictReader(f) if start and int(r["step"]) <= start]
+            rows = [r for r in _read_csv(path) if start and int(r["step"]) <= start]
             path.unlink()
             for r in rows:
                 self._append(r)
@@ -280,12 +275,7 @@ def plot_curves(
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    tables = {}
-    for label, label_runs in runs.items():
-        tables[label] = []
-        for run in label_runs:
-            with open(run / csv_name, newline="") as f:
-                tables[label].append(list(csv.DictReader(f)))
+    tables = {label: [_read_csv(run / csv_name) for run in rs] for label, rs in runs.items()}
     first = next(iter(tables.values()))[0][0]
     names = names or [k.split("/", 1)[1] for k in first if k.startswith("policy/")]
     fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3), squeeze=False)
@@ -344,22 +334,17 @@ def dataset_diagnostics(
     from ccrig_train.latents import dataset_latents
 
     ds = Dataset.open(dataset)
-    root = ds.root
     vae_dir = Path(policy.vae_dir) if policy.vae_dir else None
     latents = dataset_latents(ds, policy.method, policy.observer.encoder, vae_dir)
     split_path = Path(run_dir) / "split.json"
-    heldout = None
-    if split_path.is_file():
-        split = read_json(split_path)
-        if Path(split["dataset"]).resolve() == root.resolve():
-            heldout = np.asarray(split["heldout_episodes"], np.int64)
-            if len(heldout) == 0:
-                raise CcrigError(
-                    f"{run_dir} was trained on every episode of {dataset}; none held out"
-                )
-    keep = np.isin(latents.episode_index, heldout) if heldout is not None else slice(None)
-    obs, action = latents.obs[keep], latents.action[keep]
-    episode = latents.episode_index[keep]
+    split = read_json(split_path) if split_path.is_file() else None
+    keep = slice(None)
+    if split is not None and Path(split["dataset"]).resolve() == ds.root.resolve():
+        heldout = np.asarray(split["heldout_episodes"], np.int64)
+        if len(heldout) == 0:
+            raise CcrigError(f"{run_dir} was trained on every episode of {dataset}; none held out")
+        keep = np.isin(latents.episode_index, heldout)
+    obs, action, episode = latents.obs[keep], latents.action[keep], latents.episode_index[keep]
     starts, lengths = episode_spans(episode)
     end = np.repeat(starts + lengths - 1, lengths)  # row -> last row of its episode
     rows = np.flatnonzero(np.arange(len(episode)) < end)
@@ -371,40 +356,30 @@ def dataset_diagnostics(
     goal = obs[goal_row]
     gamma = policy.agent.config.gamma
     # observed return to the goal frame: rewards of steps t..t'-1 (r_k = -||zbar_{k+1} - g||)
-    span = int((goal_row - row).max())
-    k = np.arange(span)
+    k = np.arange(int((goal_row - row).max()))
     step_rows = np.minimum(row[:, None] + 1 + k[None], goal_row[:, None])
     valid = (row[:, None] + k[None]) < goal_row[:, None]
     rewards = -np.linalg.norm(obs[step_rows] - goal[:, None], axis=2) * valid
     returns = (rewards * gamma ** k[None]).sum(1)
 
     agent = policy.agent
-    dev = agent.device
-
-    def t(x: np.ndarray) -> torch.Tensor:
-        return torch.as_tensor(x, dtype=torch.float32, device=dev)
-
-    with torch.no_grad():
-        q = agent.q_values(t(obs[row]), t(action[row]), t(goal)).cpu().numpy()
-        next_action = agent.act(obs[row + 1], goal)
-        next_q = agent.q_values(t(obs[row + 1]), t(next_action), t(goal)).cpu().numpy().min(0)
+    t = partial(torch.as_tensor, dtype=torch.float32, device=agent.device)
+    q = agent.q_values(t(obs[row]), t(action[row]), t(goal)).cpu().numpy()  # no_grad, as is act
+    next_action = agent.act(obs[row + 1], goal)
+    next_q = agent.q_values(t(obs[row + 1]), t(next_action), t(goal)).cpu().numpy().min(0)
     reward = -np.linalg.norm(obs[row + 1] - goal, axis=1)
     td_error = q - (reward + gamma * next_q)[None]
     latent_distance = np.linalg.norm(obs[row] - goal, axis=1)
-
-    def stats(x: np.ndarray) -> dict[str, float]:
-        return {"mean": float(np.mean(x)), "std": float(np.std(x))}
-
     return {
-        "dataset": str(root),
+        "dataset": str(ds.root),
         "episodes": int(len(np.unique(episode))),
         "samples": samples,
-        "td_error_abs": stats(np.abs(td_error)),
-        "q": stats(q[0]),
-        "hindsight_return": stats(returns),
-        "q_minus_return": stats(q.min(0) - returns),
+        "td_error_abs": _stats(np.abs(td_error)),
+        "q": _stats(q[0]),
+        "hindsight_return": _stats(returns),
+        "q_minus_return": _stats(q.min(0) - returns),
         "q_return_correlation": float(np.corrcoef(q.min(0), returns)[0, 1]),
-        "latent_distance_to_goal": stats(latent_distance),
+        "latent_distance_to_goal": _stats(latent_distance),
     }
 
 
@@ -424,16 +399,8 @@ def evaluate(config: EvalConfig) -> Path:
             goal = _load_goal_image(config.goal_image, policy.observer.encoder.image_size)
         suffix = "_goal_image" if goal is not None else ""
         video_dir = run_dir / f"videos_{config.env}{suffix}" if config.video else None
-        result = evaluate_env(
-            policy,
-            config.env,
-            config.episodes,
-            config.seed,
-            config.horizon,
-            video_dir,
-            config.videos,
-            goal,
-        )
+        rest = (config.seed, config.horizon, video_dir, config.videos, goal)
+        result = evaluate_env(policy, config.env, config.episodes, *rest)
         path = run_dir / f"eval_{config.env}{suffix}.json"
         if goal is not None:
             result["note"] = (

@@ -29,11 +29,10 @@ import torch
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import prepare_run_dir, read_json, save_config
-from ccrig_train.configs import FinetuneConfig
+from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
 
 if TYPE_CHECKING:
     from ccrig_data.dataset import Dataset
-    from ccrig_train.offline import OfflineRLConfig
 
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
@@ -126,7 +125,6 @@ def finetune(
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
     from ccrig_data.dataset import Dataset, resolve_root
     from ccrig_data.io import writer_lock
-    from ccrig_train.offline import OfflineRLConfig
 
     config.validate()
     run = Path(config.run)

@@ -82,18 +82,15 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     # Random data in a box nearly always touches its bounds; widen to [-1, 1] when inside it so a
     # policy is not forbidden actions the data merely never sampled to the last digit.
     unit = (low >= -1.0) & (high <= 1.0)
-    return np.where(unit, -1.0, low).astype(np.float32), np.where(unit, 1.0, high).astype(
-        np.float32
-    )
+    low, high = np.where(unit, -1.0, low), np.where(unit, 1.0, high)
+    return low.astype(np.float32), high.astype(np.float32)
 
 
 def _cache_path(encoder: Any, ds: Dataset, vae_dir: Path | None, cache_dir: Path | None) -> Path:
     """cache_dir, else $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents."""
     if cache_dir is None:
-        if os.environ.get("CCRIG_CACHE") or vae_dir is None:
-            cache_dir = default_cache_dir("latents")
-        else:
-            cache_dir = Path(vae_dir) / "latents"
+        in_run = vae_dir is not None and not os.environ.get("CCRIG_CACHE")
+        cache_dir = Path(vae_dir) / "latents" if in_run else default_cache_dir("latents")
     return Path(cache_dir) / f"{encoder.fingerprint}-{ds.fingerprint}.npy"
 
 
@@ -121,8 +118,7 @@ def encode_frames(
             context = None
             if encoder.context_dim:
                 context = read_rows(frames.images, frames.first_frame[rows])
-            images = read_rows(frames.images, rows)
-            out[rows] = encoder.encode(images, context).cpu().numpy()
+            out[rows] = encoder.encode(read_rows(frames.images, rows), context).cpu().numpy()
             bar.update(rows.stop - rows.start)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.npy")
@@ -141,14 +137,10 @@ def _rollout_goals(
     """
     goals = {}
     for episode, record in records.items():
-        if method == "oracle":
-            goal = record.get("goal_state")
-        elif record.get("encoder") == fingerprint:
-            goal = record.get("goal_latent")
-        else:
-            goal = None
-        if goal is not None and len(goal) == dim:
-            goals[int(episode)] = np.asarray(goal, np.float32)
+        if method == "oracle" or record.get("encoder") == fingerprint:
+            goal = record.get("goal_state" if method == "oracle" else "goal_latent")
+            if goal is not None and len(goal) == dim:
+                goals[int(episode)] = np.asarray(goal, np.float32)
     return goals
 
 
@@ -236,28 +228,27 @@ class Observer:
         """Start an episode: remember s0 (the image at reset) for every encoding that follows."""
         self._context = np.asarray(context_image, np.uint8)
 
-    def _encode(self, images: np.ndarray) -> np.ndarray:
+    def _point(self, image: Any, state: np.ndarray | None, no_state: str) -> np.ndarray:
+        if self.method == "oracle":
+            if state is None:
+                raise CcrigError(no_state)
+            return np.asarray(state, np.float32).reshape(-1)
         if self.encoder.context_dim and self._context is None:
             raise CcrigError("Observer.reset(s0) must be called before encoding with a CC-VAE")
         context = self._context[None] if self.encoder.context_dim else None
-        return self.encoder.encode(np.asarray(images, np.uint8), context).cpu().numpy()
+        image = np.asarray(np.asarray(image)[None], np.uint8)
+        return self.encoder.encode(image, context).cpu().numpy()[0]
 
     def observe(self, image: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """One observation (H, W, 3) image / true state -> (D,) float32."""
-        if self.method == "oracle":
-            if state is None:
-                raise CcrigError("an oracle policy acts on the true state; pass the state")
-            return np.asarray(state, np.float32).reshape(-1)
-        return self._encode(np.asarray(image)[None])[0]
+        return self._point(image, state, "an oracle policy acts on the true state; pass the state")
 
     def goal(
         self, goal_image: np.ndarray | None, goal_state: np.ndarray | None = None
     ) -> np.ndarray:
         """The goal in the method's space: z_g = encode(goal image, s0), or the state (oracle)."""
-        if self.method == "oracle":
-            if goal_state is None:
-                raise CcrigError("an oracle policy needs the goal state, not a goal image")
-            return np.asarray(goal_state, np.float32).reshape(-1)
-        if goal_image is None:
+        if self.method != "oracle" and goal_image is None:
             raise CcrigError(f"a {self.method} policy needs a goal image")
-        return self._encode(np.asarray(goal_image)[None])[0]
+        return self._point(
+            goal_image, goal_state, "an oracle policy needs the goal state, not a goal image"
+        )

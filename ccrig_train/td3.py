@@ -38,11 +38,9 @@ AGENT_FILE = "agent.json"
 
 def _mlp(sizes: list[int]) -> nn.Sequential:
     layers: list[nn.Module] = []
-    for i in range(len(sizes) - 1):
-        layers.append(nn.Linear(sizes[i], sizes[i + 1]))
-        if i < len(sizes) - 2:
-            layers.append(nn.ReLU())
-    return nn.Sequential(*layers)
+    for a, b in zip(sizes[:-1], sizes[1:], strict=True):
+        layers += [nn.Linear(a, b), nn.ReLU()]
+    return nn.Sequential(*layers[:-1])  # no ReLU after the output layer
 
 
 class Actor(nn.Module):
@@ -50,8 +48,7 @@ class Actor(nn.Module):
 
     def __init__(self, in_dim: int, hidden: list[int], low: np.ndarray, high: np.ndarray) -> None:
         super().__init__()
-        low_t = torch.as_tensor(low, dtype=torch.float32)
-        high_t = torch.as_tensor(high, dtype=torch.float32)
+        low_t, high_t = (torch.as_tensor(b, dtype=torch.float32) for b in (low, high))
         self.net = _mlp([in_dim, *hidden, len(low_t)])
         self.register_buffer("action_scale", (high_t - low_t) / 2)
         self.register_buffer("action_bias", (high_t + low_t) / 2)
@@ -73,9 +70,8 @@ class EnsembleCritic(nn.Module):
         self.biases = nn.ParameterList()
         for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
             bound = 1.0 / math.sqrt(fan_in)
-            self.weights.append(
-                nn.Parameter(torch.empty(n, fan_in, fan_out).uniform_(-bound, bound))
-            )
+            weight = torch.empty(n, fan_in, fan_out).uniform_(-bound, bound)
+            self.weights.append(nn.Parameter(weight))
             self.biases.append(nn.Parameter(torch.empty(n, 1, fan_out).uniform_(-bound, bound)))
 
     def forward(
@@ -94,7 +90,7 @@ class EnsembleCritic(nn.Module):
         return h.squeeze(-1)
 
 
-def _adam(params: Any, lr: float, device: torch.device) -> torch.optim.Adam:
+def _adam(params: Any, lr: float) -> torch.optim.Adam:
     """Fused Adam where torch supports it for the device (CPU and CUDA), else foreach."""
     try:
         return torch.optim.Adam(params, lr=lr, fused=True)
@@ -132,14 +128,13 @@ class TD3:
         self.critic = EnsembleCritic(in_dim + self.action_dim, hidden).to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
-        self.actor_opt = _adam(self.actor.parameters(), self.config.actor_lr, self.device)
-        self.critic_opt = _adam(self.critic.parameters(), self.config.critic_lr, self.device)
+        self.actor_opt = _adam(self.actor.parameters(), self.config.actor_lr)
+        self.critic_opt = _adam(self.critic.parameters(), self.config.critic_lr)
         self._low = torch.as_tensor(self.action_low, device=self.device)
         self._high = torch.as_tensor(self.action_high, device=self.device)
         # Target-policy noise has its own generator, saved with the checkpoint, so a resumed
         # run draws the same noise as an uninterrupted one (on CPU and on CUDA).
-        self.generator = torch.Generator(self.device)
-        self.generator.manual_seed(seed)
+        self.generator = torch.Generator(self.device).manual_seed(seed)
         self.num_updates = 0
         self._online = [*self.actor.parameters(), *self.critic.parameters()]
         self._targets = [*self.actor_target.parameters(), *self.critic_target.parameters()]
@@ -183,9 +178,8 @@ class TD3:
     @torch.no_grad()
     def act(self, obs: torch.Tensor | np.ndarray, goal: torch.Tensor | np.ndarray) -> np.ndarray:
         """Deterministic actions for (N, obs_dim) observations and (N, goal_dim) goals."""
-        obs_t = torch.as_tensor(np.asarray(obs, np.float32), device=self.device)
-        goal_t = torch.as_tensor(np.asarray(goal, np.float32), device=self.device)
-        return self.actor(torch.cat([obs_t, goal_t], dim=1)).cpu().numpy()
+        x = np.concatenate([np.asarray(obs, np.float32), np.asarray(goal, np.float32)], axis=1)
+        return self.actor(torch.as_tensor(x, device=self.device)).cpu().numpy()
 
     @torch.no_grad()
     def q_values(self, obs: torch.Tensor, action: torch.Tensor, goal: torch.Tensor) -> torch.Tensor:
@@ -194,12 +188,8 @@ class TD3:
 
     # --- persistence -------------------------------------------------------------------------
     def modules(self) -> dict[str, nn.Module]:
-        return {
-            "actor": self.actor,
-            "critic": self.critic,
-            "actor_target": self.actor_target,
-            "critic_target": self.critic_target,
-        }
+        names = ("actor", "critic", "actor_target", "critic_target")
+        return {name: getattr(self, name) for name in names}
 
     def optimizers(self) -> dict[str, torch.optim.Optimizer]:
         return {"actor_opt": self.actor_opt, "critic_opt": self.critic_opt}
@@ -255,23 +245,15 @@ class TD3:
         saved = TD3Config(**spec["td3"])
         if config is not None and list(config.hidden) != list(saved.hidden):
             raise CcrigError(f"hidden sizes {config.hidden} differ from the run's {saved.hidden}")
-        agent = cls(
-            spec["obs_dim"],
-            spec["goal_dim"],
-            np.asarray(spec["action_low"], np.float32),
-            np.asarray(spec["action_high"], np.float32),
-            config or saved,
-            device,
-        )
+        low, high = (np.asarray(spec[k], np.float32) for k in ("action_low", "action_high"))
+        agent = cls(spec["obs_dim"], spec["goal_dim"], low, high, config or saved, device)
         info = load_checkpoint(
             run_dir, agent.modules(), agent.optimizers(), rng=rng, step=step, device=agent.device
         )
         agent.num_updates = int(info.pop("num_updates"))
         agent.generator.set_state(torch.tensor(info.pop("td3_rng"), dtype=torch.uint8))
-        for opt, lr in (
-            (agent.actor_opt, agent.config.actor_lr),
-            (agent.critic_opt, agent.config.critic_lr),
-        ):
-            for group in opt.param_groups:
-                group["lr"] = lr
+        for group in agent.actor_opt.param_groups:
+            group["lr"] = agent.config.actor_lr
+        for group in agent.critic_opt.param_groups:
+            group["lr"] = agent.config.critic_lr
         return agent, info

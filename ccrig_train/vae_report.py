@@ -64,9 +64,8 @@ def _targets(ds: Dataset) -> dict[str, np.ndarray]:
     names += [STATE_KEY] if STATE_KEY in ds.features else []
     if not names:
         return {}
-    cols = ds.columns(names)
     out = {}
-    for name, values in cols.items():
+    for name, values in ds.columns(names).items():
         values = values.astype(np.float64).reshape(len(values), -1)
         ids = np.unique(values)
         if values.shape[1] == 1 and len(ids) <= 32 and np.allclose(ids, ids.round()):
@@ -122,7 +121,6 @@ def vae_report(
     ds = Dataset.open(dataset)
     frames = load_frames(ds, encoder.config.image_key, encoder.image_size)
     parts, mse, mse0 = [], [], []
-    model = encoder.model
     for i in range(0, len(frames), CHUNK):
         s_t = frames.images[i : i + CHUNK]
         s0 = frames.images[frames.first_frame[i : i + CHUNK]]
@@ -132,7 +130,7 @@ def vae_report(
         mse.append((((recon - s_t) / 255) ** 2).mean((1, 2, 3)))
         if encoder.kind == "ccvae":
             with torch.no_grad():
-                recon0 = model.context_decoder(zbar[:, encoder.z_dim :]).permute(0, 2, 3, 1)
+                recon0 = encoder.model.context_decoder(zbar[:, encoder.z_dim :]).permute(0, 2, 3, 1)
             mse0.append(((recon0.cpu().numpy() - s0 / 255.0) ** 2).mean((1, 2, 3)))
     latents = np.concatenate(parts)
     train_eps, test_eps = split_episodes(frames.episode_index, 0.3, seed)
@@ -148,27 +146,22 @@ def vae_report(
     if mse0:
         report["reconstruction"]["mse_context"] = float(np.concatenate(mse0)[test].mean())
     z = encoder.z_dim
-    sources = (
-        {"z_t": latents[:, :z], "z_c": latents[:, z:], "zbar": latents}
-        if encoder.kind == "ccvae"
-        else {"z": latents}
-    )
-    features = ds.features
+    sources = {"z": latents}
+    if encoder.kind == "ccvae":
+        sources = {"z_t": latents[:, :z], "z_c": latents[:, z:], "zbar": latents}
     targets = _targets(ds)
     if targets and len(test_eps):
         report["probes"] = {
             name: {s: ridge_r2(x[train], y[train], x[test], y[test]) for s, x in sources.items()}
             for name, y in targets.items()
         }
-        names = features.get(STATE_KEY, {}).get("names")
+        names = ds.features.get(STATE_KEY, {}).get("names")
         if STATE_KEY in targets and names and len(names) == targets[STATE_KEY].shape[1]:
             y = targets[STATE_KEY]
-            report["state_probes"] = {  # which positions each latent holds (hand vs object)
-                s: dict(
-                    zip(names, ridge_r2_per_dim(x[train], y[train], x[test], y[test]), strict=True)
-                )
-                for s, x in sources.items()
-            }
+            report["state_probes"] = {}  # which positions each latent holds (hand vs object)
+            for s, x in sources.items():
+                r2 = ridge_r2_per_dim(x[train], y[train], x[test], y[test])
+                report["state_probes"][s] = dict(zip(names, r2, strict=True))
         report["colour_fidelity"] = _colour_fidelity(encoder, frames, test_eps, seed)
     write_json(run_dir / "report.json", report)
     return report
@@ -176,22 +169,19 @@ def vae_report(
 
 def format_report(report: dict) -> str:
     """The report as a small text table."""
+    rec = report["reconstruction"].items()
     lines = [
-        f"{report['kind']} run {report['run']} on {report['dataset']} ({report['frames']} frames)"
+        f"{report['kind']} run {report['run']} on {report['dataset']} ({report['frames']} frames)",
+        "reconstruction MSE (held-out): " + ", ".join(f"{k} {v:.5f}" for k, v in rec),
     ]
-    rec = report["reconstruction"]
-    lines.append(
-        "reconstruction MSE (held-out): " + ", ".join(f"{k} {v:.5f}" for k, v in rec.items())
-    )
     if "probes" in report:
         sources = list(next(iter(report["probes"].values())))
         lines.append(f"{'linear probe R^2':<24}" + "".join(f"{s:>9}" for s in sources))
         for name, row in report["probes"].items():
             lines.append(f"{name:<24}" + "".join(f"{row[s]:>9.3f}" for s in sources))
     for source, row in report.get("state_probes", {}).items():
-        lines.append(
-            f"state R^2 per dim, {source}: " + ", ".join(f"{k} {v:.3f}" for k, v in row.items())
-        )
+        per_dim = ", ".join(f"{k} {v:.3f}" for k, v in row.items())
+        lines.append(f"state R^2 per dim, {source}: {per_dim}")
     fid = report.get("colour_fidelity")
     if fid:
         lines.append(

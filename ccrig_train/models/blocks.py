@@ -42,10 +42,9 @@ class ConvEncoder(nn.Module):
     ) -> None:
         super().__init__()
         layers: list[nn.Module] = []
-        c_in = 3
-        for c, k, s in zip(channels, CONV_KERNELS, CONV_STRIDES, strict=True):
+        ins = (3, *channels[:-1])
+        for c_in, c, k, s in zip(ins, channels, CONV_KERNELS, CONV_STRIDES, strict=True):
             layers += [nn.Conv2d(c_in, c, k, s), nn.BatchNorm2d(c), nn.ReLU()]
-            c_in = c
         self.conv = nn.Sequential(*layers)
         with torch.no_grad():
             out = self.conv.eval()(torch.zeros(1, 3, image_size, image_size))
@@ -80,11 +79,8 @@ class ConvDecoder(nn.Module):
         layers: list[nn.Module] = []
         c_in, size = top_channels, spatial
         for c in channels:
-            layers += [
-                nn.ConvTranspose2d(c_in, c, DECONV_KERNEL, DECONV_STRIDE),
-                nn.BatchNorm2d(c),
-                nn.ReLU(),
-            ]
+            deconv = nn.ConvTranspose2d(c_in, c, DECONV_KERNEL, DECONV_STRIDE)
+            layers += [deconv, nn.BatchNorm2d(c), nn.ReLU()]
             c_in, size = c, (size - 1) * DECONV_STRIDE + DECONV_KERNEL
         out_kernel = image_size - (size - 1) * OUT_STRIDE
         if out_kernel < OUT_STRIDE:

@@ -12,13 +12,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from ccrig_train.models.blocks import (
-    CONV_CHANNELS,
-    ENCODER_HIDDEN,
-    ConvDecoder,
-    ConvEncoder,
-    reparameterize,
-)
+from ccrig_train.configs import CONV_CHANNELS, ENCODER_HIDDEN
+from ccrig_train.models.blocks import ConvDecoder, ConvEncoder, reparameterize
 
 
 class CCVAE(nn.Module):
@@ -43,13 +38,9 @@ class CCVAE(nn.Module):
         )
         self.fc_mu = nn.Linear(feat + context_dim, z_dim)
         self.fc_logvar = nn.Linear(feat + context_dim, z_dim)
-        spatial = self.encoder.spatial
-        self.decoder = ConvDecoder(
-            image_size, z_dim + context_dim, spatial, channels[-1], hidden[::-1]
-        )
-        self.context_decoder = ConvDecoder(
-            image_size, context_dim, spatial, channels[-1], hidden[::-1]
-        )
+        shape = (self.encoder.spatial, channels[-1], hidden[::-1])  # mirrors the encoder
+        self.decoder = ConvDecoder(image_size, z_dim + context_dim, *shape)
+        self.context_decoder = ConvDecoder(image_size, context_dim, *shape)
 
     def encode_context(self, s0: torch.Tensor) -> torch.Tensor:
         return self.context_head(self.context_encoder(s0))

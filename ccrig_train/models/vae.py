@@ -7,13 +7,8 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from ccrig_train.models.blocks import (
-    CONV_CHANNELS,
-    ENCODER_HIDDEN,
-    ConvDecoder,
-    ConvEncoder,
-    reparameterize,
-)
+from ccrig_train.configs import CONV_CHANNELS, ENCODER_HIDDEN
+from ccrig_train.models.blocks import ConvDecoder, ConvEncoder, reparameterize
 
 
 class VAE(nn.Module):
@@ -32,9 +27,8 @@ class VAE(nn.Module):
         self.encoder = ConvEncoder(image_size, channels, hidden)
         self.fc_mu = nn.Linear(self.encoder.out_dim, z_dim)
         self.fc_logvar = nn.Linear(self.encoder.out_dim, z_dim)
-        self.decoder = ConvDecoder(
-            image_size, z_dim, self.encoder.spatial, channels[-1], hidden[::-1]
-        )
+        shape = (self.encoder.spatial, channels[-1], hidden[::-1])  # mirrors the encoder
+        self.decoder = ConvDecoder(image_size, z_dim, *shape)
 
     def encode(self, s_t: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         h = self.encoder(s_t)
@@ -50,8 +44,5 @@ class VAE(nn.Module):
         generator: torch.Generator | None = None,
     ) -> dict[str, torch.Tensor]:
         mu, logvar = self.encode(s_t)
-        return {
-            "recon": self.decode(reparameterize(mu, logvar, generator)),
-            "mu": mu,
-            "logvar": logvar,
-        }
+        z = reparameterize(mu, logvar, generator)
+        return {"recon": self.decode(z), "mu": mu, "logvar": logvar}
