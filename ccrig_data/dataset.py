@@ -21,10 +21,14 @@ import os
 import shutil
 import time
 from collections.abc import Iterable, Iterator
+from functools import cached_property
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, safe_join, write_json, writer_lock
@@ -76,8 +80,6 @@ def _to_parquet_with_hf_images_arrow(
     """lerobot's `to_parquet_with_hf_images` for aggregation, built in arrow: the same table and
     features (its frames already hold their PNG bytes), without `datasets` encoding each row in
     Python, which merged ~300 frames/s. One row group per episode, as lerobot writes."""
-    import pyarrow as pa
-
     schema = features.arrow_schema if features is not None else None
     table = pa.Table.from_pandas(df, schema=schema, preserve_index=False)
     if schema is not None:
@@ -97,27 +99,21 @@ def _aggregate_metadata_one_file_per_input(
     (lerobot's name the input's file index shifted, which need not exist in the output).
     """
     import lerobot.datasets.aggregate as aggregate
-    import pandas as pd
 
     def episodes_path(root: Path, chunk: int, file: int) -> Path:
         return root / aggregate.DEFAULT_EPISODES_PATH.format(chunk_index=chunk, file_index=file)
 
     where = src_meta.episodes
     files = zip(where["meta/episodes/chunk_index"], where["meta/episodes/file_index"], strict=True)
-    df = pd.concat(
-        [pd.read_parquet(episodes_path(src_meta.root, *cf)) for cf in sorted(set(files))]
-    )
-    df = aggregate.update_meta_data(
-        df.reset_index(drop=True), dst_meta, meta_idx, data_idx, videos_idx
-    )
+    inputs = [pd.read_parquet(episodes_path(src_meta.root, *cf)) for cf in sorted(set(files))]
+    df = pd.concat(inputs).reset_index(drop=True)
+    df = aggregate.update_meta_data(df, dst_meta, meta_idx, data_idx, videos_idx)
     if episodes_path(dst_meta.root, meta_idx["chunk"], meta_idx["file"]).exists():
         meta_idx["chunk"], meta_idx["file"] = aggregate.update_chunk_file_indices(
             meta_idx["chunk"], meta_idx["file"], aggregate.DEFAULT_CHUNK_SIZE
         )
-    df["meta/episodes/chunk_index"], df["meta/episodes/file_index"] = (
-        meta_idx["chunk"],
-        meta_idx["file"],
-    )
+    df["meta/episodes/chunk_index"] = meta_idx["chunk"]
+    df["meta/episodes/file_index"] = meta_idx["file"]
     path = episodes_path(dst_meta.root, meta_idx["chunk"], meta_idx["file"])
     path.parent.mkdir(parents=True, exist_ok=True)
     df.to_parquet(path)
@@ -160,14 +156,12 @@ def _stats_update_by_pixel_value(self: Any, batch: np.ndarray) -> None:
     ]
     self._histograms = []
     for channel, edges in zip(counts, self._bin_edges, strict=True):
-        present_values = np.flatnonzero(channel)
-        hist, _ = np.histogram(
-            present_values.astype(np.float32), bins=edges, weights=channel[present_values]
-        )
+        seen = np.flatnonzero(channel)
+        hist, _ = np.histogram(seen.astype(np.float32), bins=edges, weights=channel[seen])
         self._histograms.append(hist.astype(np.float64))  # lerobot's dtype
 
 
-# The two replacements above were verified (byte-identical tables, identical statistics; tests in
+# The replacements above were verified (byte-identical tables, identical statistics; tests in
 # tests/test_collect.py) against this lerobot release; any other runs lerobot's own code.
 SPEEDUPS_VERIFIED_FOR = "0.6.1"
 _speedup_depth = 0
@@ -188,55 +182,45 @@ def lerobot_speedups() -> Iterator[bool]:
         return
     import lerobot.datasets.aggregate as aggregate
 
-    stats = _lerobot_stats.RunningQuantileStats
-    saved = (
-        _lerobot_writer.embed_images,
-        _lerobot_io.embed_images,
-        aggregate.to_parquet_with_hf_images,
-        aggregate.aggregate_metadata,
-        stats.update,
-    )
-    if _speedup_depth == 0:  # the writer's and aggregation's image embedding, image stats
-        _lerobot_writer.embed_images = _lerobot_io.embed_images = _embed_images_batched
-        aggregate.to_parquet_with_hf_images = _to_parquet_with_hf_images_arrow
-        aggregate.aggregate_metadata = _aggregate_metadata_one_file_per_input
-        stats.update = _stats_update_by_pixel_value
+    swaps = [  # the writer's and aggregation's image embedding, image stats
+        (_lerobot_writer, "embed_images", _embed_images_batched),
+        (_lerobot_io, "embed_images", _embed_images_batched),
+        (aggregate, "to_parquet_with_hf_images", _to_parquet_with_hf_images_arrow),
+        (aggregate, "aggregate_metadata", _aggregate_metadata_one_file_per_input),
+        (_lerobot_stats.RunningQuantileStats, "update", _stats_update_by_pixel_value),
+    ]
+    saved = [getattr(owner, name) for owner, name, _ in swaps]
+    if _speedup_depth == 0:
+        for owner, name, faster in swaps:
+            setattr(owner, name, faster)
     _speedup_depth += 1
     try:
         yield True
     finally:
         _speedup_depth -= 1
         if _speedup_depth == 0:
-            (
-                _lerobot_writer.embed_images,
-                _lerobot_io.embed_images,
-                aggregate.to_parquet_with_hf_images,
-                aggregate.aggregate_metadata,
-                stats.update,
-            ) = saved
+            for (owner, name, _), original in zip(swaps, saved, strict=True):
+                setattr(owner, name, original)
+
+
+def _feature(dtype: str, shape: tuple, names: list[str] | None = None) -> dict:
+    return {"dtype": dtype, "shape": shape, "names": names}
 
 
 def dataset_features(env: Any) -> dict[str, dict]:
     """The LeRobot feature schema of a ccrig goal env's random-interaction data."""
     h, w, c = env.observation_space["image"].shape
-    features: dict[str, dict] = {
-        IMAGE_KEY: {"dtype": "image", "shape": (h, w, c), "names": ["height", "width", "channels"]},
-        STATE_KEY: {
-            "dtype": "float32",
-            "shape": env.observation_space["state"].shape,
-            "names": list(env.state_names),
-        },
-        ACTION_KEY: {
-            "dtype": "float32",
-            "shape": env.action_space.shape,
-            "names": [f"a{i}" for i in range(env.action_space.shape[0])],
-        },
+    actions = env.action_space.shape
+    features = {
+        IMAGE_KEY: _feature("image", (h, w, c), ["height", "width", "channels"]),
+        STATE_KEY: _feature("float32", env.observation_space["state"].shape, list(env.state_names)),
+        ACTION_KEY: _feature("float32", actions, [f"a{i}" for i in range(actions[0])]),
+        CONTEXT_FRAME_KEY: _feature("bool", (1,)),
     }
-    features[CONTEXT_FRAME_KEY] = {"dtype": "bool", "shape": (1,), "names": None}
     _, info = env.reset(seed=0)
     for name in env.context_names:
         value = np.asarray(info["context"][name], dtype=np.float32)
-        features[CONTEXT_PREFIX + name] = {"dtype": "float32", "shape": value.shape, "names": None}
+        features[CONTEXT_PREFIX + name] = _feature("float32", value.shape)
     return features
 
 
@@ -275,12 +259,8 @@ _RESTORE = "restore it from a copy (`ccrig pull`) or recollect"
 def _check_parquet(root: Path) -> None:
     """Every data and metadata parquet must have its footer (a truncated file would fail later,
     deep inside pyarrow or lerobot, or worse, be read as fewer rows); footers only, cheap."""
-    import pyarrow.parquet as pq
-
-    for sub in ("data", "meta/episodes", "meta"):
-        for path in sorted(
-            (Path(root) / sub).glob("*/*.parquet" if sub != "meta" else "*.parquet")
-        ):
+    for pattern in ("data/*/*.parquet", "meta/episodes/*/*.parquet", "meta/*.parquet"):
+        for path in sorted(Path(root).glob(pattern)):
             try:
                 pq.read_metadata(path)
             except (OSError, ValueError) as exc:
@@ -338,14 +318,8 @@ def _journal_moves(root: Path, staging: Path, journal_path: Path) -> list[tuple[
         raise refuse(f"{staging} is a symbolic link")
     moves = []
     for rel in journal["files"]:
-        if (
-            not isinstance(rel, str)
-            or not rel
-            or "\0" in rel
-            or "\\" in rel
-            or Path(rel).is_absolute()
-            or ".." in Path(rel).parts
-        ):
+        bad = not isinstance(rel, str) or not rel or "\0" in rel or "\\" in rel
+        if bad or Path(rel).is_absolute() or ".." in Path(rel).parts:
             raise refuse(f"bad path {rel!r}")
         try:
             moves.append((safe_join(staging, rel), safe_join(root, rel)))
@@ -381,10 +355,8 @@ def open_dataset(path_or_repo_id: str | Path, **kwargs: Any) -> LeRobotDataset:
 
 
 def dataset_fingerprint(root: Path) -> str:
-    """A short hash of info.json and the names, sizes and mtimes of the data and video files.
-
-    Appending episodes rewrites info.json and adds or grows files, so the cache is invalidated.
-    """
+    """A short hash of info.json and the names, sizes and mtimes of the data and video files:
+    appending episodes rewrites info.json and adds or grows files, so the cache is invalidated."""
     root = Path(root)
     h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
     for sub in ("data", "videos"):
@@ -408,8 +380,6 @@ class Dataset:
     def __init__(self, root: Path, info: dict) -> None:
         self.root, self.info = Path(root), info
         self._columns: dict[str, np.ndarray] = {}
-        self._records: dict[int, dict] | None = None
-        self._fingerprint: str | None = None
 
     @classmethod
     def open(cls, dataset: Dataset | str | Path) -> Dataset:
@@ -422,8 +392,7 @@ class Dataset:
     def __fspath__(self) -> str:
         return str(self.root)
 
-    def __str__(self) -> str:
-        return str(self.root)
+    __str__ = __fspath__
 
     @property
     def features(self) -> dict[str, dict]:
@@ -447,17 +416,13 @@ class Dataset:
         check_finite(self.root, cols)
         return cols
 
-    @property
+    @cached_property
     def records(self) -> dict[int, dict]:
-        if self._records is None:
-            self._records = read_episode_records(self.root)
-        return self._records
+        return read_episode_records(self.root)
 
-    @property
+    @cached_property
     def fingerprint(self) -> str:
-        if self._fingerprint is None:
-            self._fingerprint = dataset_fingerprint(self.root)
-        return self._fingerprint
+        return dataset_fingerprint(self.root)
 
 
 def data_files(root: Path) -> list[Path]:
@@ -470,9 +435,6 @@ def data_files(root: Path) -> list[Path]:
 
 def read_columns(root: Path, columns: Iterable[str]) -> dict[str, np.ndarray]:
     """Read non-image columns of every frame in bulk (pyarrow, no per-sample decoding)."""
-    import pyarrow as pa
-    import pyarrow.parquet as pq
-
     columns = list(columns)
     parts: dict[str, list[np.ndarray]] = {c: [] for c in columns}
     for path in data_files(root):
@@ -489,23 +451,17 @@ def read_columns(root: Path, columns: Iterable[str]) -> dict[str, np.ndarray]:
 
 def non_finite(root: Path, cols: dict[str, np.ndarray]) -> dict[str, dict[str, int]]:
     """Per float column with NaN / inf values: how many frames, and the first one's place."""
-    bad_rows = {}
-    for name, values in cols.items():
-        if np.issubdtype(values.dtype, np.floating):
-            bad = ~np.isfinite(values.reshape(len(values), -1)).all(axis=1)
-            if bad.any():
-                bad_rows[name] = bad
+    floats = {name: v for name, v in cols.items() if np.issubdtype(v.dtype, np.floating)}
+    bad_rows = {name: ~np.isfinite(v.reshape(len(v), -1)).all(axis=1) for name, v in floats.items()}
+    bad_rows = {name: bad for name, bad in bad_rows.items() if bad.any()}
     if not bad_rows:
         return {}
     index = read_columns(root, ["episode_index", "frame_index"])
     out = {}
     for name, bad in bad_rows.items():
         first = int(np.argmax(bad))
-        out[name] = {
-            "count": int(bad.sum()),
-            "first_episode": int(index["episode_index"][first]),
-            "first_frame": int(index["frame_index"][first]),
-        }
+        episode, frame = (int(index[c][first]) for c in ("episode_index", "frame_index"))
+        out[name] = {"count": int(bad.sum()), "first_episode": episode, "first_frame": frame}
     return out
 
 
@@ -611,18 +567,13 @@ class DatasetAppender:
     ) -> None:
         if image_writer[1] and not image_writer[0]:  # its processes would start no thread
             raise CcrigError("lerobot's image-writer processes need at least one thread each")
-        self.root = Path(root)
-        self.image_writer = image_writer
+        self.root, self.image_writer = Path(root), image_writer
         self.staging = _staging_dir(self.root)
-        self.features = features
-        self.robot_type = robot_type
-        self.fps = fps
-        self.flush_episodes = flush_episodes
-        self.flush_seconds = flush_seconds
+        self.features, self.robot_type, self.fps = features, robot_type, fps
+        self.flush_episodes, self.flush_seconds = flush_episodes, flush_seconds
         self.metadata = metadata or {}
         self._writer: LeRobotDataset | None = None
-        self._pending = 0
-        self._last_flush = time.monotonic()
+        self._pending, self._last_flush = 0, time.monotonic()
         self._lock = writer_lock(self.root)  # held until the appender closes
         self._lock.__enter__()
         try:
@@ -647,12 +598,11 @@ class DatasetAppender:
     def _open_writer(self) -> LeRobotDataset:
         if self.staging.exists():
             shutil.rmtree(self.staging)
-        repo_id = repo_id_for(self.root)
         threads, processes = self.image_writer
         knobs = {"image_writer_threads": threads, "image_writer_processes": processes}
         if not self.root.exists():
             writer = LeRobotDataset.create(
-                repo_id,
+                repo_id_for(self.root),
                 self.fps,
                 self.features,
                 root=self.staging,
@@ -664,7 +614,7 @@ class DatasetAppender:
                 write_json(self.staging / rel, obj)
             return writer
         _stage_metadata(self.root, self.staging)
-        return LeRobotDataset.resume(repo_id, root=self.staging, **knobs)
+        return LeRobotDataset.resume(repo_id_for(self.root), root=self.staging, **knobs)
 
     def add_episode(
         self, frames: dict[str, np.ndarray], task: str, record: dict[str, Any] | None = None
@@ -687,18 +637,14 @@ class DatasetAppender:
         try:
             with lerobot_speedups(), _image_writer_errors_raised_later():
                 for i in range(length):
-                    frame = {key: value[i] for key, value in frames.items()}
-                    frame["task"] = task
-                    self._writer.add_frame(frame)
+                    self._writer.add_frame({k: v[i] for k, v in frames.items()} | {"task": task})
                 self._writer.save_episode()
         except Exception as exc:
             _raise_if_disk_full(self.staging, exc)
             raise
         self._pending += 1
-        if (
-            self._pending >= self.flush_episodes
-            or time.monotonic() - self._last_flush >= self.flush_seconds
-        ):
+        elapsed = time.monotonic() - self._last_flush
+        if self._pending >= self.flush_episodes or elapsed >= self.flush_seconds:
             self.flush()
 
     def flush(self) -> None:
@@ -715,16 +661,14 @@ class DatasetAppender:
             self._journal_commit()
             recover(self.root)
             shutil.rmtree(self.staging)
-        self._pending = 0
-        self._last_flush = time.monotonic()
+        self._pending, self._last_flush = 0, time.monotonic()
 
     def _journal_commit(self) -> None:
         """List the staging files that are new or changed, in commit order, in the journal."""
         changed = []
         for dirpath, _, filenames in os.walk(self.staging):
-            rel_dir = Path(dirpath).relative_to(self.staging)
             for name in filenames:
-                rel = rel_dir / name
+                rel = Path(dirpath, name).relative_to(self.staging)
                 target = self.root / rel
                 if not target.exists() or not os.path.samefile(self.staging / rel, target):
                     changed.append(str(rel))

@@ -22,7 +22,6 @@ import io
 import itertools
 import json
 import shutil
-from dataclasses import fields
 from pathlib import Path
 
 import numpy as np
@@ -50,7 +49,7 @@ def _collect_config(root: Path) -> CollectConfig | None:
         return None
     stored = read_json(path)
     return CollectConfig(
-        **{f.name: stored[f.name] for f in fields(CollectConfig) if f.name in stored}
+        **{f.name: stored[f.name] for f in dataclasses.fields(CollectConfig) if f.name in stored}
     )
 
 
@@ -72,10 +71,9 @@ def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> No
                     f"cannot merge {root} with {first}: {key} {info.get(key)!r} vs "
                     f"{first_info.get(key)!r}"
                 )
-    collected = [(r, c) for r, c in zip(roots, configs, strict=True) if c is not None]
-    for root, config in collected[1:]:
-        (base, base_config) = collected[0]
-        mine, theirs = base_config.identity(), config.identity()
+    collected = [(r, c.identity()) for r, c in zip(roots, configs, strict=True) if c is not None]
+    for root, theirs in collected[1:]:
+        base, mine = collected[0]
         diff = [k for k in ("env", "image_size") if mine[k] != theirs[k]]
         if diff:
             raise CcrigError(
@@ -107,14 +105,12 @@ def _shard_order(
     first = configs[order[0]]
     covered = [e for i in order for e in blocks[i]]
     collections = {json.dumps({**configs[i].identity(), "shard": None}) for i in order}
-    if len(collections) == 1 and covered == list(range(first.episodes)):
-        return order, dataclasses.replace(first, shard=None)
-    return order, None
+    whole = len(collections) == 1 and covered == list(range(first.episodes))
+    return order, dataclasses.replace(first, shard=None) if whole else None
 
 
 def _plan(inputs: list[str | Path]) -> tuple[list[Path], list[dict], list, CollectConfig | None]:
-    """The inputs checked and in merge order, with the unsharded config when they are exactly
-    the N shards of one collection."""
+    """The inputs checked and in `_shard_order`'s order, with its unsharded config or None."""
     opened = [Dataset.open(p) for p in inputs]
     roots, infos = [d.root for d in opened], [d.info for d in opened]
     if len({r.resolve() for r in roots}) != len(roots):
@@ -184,12 +180,8 @@ def _fix_index_stats(root: Path) -> None:
     stats = read_json(path)
     for name, values in read_columns(root, GLOBAL_INDEX_COLUMNS).items():
         values = values.astype(np.float64).reshape(len(values), -1)
-        stats[name].update(
-            min=values.min(0).tolist(),
-            max=values.max(0).tolist(),
-            mean=values.mean(0).tolist(),
-            std=values.std(0).tolist(),
-        )
+        for moment in ("min", "max", "mean", "std"):
+            stats[name][moment] = getattr(values, moment)(0).tolist()
     write_json(path, stats)
 
 
