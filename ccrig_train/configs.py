@@ -8,8 +8,7 @@ here (`vae_train`, `offline`, `finetune`, `evaluate` re-export theirs).
 
 from __future__ import annotations
 
-import dataclasses
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from typing import Any, Literal
 
 from ccrig_data.config import Device, option
@@ -142,7 +141,7 @@ class OfflineRLConfig:
 
     @classmethod
     def from_dict(cls, raw: dict[str, Any]) -> OfflineRLConfig:
-        names = {f.name for f in dataclasses.fields(cls)}
+        names = {f.name for f in fields(cls)}
         raw = {k: v for k, v in raw.items() if k in names}
         raw["td3"] = TD3Config(**raw.get("td3", {}))
         raw["relabel"] = RelabelConfig(**raw.get("relabel", {}))

@@ -19,6 +19,7 @@ TensorBoard's `purge_step` drops only the events after the checkpoint a resume s
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import time
@@ -67,17 +68,16 @@ class TrainingLoop:
         from torch.utils.tensorboard import SummaryWriter
 
         self.total, self.start, self.cadence, self.unit = total, start, cadence, unit
-        self.step = start
-        self._x = x_axis
-        self.writes = writes
+        self.step, self._x, self.writes = start, x_axis, writes
+        self.quiet, self.desc = not (progress and writes), desc  # no progress bar
         self.tb = None
         if writes:
             purge = self.x() + 1 if start else None
             self.tb = SummaryWriter(str(Path(out) / "tb"), purge_step=purge)
         if writes and not start:
-            text = json.dumps(_as_dict(config), indent=2, default=str)
+            raw = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
+            text = json.dumps(raw, indent=2, default=str)
             self.tb.add_text("config", f"```\n{text}\n```", 0)
-        self.progress, self.desc = progress and writes, desc
 
     def x(self) -> int:
         return self._x() if self._x is not None else self.step
@@ -97,31 +97,26 @@ class TrainingLoop:
     ) -> None:
         from tqdm import tqdm
 
-        c = self.cadence
+        c, start = self.cadence, self.start
         if not self.writes:
             save, evaluate = (lambda _: None), None
         sums: dict[str, Any] = {}
         counts: dict[str, int] = {}
-        saved = self.start
-        t0, n0 = time.perf_counter(), self.start
+        saved, t0 = start, time.perf_counter()
         bar = tqdm(
-            total=self.total,
-            initial=self.start,
-            unit=self.unit,
-            disable=not self.progress,
-            desc=self.desc,
+            total=self.total, initial=start, unit=self.unit, disable=self.quiet, desc=self.desc
         )
         try:
-            if evaluate is not None and c.eval_at_start and self.start == 0:
+            if evaluate is not None and c.eval_at_start and start == 0:
                 self.log("eval", evaluate(0))
-            for i in range(self.start + 1, self.total + 1):
+            for i in range(start + 1, self.total + 1):
                 for key, value in step(i).items():
                     sums[key] = sums[key] + value if key in sums else value
                     counts[key] = counts.get(key, 0) + 1
                 self.step = i
                 last = i == self.total
-                saving = i % c.save_every == 0 or last
-                if i % c.log_every == 0 or last or saving:
+                logging, saving = i % c.log_every == 0 or last, i % c.save_every == 0 or last
+                if logging or saving:
                     means = {k: float(v) / counts[k] for k, v in sums.items()}
                     bad = sorted(k for k, v in means.items() if not math.isfinite(v))
                     if bad:
@@ -130,8 +125,8 @@ class TrainingLoop:
                             f"checkpoint {saved or 'none'} kept (the last before it); lower the "
                             "learning rate or check the data (`ccrig info`), then --resume"
                         )
-                    if i % c.log_every == 0 or last:
-                        rate = (i - n0) / max(time.perf_counter() - t0, 1e-9)
+                    if logging:
+                        rate = (i - start) / max(time.perf_counter() - t0, 1e-9)
                         self.log("train", {**means, f"{self.unit}s_per_s": rate})
                         bar.set_postfix({k: f"{means[k]:.3g}" for k in postfix if k in means})
                         sums, counts = {}, {}
@@ -150,9 +145,3 @@ class TrainingLoop:
             bar.close()
             if self.tb is not None:
                 self.tb.close()
-
-
-def _as_dict(config: Any) -> Any:
-    import dataclasses
-
-    return dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config

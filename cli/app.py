@@ -18,6 +18,7 @@ PIPELINE = (
     "collect", "merge", "info", "train-vae", "vae-report", "offline-rl", "eval", "finetune",
     "push", "pull", "reproduce", "demo",
 )  # fmt: skip
+DEVICE_HELP = "where to run: auto (CUDA when available), cpu or cuda"
 
 
 class _CcrigGroup(TyperGroup):
@@ -66,23 +67,21 @@ def command(*args: Any, **kwargs: Any) -> Callable:
             try:
                 return fn(*a, **k)
             except CcrigError as exc:
-                typer.echo(f"error: {exc}", err=True)
-                raise typer.Exit(2) from None
+                message, code = f"error: {exc}", 2
             except OSError as exc:
                 if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
                     raise
                 where = f" ({exc.filename})" if exc.filename else ""
-                typer.echo(
+                message = (
                     f"error: the disk is full{where}; results committed before it are kept: free "
-                    "space, then rerun with --resume",
-                    err=True,
+                    "space, then rerun with --resume"
                 )
-                raise typer.Exit(2) from None
+                code = 2
             except KeyboardInterrupt:
-                typer.echo(
-                    "interrupted: results written so far are kept; rerun with --resume", err=True
-                )
-                raise typer.Exit(130) from None
+                message = "interrupted: results written so far are kept; rerun with --resume"
+                code = 130
+            typer.echo(message, err=True)
+            raise typer.Exit(code)
 
         return app.command(*args, **kwargs)(wrapper)
 

@@ -7,7 +7,8 @@ from pathlib import Path
 import typer
 
 from ccrig_train.reproduce import ReproduceConfig
-from cli.app import command
+from ccrig_train.reproduce import reproduce as run
+from cli.app import DEVICE_HELP, command
 from cli.options import config_command
 
 
@@ -15,8 +16,6 @@ from cli.options import config_command
 def reproduce(config: ReproduceConfig) -> None:
     """Collect, train CC-VAE/VAE, offline-rl and finetune every method and seed, eval: tables +
     figures. Every stage resumes: the same command again continues where it stopped."""
-    from ccrig_train.reproduce import reproduce as run
-
     typer.echo(f"results in {run(config)}")
 
 
@@ -24,19 +23,13 @@ def reproduce(config: ReproduceConfig) -> None:
 def demo(
     out: Path = typer.Option(Path("demo"), help="datasets, runs, tables and figures"),
     env: str = typer.Option("nav2d", help="nav2d (fastest) or pusher"),
-    device: str = typer.Option(
-        "auto", help="where to run: auto (CUDA when available), cpu or cuda"
-    ),
+    device: str = typer.Option("auto", help=DEVICE_HELP),
 ) -> None:
     """The main job on a small default: collect -> train-vae -> offline-rl -> eval, all methods."""
-    from ccrig_train.reproduce import ReproduceConfig
-    from ccrig_train.reproduce import reproduce as run
-
     # both cores: the two VAEs, then the three methods, train side by side (one thread each)
     config = ReproduceConfig(
         out=str(out), envs=(env,), scale="demo", device=device, jobs=2, threads=1
     )
-    results = run(config)
-    figures = results / env
+    figures = run(config) / env
     typer.echo(f"figures: {figures / 'samples.png'}, {figures / 'curves.png'}")
     typer.echo(f"table:   {figures / 'table.md'}; runs and dataset under {figures / 'work'}")

@@ -1,12 +1,6 @@
 """Entry point of the `ccrig` console script: importing the command modules registers them."""
 
-from cli import (
-    data,  # noqa: F401  (collect, info)
-    demo,  # noqa: F401  (reproduce, demo)
-    hub,  # noqa: F401  (push, pull)
-    rl,  # noqa: F401  (offline-rl, eval, finetune)
-    vae,  # noqa: F401  (train-vae, vae-report)
-)
+from cli import data, demo, hub, rl, vae  # noqa: F401  (the commands register on import)
 from cli.app import app
 
 

@@ -17,6 +17,8 @@ import inspect
 import types
 import typing
 from collections.abc import Callable
+from dataclasses import MISSING
+from inspect import Parameter
 from pathlib import Path
 from typing import Any
 
@@ -27,20 +29,22 @@ from ccrig_data.errors import CcrigError
 from cli.app import command
 
 CONFIG_OPTION = "config_file"
+CONFIG_HELP = "start from a saved config.json (flags given here replace its fields)"
+KEYWORD_ONLY = Parameter.KEYWORD_ONLY
 
 
 @dataclasses.dataclass(frozen=True)
 class _Option:
     name: str  # the Python parameter name (flag with underscores)
+    flag: str  # how the command line spells it
     path: tuple[str, ...]  # where the value goes in the (nested) config
-    kind: Any  # the field's type, Optional removed
     sequence: type | None  # list / tuple element type when the field is a sequence
-    default: Any
     required: bool
-    help: str
+    parameter: Parameter  # the typer option
 
 
 def _options(cls: type, prefix: str = "", path: tuple[str, ...] = ()) -> list[_Option]:
+    """One option per field of `cls` and of its nested configs, each with its typer parameter."""
     hints = typing.get_type_hints(cls)
     found: list[_Option] = []
     for f in dataclasses.fields(cls):
@@ -53,45 +57,24 @@ def _options(cls: type, prefix: str = "", path: tuple[str, ...] = ()) -> list[_O
         args = typing.get_args(kind)
         if typing.get_origin(kind) in (typing.Union, types.UnionType) and type(None) in args:
             kind = next(a for a in args if a is not type(None))
-        sequence = None
-        if typing.get_origin(kind) in (list, tuple):
-            sequence = typing.get_args(kind)[0]
-        if f.default is not dataclasses.MISSING:
-            default = f.default
-        elif f.default_factory is not dataclasses.MISSING:
+        sequence = typing.get_args(kind)[0] if typing.get_origin(kind) in (list, tuple) else None
+        missing = f.default is MISSING and f.default_factory is MISSING
+        default = None if missing else f.default
+        if f.default_factory is not MISSING:
             default = f.default_factory()
+        if sequence is not None:  # written comma-separated
+            annotation: Any = str | None
+            default = ",".join(str(v) for v in default) if default is not None else None
         else:
-            default = None
-        found.append(
-            _Option(
-                name=(prefix + f.metadata.get("flag", f.name)).replace("-", "_"),
-                path=(*path, f.name),
-                kind=kind,
-                sequence=sequence,
-                default=default,
-                required=f.metadata.get("required", False)
-                or (f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING),
-                help=f.metadata.get("help", ""),
-            )
-        )
+            annotation = kind | None if default is None and kind is not bool else kind
+        required = f.metadata.get("required", False) or missing
+        name = (prefix + f.metadata.get("flag", f.name)).replace("-", "_")
+        help_text = f.metadata.get("help", "") + (" (required)" if required else "")
+        option = typer.Option(default, help=help_text, show_default=default is not None)
+        parameter = Parameter(name, KEYWORD_ONLY, default=option, annotation=annotation)
+        flag = "--" + name.replace("_", "-")
+        found.append(_Option(name, flag, (*path, f.name), sequence, required, parameter))
     return found
-
-
-def _parameter(opt: _Option) -> inspect.Parameter:
-    if opt.sequence is not None:
-        annotation: Any = str | None
-        shown = ",".join(str(v) for v in opt.default) if opt.default is not None else None
-    elif opt.kind is bool:
-        annotation, shown = bool, opt.default
-    else:
-        annotation, shown = opt.kind | None if opt.default is None else opt.kind, opt.default
-    help_text = opt.help + (" (required)" if opt.required else "")
-    return inspect.Parameter(
-        opt.name,
-        inspect.Parameter.KEYWORD_ONLY,
-        default=typer.Option(shown, help=help_text, show_default=shown is not None),
-        annotation=annotation,
-    )
 
 
 def _parse(opt: _Option, value: Any) -> Any:
@@ -101,8 +84,7 @@ def _parse(opt: _Option, value: Any) -> Any:
         return [opt.sequence(part) for part in value.split(",") if part.strip()]
     except ValueError:
         raise CcrigError(
-            f"--{opt.name.replace('_', '-')} takes comma-separated {opt.sequence.__name__} "
-            f"values, got {value!r}"
+            f"{opt.flag} takes comma-separated {opt.sequence.__name__} values, got {value!r}"
         ) from None
 
 
@@ -148,20 +130,18 @@ def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
     return _flatten(cls, raw)
 
 
-def _is_argument(param: inspect.Parameter) -> bool:
-    return isinstance(param.default, ArgumentInfo)
-
-
 def config_command(name: str, cls: type, **command_kwargs: Any) -> Callable:
     """Register `fn(config, **own)` as a command whose options are `cls`'s fields plus `fn`'s own
     parameters (arguments, `--resume`, ...) and `--config`."""
     options = _options(cls)
+    config_names = {opt.name for opt in options}
 
     def decorate(fn: Callable) -> Callable:
-        own = [p for p in inspect.signature(fn).parameters.values() if p.name != "config"]
+        params = inspect.signature(fn).parameters.values()
+        own = [p.replace(kind=KEYWORD_ONLY) for p in params if p.name != "config"]
         own_names = {p.name for p in own}  # an own argument may set a field (e.g. RUN)
-        config_names = {opt.name for opt in options}
-        generated = [opt for opt in options if opt.name not in own_names]
+        arguments = [p for p in own if isinstance(p.default, ArgumentInfo)]
+        from_file = typer.Option(None, "--config", help=CONFIG_HELP)
 
         @functools.wraps(fn)
         def wrapper(ctx: typer.Context, **values: Any) -> Any:
@@ -171,35 +151,21 @@ def config_command(name: str, cls: type, **command_kwargs: Any) -> Callable:
                 source = ctx.get_parameter_source(opt.name)
                 if source is not None and source.name != "DEFAULT":
                     flat[opt.path] = _parse(opt, values[opt.name])
-            missing = [
-                f"--{o.name.replace('_', '-')}"
-                for o in options
-                if o.required and o.path not in flat
-            ]
+            missing = [o.flag for o in options if o.required and o.path not in flat]
             if missing:
                 raise CcrigError(f"missing {', '.join(missing)} (or pass --config RUN/config.json)")
             config = _build(cls, flat)
             return fn(config, **{p.name: values[p.name] for p in own if p.name not in config_names})
 
-        params = [
-            inspect.Parameter(
-                "ctx", inspect.Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context
-            ),
-            *[p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if _is_argument(p)],
-            *[_parameter(opt) for opt in generated],
-            *[p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own if not _is_argument(p)],
-            inspect.Parameter(
-                CONFIG_OPTION,
-                inspect.Parameter.KEYWORD_ONLY,
-                default=typer.Option(
-                    None,
-                    "--config",
-                    help="start from a saved config.json (flags given here replace its fields)",
-                ),
-                annotation=Path | None,
-            ),
-        ]
-        wrapper.__signature__ = inspect.Signature(params)  # type: ignore[attr-defined]
+        wrapper.__signature__ = inspect.Signature(  # type: ignore[attr-defined]
+            [
+                Parameter("ctx", Parameter.POSITIONAL_OR_KEYWORD, annotation=typer.Context),
+                *arguments,
+                *[opt.parameter for opt in options if opt.name not in own_names],
+                *[p for p in own if p not in arguments],
+                Parameter(CONFIG_OPTION, KEYWORD_ONLY, default=from_file, annotation=Path | None),
+            ]
+        )
         return command(name, **command_kwargs)(wrapper)
 
     return decorate

@@ -8,7 +8,7 @@ from pathlib import Path
 import typer
 
 from ccrig_train.configs import VAETrainConfig
-from cli.app import command
+from cli.app import DEVICE_HELP, command
 from cli.options import config_command
 
 
@@ -30,9 +30,7 @@ def train_vae(
 def vae_report(
     run_dir: Path = typer.Argument(..., help="a `ccrig train-vae` run directory"),
     dataset: str = typer.Option(..., help="dataset to probe (held-out episodes are scored)"),
-    device: str = typer.Option(
-        "auto", help="where to run: auto (CUDA when available), cpu or cuda"
-    ),
+    device: str = typer.Option("auto", help=DEVICE_HELP),
     as_json: bool = typer.Option(False, "--json", help="print JSON instead of the table"),
 ) -> None:
     """Linear probes of context and positions from z_t / z_c, and sample colour fidelity."""
