@@ -55,6 +55,9 @@ class Scale:
     relabel: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout / prior / future goals
 
 
+# The cpu profile's settings for both envs (why: the comment at "cpu" below).
+CPU = dict(vae_steps=7500, rl_steps=10_000, eval_episodes=200, seeds=(0, 1, 2), curve_points=2)
+CPU |= dict(curve_episodes=25)
 SCALES: dict[str, dict[str, Scale]] = {
     "demo": {
         "nav2d": Scale(
@@ -74,34 +77,12 @@ SCALES: dict[str, dict[str, Scale]] = {
     },
     # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
     # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
+    # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
+    # (per-episode std 0.033; section 5); nav2d evaluates cheaply (20 steps, OpenCV) and gets the
+    # same. Curves evaluate 25 episodes (as run: eval / 2 when it evaluated 50).
     "cpu": {
-        # nav2d evaluates cheaply (20 steps, OpenCV): 200 episodes as for the pusher
-        "nav2d": Scale(
-            1000,
-            20,
-            7500,
-            10_000,
-            200,
-            (0, 1, 2),
-            2,
-            finetune_episodes=1000,
-            finetune_evals=10,
-            curve_episodes=25,  # as run (eval / 2 when it evaluated 50)
-        ),
-        # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
-        # (per-episode std 0.033); docs/reproduction.md, section 5
-        "pusher": Scale(
-            1000,
-            50,
-            7500,
-            10_000,
-            200,
-            (0, 1, 2),
-            2,
-            finetune_episodes=600,
-            finetune_evals=12,
-            curve_episodes=25,
-        ),
+        "nav2d": Scale(1000, 20, finetune_episodes=1000, finetune_evals=10, **CPU),
+        "pusher": Scale(1000, 50, finetune_episodes=600, finetune_evals=12, **CPU),
     },
     "paper": {
         "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),

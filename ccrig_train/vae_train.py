@@ -221,13 +221,8 @@ class Evaluator:
         config: VAETrainConfig,
         device: torch.device,
     ) -> None:
-        self.model, self.frames, self.rows, self.config, self.device = (
-            model,
-            frames,
-            rows,
-            config,
-            device,
-        )
+        self.model, self.frames, self.rows = model, frames, rows
+        self.config, self.device = config, device
         self.contexts = frames.first_frame[rows]
 
     @torch.no_grad()
