@@ -147,6 +147,7 @@ def _finetune(
     from ccrig_data.dataset import POLICY_TASK, DatasetAppender
     from ccrig_data.envs import make_env
     from ccrig_train.device import resolve_device, seed_everything
+    from ccrig_train.encoder import load_encoder
     from ccrig_train.evaluate import (
         GoalReachingPolicy,
         PeriodicEval,
@@ -169,11 +170,7 @@ def _finetune(
             config.out, config, resume, overwrite, RESUMABLE, "finetune-run", inputs
         )
         seed_everything(config.seed)
-        encoder = None
-        if offline.vae is not None:
-            from ccrig_train.encoder import load_encoder
-
-            encoder = load_encoder(offline.vae, str(device))
+        encoder = load_encoder(offline.vae, str(device)) if offline.vae is not None else None
         vae_dir = Path(offline.vae) if offline.vae else None
         latents = dataset_latents(ds, offline.method, encoder, vae_dir, progress=progress)
         episodes = np.unique(latents.episode_index)

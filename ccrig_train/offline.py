@@ -83,6 +83,7 @@ def train_offline(
     from ccrig_data.dataset import Dataset
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
+    from ccrig_train.encoder import load_encoder
     from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
     from ccrig_train.latents import Observer, action_bounds, dataset_latents
 
@@ -93,11 +94,7 @@ def train_offline(
     device = resolve_device(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
-    encoder = None
-    if config.vae is not None:
-        from ccrig_train.encoder import load_encoder
-
-        encoder = load_encoder(config.vae, str(device))
+    encoder = load_encoder(config.vae, str(device)) if config.vae is not None else None
     check_method(config.method, encoder)
     inputs = (ds.root, *([Path(config.vae)] if config.vae else []))
     out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
