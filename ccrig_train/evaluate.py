@@ -31,16 +31,6 @@ POLICY_FILE = "policy.json"
 VIDEO_SCALE = 4  # 48 px -> 192 px per panel
 
 
-def write_policy_file(
-    run_dir: Path, method: str, vae: str | None, image_size: int | None = None
-) -> None:
-    """Record how a run's observations are encoded, so `GoalReachingPolicy.load` can rebuild it:
-    the method, the VAE, and the image size of the data it learned from (envs render at it)."""
-    vae_path = str(Path(vae).resolve()) if vae else None
-    spec = {"method": method, "vae": vae_path, "image_size": image_size}
-    write_json(Path(run_dir) / POLICY_FILE, spec)
-
-
 class GoalReachingPolicy:
     """A trained goal-conditioned policy: images (or states, oracle) in, actions out."""
 
@@ -55,6 +45,13 @@ class GoalReachingPolicy:
         self.method = observer.method
         self.vae_dir = vae_dir  # where the VAE run (and its latent cache) lives
         self.image_size = image_size  # of the data it learned from; None: the env's default
+
+    def save_spec(self, run_dir: Path) -> None:
+        """Record how the policy encodes observations (policy.json), so `load` rebuilds it: the
+        method, the VAE, and the image size of the data it learned from (envs render at it)."""
+        vae = str(Path(self.vae_dir).resolve()) if self.vae_dir else None
+        spec = {"method": self.method, "vae": vae, "image_size": self.image_size}
+        write_json(Path(run_dir) / POLICY_FILE, spec)
 
     @classmethod
     def load(

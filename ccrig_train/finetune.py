@@ -148,12 +148,7 @@ def _finetune(
     from ccrig_data.envs import make_env
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.evaluate import (
-        GoalReachingPolicy,
-        PeriodicEval,
-        plot_curves,
-        write_policy_file,
-    )
+    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, plot_curves
     from ccrig_train.latents import Observer, dataset_latents
     from ccrig_train.loop import Cadence, TrainingLoop
     from ccrig_train.offline import build_buffer
@@ -187,10 +182,9 @@ def _finetune(
         )
         env_steps = int(state.get("env_steps", 0)) if has_checkpoint else 0
         save_config(config, out)
-        write_policy_file(out, offline.method, offline.vae, ds.image_size)
-        policy = GoalReachingPolicy(
-            agent, Observer(offline.method, encoder), offline.vae, ds.image_size
-        )
+        observer = Observer(offline.method, encoder)
+        policy = GoalReachingPolicy(agent, observer, offline.vae, ds.image_size)
+        policy.save_spec(out)
         epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
         updates = config.updates_per_episode
         updates = env.horizon if updates is None else updates

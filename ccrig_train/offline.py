@@ -84,7 +84,7 @@ def train_offline(
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, write_policy_file
+    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval
     from ccrig_train.latents import Observer, action_bounds, dataset_latents
 
     config.validate()
@@ -142,10 +142,9 @@ def train_offline(
             "heldout_episodes": heldout_eps.tolist(),
         },
     )
-    size = ds.image_size
-    write_policy_file(out, config.method, config.vae, size)
-
-    policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae, size)
+    observer = Observer(config.method, encoder)
+    policy = GoalReachingPolicy(agent, observer, config.vae, ds.image_size)
+    policy.save_spec(out)
     evaluate = PeriodicEval(
         policy, config.eval_env, config.eval_episodes, config.seed, out / "eval.csv", start
     )
