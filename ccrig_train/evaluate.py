@@ -396,8 +396,16 @@ def evaluate(config: EvalConfig) -> Path:
             goal = _load_goal_image(config.goal_image, policy.observer.encoder.image_size)
         suffix = "_goal_image" if goal is not None else ""
         video_dir = run_dir / f"videos_{config.env}{suffix}" if config.video else None
-        rest = (config.seed, config.horizon, video_dir, config.videos, goal)
-        result = evaluate_env(policy, config.env, config.episodes, *rest)
+        result = evaluate_env(
+            policy,
+            config.env,
+            config.episodes,
+            config.seed,
+            config.horizon,
+            video_dir=video_dir,
+            videos=config.videos,
+            goal_image=goal,
+        )
         path = run_dir / f"eval_{config.env}{suffix}.json"
         if goal is not None:
             result["note"] = (

@@ -69,7 +69,7 @@ class TrainingLoop:
 
         self.total, self.start, self.cadence, self.unit = total, start, cadence, unit
         self.step, self._x, self.writes = start, x_axis, writes
-        self.quiet, self.desc = not (progress and writes), desc  # no progress bar
+        self.quiet, self.desc = not (progress and writes), desc  # quiet: no progress bar
         self.tb = None
         if writes:
             purge = self.x() + 1 if start else None
@@ -115,8 +115,8 @@ class TrainingLoop:
                     counts[key] = counts.get(key, 0) + 1
                 self.step = i
                 last = i == self.total
-                logging, saving = i % c.log_every == 0 or last, i % c.save_every == 0 or last
-                if logging or saving:
+                log_due, saving = i % c.log_every == 0 or last, i % c.save_every == 0 or last
+                if log_due or saving:
                     means = {k: float(v) / counts[k] for k, v in sums.items()}
                     bad = sorted(k for k, v in means.items() if not math.isfinite(v))
                     if bad:
@@ -125,7 +125,7 @@ class TrainingLoop:
                             f"checkpoint {saved or 'none'} kept (the last before it); lower the "
                             "learning rate or check the data (`ccrig info`), then --resume"
                         )
-                    if logging:
+                    if log_due:
                         rate = (i - start) / max(time.perf_counter() - t0, 1e-9)
                         self.log("train", {**means, f"{self.unit}s_per_s": rate})
                         bar.set_postfix({k: f"{means[k]:.3g}" for k in postfix if k in means})
