@@ -3,12 +3,10 @@
 Store layout, the same under an S3 prefix (`s3://BUCKET/PREFIX/...`) and a local mirror
 (`file:///PATH/...`)::
 
-    objects/<sha256>           every file's bytes, named by their sha256 (content-addressed:
-                               a file that did not change between pushes is stored once)
-    revisions/<revision>.json  one manifest per push: format, created (UTC), source_kind
-                               (lerobot-dataset | run | directory), codebase_version,
-                               total_size, and every file's relative path, size and sha256;
-                               <revision> is the sha256 of the manifest's exact bytes
+    objects/<sha256>           every file's bytes, named by their sha256: a file that did not
+                               change between pushes is stored once
+    revisions/<revision>.json  one manifest per push (`ccrig_data.storage.manifest`) with every
+                               file's path, size and sha256; <revision> is its bytes' sha256
     refs/<name>                a revision id and a newline: `main` (latest push), the dataset's
                                codebase version (e.g. `v3.0`, from meta/info.json) and --tag
 
@@ -32,8 +30,7 @@ from ccrig_data.storage.transfer import PushResult, check_destination, pull_revi
 __all__ = ["PushResult", "pull", "push", "push_revision"]
 
 
-def _hub(endpoint_url: str | None):  # -> the ccrig_data.storage.hf module
-    """The Hub backend, imported on first use; it takes HF_ENDPOINT, never --endpoint-url."""
+def _hub(endpoint_url: str | None):  # -> the ccrig_data.storage.hf module, imported on first use
     if endpoint_url:
         raise CcrigError("--endpoint-url only applies to s3:// URLs (the Hub uses HF_ENDPOINT)")
     from ccrig_data.storage import hf

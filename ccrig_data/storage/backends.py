@@ -17,7 +17,7 @@ import shutil
 import tempfile
 import threading
 from collections.abc import Iterable, Iterator
-from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Protocol
@@ -25,6 +25,7 @@ from urllib.parse import unquote, urlparse
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import safe_join, write_atomic
+from ccrig_data.storage.manifest import hash_file
 
 # Fail fast on a dead endpoint: a short connect timeout and few retries, instead of botocore's
 # and s3fs's defaults that add up to tens of seconds before the user hears anything.
@@ -115,7 +116,7 @@ class LocalStore:
         return path.read_bytes() if path.is_file() else None
 
     def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]:
-        """Copy each object to its path; returns each copy's (size, sha256), hashed in passing."""
+        """Copy each object to its path; returns each copy's (size, sha256)."""
         with ThreadPoolExecutor(LOCAL_WORKERS) as pool:
             return list(pool.map(lambda pair: self._get_file(*pair), pairs))
 
@@ -123,13 +124,8 @@ class LocalStore:
         source = safe_join(self.root, key)
         if not source.is_file():
             raise CcrigError(f"object {key} is missing from {self.url}; push the revision again")
-        digest, size = hashlib.sha256(), 0
-        with open(source, "rb") as src, open(local, "wb") as dst:
-            while chunk := src.read(CHUNK_BYTES):
-                digest.update(chunk)
-                dst.write(chunk)
-                size += len(chunk)
-        return size, digest.hexdigest()
+        shutil.copyfile(source, local)
+        return hash_file(local)
 
 
 class S3Store:
@@ -194,29 +190,20 @@ class S3Store:
         return {i["name"].rsplit("/", 1)[-1]: int(i["size"]) for i in found if i["type"] == "file"}
 
     def put_files(self, pairs: Iterable[tuple[Path, str]]) -> None:
-        """Upload the pairs as they arrive (e.g. as they are hashed), S3_BATCH in flight.
-
-        One continuous stream on s3fs's event loop: no batch waits for its slowest file
-        before the next starts. The first failure stops the stream and is raised.
-        """
-        gate = threading.BoundedSemaphore(S3_BATCH)
-        pending: list[Future] = []
+        """Upload the pairs as they arrive (e.g. as they are hashed), S3_BATCH in flight, on
+        s3fs's event loop: no file waits for a slower one. The first failure is raised."""
+        multipart = {"chunksize": PART_SIZE, "max_concurrency": PART_CONCURRENCY}
+        pending: set[Future] = set()
         with self._errors():
             try:
                 for local, key in pairs:
-                    gate.acquire()
-                    for future in [f for f in pending if f.done()]:
+                    timeout = None if len(pending) >= S3_BATCH else 0  # block only when full
+                    done, pending = wait(pending, timeout, return_when=FIRST_COMPLETED)
+                    for future in done:
                         future.result()  # raises the first failure
-                        pending.remove(future)
-                    upload = self.fs._put_file(  # fsspec's async API: the coroutine put_file
-                        str(local),
-                        self._full(key),
-                        chunksize=PART_SIZE,
-                        max_concurrency=PART_CONCURRENCY,
-                    )
-                    future = asyncio.run_coroutine_threadsafe(upload, self.fs.loop)
-                    future.add_done_callback(lambda _: gate.release())
-                    pending.append(future)
+                    # fsspec's async API: `_put_file` is the coroutine behind `put_file`
+                    upload = self.fs._put_file(str(local), self._full(key), **multipart)
+                    pending.add(asyncio.run_coroutine_threadsafe(upload, self.fs.loop))
                 for future in pending:
                     future.result()
             finally:
@@ -235,17 +222,14 @@ class S3Store:
                 return None
 
     def get_files(self, pairs: list[tuple[str, Path]]) -> list[tuple[int, str]]:
-        """Download with up to S3_GET_BATCH in flight; returns each file's (size, sha256).
-
-        The hash is taken from the bytes as they arrive, so checking a pull costs no second
-        read of the files and no wait after the last byte.
-        """
+        """Download with up to S3_GET_BATCH in flight; returns each file's (size, sha256), taken
+        from the bytes as they arrive: no second read of the files, no wait after the last byte."""
         from fsspec.asyn import sync
 
         async def every() -> list[tuple[int, str]]:
             gate = asyncio.Semaphore(S3_GET_BATCH)
             jobs = (self._get_hashed(gate, self._full(key), local) for key, local in pairs)
-            results = await asyncio.gather(*jobs, return_exceptions=True)
+            results = await asyncio.gather(*jobs, return_exceptions=True)  # all end, then raise
             if failed := [r for r in results if isinstance(r, BaseException)]:
                 raise failed[0]
             return results
@@ -298,12 +282,9 @@ _CLIENTS_LOCK = threading.Lock()
 
 
 def _client(endpoint_url: str | None):  # -> s3fs.S3FileSystem, imported lazily
-    """One s3fs client per endpoint and set of AWS credential variables, kept for the process.
-
-    Building a client costs ~0.1 s, which repeated API calls (a training loop syncing runs)
-    should not pay each time; a change of any AWS credential or endpoint variable gets a fresh
-    client, so a wrong secret is never masked by a client made with the right one.
-    """
+    """One s3fs client (~0.1 s to build) per endpoint and set of AWS credential variables, kept
+    for the process, so repeated API calls (a training loop syncing runs) reuse it while a wrong
+    secret is never masked by a client made with the right one."""
     import s3fs  # imported here: the CLI should start fast when no S3 URL is involved
 
     names = """AWS_ACCESS_KEY_ID AWS_SECRET_ACCESS_KEY AWS_SESSION_TOKEN AWS_PROFILE AWS_ENDPOINT_URL

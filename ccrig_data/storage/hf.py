@@ -8,8 +8,8 @@ Hub, and its upload dedupes content that is already there, which is what an inte
 resumes from. Pull downloads the snapshot beside the destination, checks every file against
 the manifest and moves only the manifest's files into place.
 
-No live Hub is reachable from CI: tests use a stand-in for `HfApi`/`snapshot_download`, while
-the manifest, verification and install steps are the ones the S3 tests exercise.
+Tests stand in for `HfApi`/`snapshot_download` (no live Hub in CI); the manifest, verification
+and install steps are the ones the S3 tests exercise.
 """
 
 from __future__ import annotations

@@ -1,8 +1,8 @@
 """Revision manifests: what a push records and what a pull checks, for every backend.
 
-A manifest is canonical JSON (sorted keys, no spaces; its fields are listed in
-`ccrig_data.storage`) whose revision id is the sha256 of those exact bytes, so a manifest read
-back from a store proves itself: a pull recomputes the id before trusting any path or hash in it.
+A manifest is canonical JSON (sorted keys, no spaces; fields: `encode_manifest`) whose revision
+id is the sha256 of those exact bytes, so a manifest read back from a store proves itself: a pull
+recomputes the id before trusting any path or hash in it.
 """
 
 from __future__ import annotations
@@ -61,7 +61,6 @@ def check_content(entry: FileEntry, size: int, digest: str) -> None:
 
 def scan_tree(root: Path) -> list[tuple[str, Path]]:
     """Every regular file under `root` as (relative POSIX path, absolute path), sorted by path."""
-    root = Path(root)
     if not root.is_dir():
         raise CcrigError(f"{root} is not a directory; push takes a dataset or run directory")
     if (root / PENDING_JOURNAL).exists():
@@ -89,14 +88,14 @@ def scan_tree(root: Path) -> list[tuple[str, Path]]:
 
 def describe_tree(root: Path) -> tuple[str, str | None]:
     """(source kind, codebase_version): a LeRobot dataset has meta/info.json, a run config.json."""
-    info = Path(root) / "meta" / "info.json"
+    info = root / "meta" / "info.json"
     if info.is_file():
         try:
             version = json.loads(info.read_text()).get("codebase_version")
         except (OSError, ValueError, AttributeError) as exc:
             raise CcrigError(f"{info} is not valid JSON ({exc}); fix or remove it") from None
         return "lerobot-dataset", str(version) if version else None
-    return ("run" if (Path(root) / "config.json").is_file() else "directory"), None
+    return ("run" if (root / "config.json").is_file() else "directory"), None
 
 
 def encode_manifest(

@@ -1,9 +1,8 @@
 """Push a directory as a new revision, pull a revision into a directory.
 
-First what every backend shares (what a push sends and the refs it moves, the destination check,
-the staged install), then the s3:// and file:// store: a push sends every object, then the
-manifest, then the refs (see `ccrig_data.storage`); a pull verifies every sha256 in a staging
-folder beside the destination before renaming it into place.
+First what every backend shares (the push plan, the destination check, the staged install), then
+the s3:// and file:// push (objects, manifest, refs) and pull (every sha256 verified in a staging
+folder beside the destination before it is renamed into place).
 """
 
 from __future__ import annotations
@@ -63,7 +62,7 @@ def plan_push(
 
 def check_destination(out: Path, overwrite: bool) -> Path:
     """Refuse a non-empty destination unless asked, before anything is downloaded."""
-    out = Path(out).absolute()
+    out = out.absolute()
     check_out_dir(out)
     if out.exists() and any(out.iterdir()):
         if not overwrite:
@@ -79,9 +78,7 @@ def check_destination(out: Path, overwrite: bool) -> Path:
 
 def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
     """Fill a staging folder beside `out`, then swap it into place; on failure leave `out` be.
-
-    Runs under `out`'s writer lock, so the staging folders a killed pull left beside it (this
-    process holds the lock, so no live pull owns them) are removed first."""
+    Under `out`'s writer lock no live pull owns the staging a killed one left, so it goes first."""
     with writer_lock(out):
         for kind in ("pull", "old", "hub"):  # the hidden folders a pull makes beside `out`
             for stale in out.parent.glob(f".{glob.escape(out.name)}.{kind}-*"):
@@ -89,13 +86,11 @@ def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
         staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.pull-"))
         try:
             fill(staging)
+            old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
             if out.exists() or out.is_symlink():
-                old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
                 os.replace(out, old / "previous")
-                os.replace(staging, out)
-                shutil.rmtree(old, ignore_errors=True)
-            else:
-                os.replace(staging, out)
+            os.replace(staging, out)
+            shutil.rmtree(old, ignore_errors=True)
         finally:
             shutil.rmtree(staging, ignore_errors=True)
         return out
@@ -108,12 +103,9 @@ def push_revision(
     endpoint_url: str | None = None,
     verify: bool = False,
 ) -> PushResult:
-    """Push `path` to an s3:// or file:// store as a new revision; see `push` for hf://.
-
-    An object already stored at full size is skipped; with `verify` it is first downloaded and
-    re-hashed, and sent again unless its bytes hash to its name (the repair for a store whose
-    object was damaged in place, which sizes alone cannot see).
-    """
+    """Push `path` to an s3:// or file:// store as a new revision; see `push` for hf://. An
+    object already stored at full size is skipped; `verify` first re-hashes it and resends it
+    if damaged (the repair for an object damaged in place, which sizes alone cannot see)."""
     files, source_kind, codebase_version, refs = plan_push(Path(path), tag)
     store = open_store(parse_url(url), endpoint_url)
     store.check()
@@ -164,9 +156,8 @@ def _stat_and_hash(item: tuple[str, Path]) -> tuple[str, Path, os.stat_result, t
 def pull_revision(
     url: str, out: Path, revision: str | None = None, endpoint_url: str | None = None
 ) -> Path:
-    """Pull a revision (a ref/tag name or a revision id; default: main) from an s3:// or file://
-    store into `out` (checked by `check_destination` first); its manifest is verified, and every
-    file's sha256 before it lands."""
+    """Pull a revision (ref, tag or id; default: main) from an s3:// or file:// store into `out`
+    (already checked by `check_destination`), verifying its manifest and every file's sha256."""
     store = open_store(parse_url(url), endpoint_url)
     name = revision or "main"
     ref = store.get_bytes(f"refs/{check_ref(name, 'revision')}")
