@@ -1,23 +1,20 @@
 """`ccrig collect`: random-interaction episodes (uniform + OU noise) written as a LeRobot dataset.
 
-Episode i is generated from `SeedSequence([seed, i])` alone, so a collection that was killed
-and resumed equals an uninterrupted one, and `--shard I/N` (one contiguous block of the episode
-indices, in a dataset of its own) can run anywhere: `ccrig merge` joins the N shards into the
-unsharded collection.
+Episode i is generated from `SeedSequence([seed, i])` alone, so a resumed collection equals an
+uninterrupted one, and `--shard I/N` (a contiguous block of the episodes, a dataset of its own)
+can run anywhere: `ccrig merge` joins the N shards into the unsharded collection.
 
-A new collection with `--workers K` (K >= 2) runs K worker processes that each step, render and
-write shard i/K of it through lerobot's writer into `.<out>.ccrig-parts/` beside the output, then
-merges the parts into the output (`ccrig merge`'s code): no single writer process, the same
-design as a cluster's shards. Otherwise (one worker, a `--shard`, or growing an existing dataset)
-episodes are stepped in `workers` env processes and this process is the single writer
-(`DatasetAppender`), which keeps the dataset readable at every moment.
+A new collection with `--workers K` (K >= 2) has K processes each write shard i/K into
+`.<out>.ccrig-parts/` beside the output, then merges them (`ccrig merge`'s code): no single
+writer, as on a cluster. Otherwise (one worker, a `--shard`, or growing a dataset) `workers` env
+processes step the episodes and this process is the single writer (`DatasetAppender`), which
+keeps the dataset readable at every moment.
 """
 
 from __future__ import annotations
 
 import contextlib
 import dataclasses
-import itertools
 import multiprocessing as mp
 import os
 import shutil
@@ -79,9 +76,8 @@ class CollectConfig:
         return {k: getattr(self, k) for k in keys}
 
     def episode_range(self) -> range:
-        """The global episode indices this dataset holds: shard I of N is the I-th of N
-        contiguous blocks (block sizes differ by at most one), so shards merged in order are
-        the whole collection in order."""
+        """The global episode indices this dataset holds: shard I of N is the I-th of N contiguous
+        blocks (sizes differ by at most one), so shards merged in order are the collection."""
         if self.shard is None:
             return range(self.episodes)
         i, sep, n = self.shard.partition("/")
@@ -93,27 +89,6 @@ class CollectConfig:
         return range(i * self.episodes // n, (i + 1) * self.episodes // n)
 
 
-class OUNoisePolicy:
-    """Uniform random action plus Ornstein-Uhlenbeck noise, clipped to the box (as rlkit's OU)."""
-
-    def __init__(
-        self,
-        low: np.ndarray,
-        high: np.ndarray,
-        theta: float,
-        sigma: float,
-        rng: np.random.Generator,
-    ) -> None:
-        self.low, self.high, self.theta, self.sigma, self.rng = low, high, theta, sigma, rng
-        self.state = np.zeros_like(low)
-
-    def __call__(self) -> np.ndarray:
-        noise = self.sigma * self.rng.standard_normal(self.state.shape)
-        self.state = self.state + self.theta * -self.state + noise
-        action = self.rng.uniform(self.low, self.high) + self.state
-        return np.clip(action, self.low, self.high).astype(np.float32)
-
-
 def episode_frames(
     observations: list[dict],
     actions: list[np.ndarray],
@@ -121,11 +96,9 @@ def episode_frames(
     reset_observation: dict | None = None,
 ) -> dict[str, np.ndarray]:
     """The dataset columns of one episode: observation t with the action taken at t, and the
-    episode's context descriptors repeated on every frame (schema: `dataset_features`).
-
-    `reset_observation` (the scene at the task start, before a random start moved it) becomes
-    frame 0, the context frame: zero action, `context_frame` True, no transition out of it.
-    """
+    context descriptors on every frame (schema: `dataset_features`). `reset_observation` (the
+    task start, before a random start moved it) becomes frame 0, the context frame: zero action,
+    `context_frame` True, no transition out of it."""
     observations, actions = observations[: len(actions)], list(actions)
     if reset_observation is not None:
         observations = [reset_observation, *observations]
@@ -148,20 +121,22 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
     """One random-interaction episode seeded from (seed, index): `env.horizon` frames, after a
     context frame when the env returns the task start it moved from (`reset_observation`)."""
     env_seed, policy_seed = np.random.SeedSequence([config.seed, index]).generate_state(2)
-    space = env.action_space
-    policy = OUNoisePolicy(
-        space.low, space.high, config.ou_theta, config.ou_sigma, np.random.default_rng(policy_seed)
-    )
+    rng = np.random.default_rng(policy_seed)
+    low, high = env.action_space.low, env.action_space.high
+    noise = np.zeros_like(low)
     obs, info = env.reset(seed=int(env_seed), options={"random_start": True})
     observations, actions = [obs], []
     for _ in range(env.unwrapped.horizon):
-        actions.append(policy())
-        observations.append(env.step(actions[-1])[0])
+        # a uniform random action plus Ornstein-Uhlenbeck noise, clipped to the box (rlkit's OU)
+        step_noise = config.ou_sigma * rng.standard_normal(noise.shape)
+        noise = noise + config.ou_theta * -noise + step_noise
+        action = np.clip(rng.uniform(low, high) + noise, low, high).astype(np.float32)
+        actions.append(action)
+        observations.append(env.step(action)[0])
     return episode_frames(observations, actions, info["context"], info.get("reset_observation"))
 
 
-_worker_env = None
-_worker_config: CollectConfig | None = None
+_worker: dict = {}  # an env worker process's env and config, set by _init_worker
 
 
 def _make_env(config: CollectConfig):
@@ -171,40 +146,32 @@ def _make_env(config: CollectConfig):
 
 
 def _init_worker(config: CollectConfig) -> None:
-    global _worker_env, _worker_config
-    _worker_config = config
-    _worker_env = _make_env(config)
+    _worker.update(env=_make_env(config), config=config)
 
 
 def _worker_rollout(index: int) -> dict[str, np.ndarray]:
-    return rollout_random_episode(_worker_env, index, _worker_config)
+    return rollout_random_episode(_worker["env"], index, _worker["config"])
 
 
 def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict[str, np.ndarray]]:
     """The episodes of `todo` (global indices) in order, stepped and rendered in `workers`
-    processes (0: in this one, as a part worker does: it has one core, not two).
-
-    Even one worker is its own process, so stepping overlaps the writer in this one (in-process,
-    env and writer would take turns: 300 against 437 frames/s for one pusher process here). At
-    most `IN_FLIGHT_PER_WORKER` episodes per worker are ahead of the writer, so a writer slower
-    than the envs holds a few episodes in memory, not the whole collection.
-    """
+    processes (0: in this one, as a part worker does: it has one core, not two). Even one worker
+    is its own process, so stepping overlaps the writer (in one process they take turns: 300
+    against 437 frames/s for pusher here). At most `IN_FLIGHT_PER_WORKER` episodes per worker are
+    ahead of the writer, so a slow writer holds a few episodes in memory, not the collection."""
     if workers == 0:
         with contextlib.closing(_make_env(config)) as env:
             yield from (rollout_random_episode(env, i, config) for i in todo)
         return
     ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
-    indices = iter(todo)
     with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
-        ahead = deque(
-            pool.apply_async(_worker_rollout, (i,))
-            for i in itertools.islice(indices, IN_FLIGHT_PER_WORKER * workers)
-        )
+        ahead = deque()
+        for i in todo:
+            ahead.append(pool.apply_async(_worker_rollout, (i,)))
+            if len(ahead) > IN_FLIGHT_PER_WORKER * workers:
+                yield ahead.popleft().get()
         while ahead:
-            episode = ahead.popleft().get()
-            for i in itertools.islice(indices, 1):
-                ahead.append(pool.apply_async(_worker_rollout, (i,)))
-            yield episode
+            yield ahead.popleft().get()
 
 
 def _parts_dir(root: Path) -> Path:
@@ -240,8 +207,8 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
         if any(stored_features.get(k, {}).get("dtype") != v["dtype"] for k, v in features.items()):
             raise CcrigError(
                 f"{root} was collected with other features ({', '.join(sorted(stored_features))});"
-                " this ccrig writes "
-                f"{', '.join(sorted(features))}: collect a new dataset (or --overwrite)"
+                f" this ccrig writes {', '.join(sorted(features))}: collect a new dataset (or"
+                " --overwrite)"
             )
         stored = read_json(root / COLLECT_CONFIG)
         diff = {k: (stored.get(k), v) for k, v in config.identity().items() if stored.get(k) != v}
@@ -280,18 +247,16 @@ def _collect(
     from ccrig_data.dataset import dataset_features
     from ccrig_data.io import writer_lock
 
-    probe = _make_env(config)
-    features = dataset_features(probe.unwrapped)
-    robot_type = probe.unwrapped.robot_type
-    config = dataclasses.replace(config, horizon=probe.unwrapped.horizon)
-    probe.close()
+    with contextlib.closing(_make_env(config)) as probe:
+        features = dataset_features(probe)
+        robot_type = probe.robot_type
+        config = dataclasses.replace(config, horizon=probe.horizon)
     root = Path(config.out)
     with writer_lock(root):  # before anything is checked or replaced: one writer at a time
         todo = config.episode_range()[_prepare_out(config, features, resume, overwrite) :]
         workers = 0 if part_worker else min(config.workers or os.cpu_count() or 1, len(todo) or 1)
-        parts = _parts_dir(root)
         whole = config.shard is None and len(todo) == config.episodes  # a new collection
-        if parts.exists() or (workers > 1 and whole):
+        if _parts_dir(root).exists() or (workers > 1 and whole):
             _collect_in_parts(config, workers, progress)
         elif todo:
             _append_episodes(config, todo, features, robot_type, workers, progress)
@@ -334,10 +299,9 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     parts = _parts_dir(root)
     parts.mkdir(parents=True, exist_ok=True)
     manifest = parts / "workers"
-    if manifest.exists():
-        workers = read_json(manifest)
-    else:
+    if not manifest.exists():
         write_json(manifest, workers)
+    workers = read_json(manifest)
     outs = [parts / f"shard-{i}-of-{workers}" for i in range(workers)]
     part_configs = [
         dataclasses.replace(config, shard=f"{i}/{workers}", out=str(out), workers=1)
@@ -376,16 +340,15 @@ def _append_episodes(
 ) -> None:
     from ccrig_data.dataset import RANDOM_TASK, DatasetAppender
 
-    bar = _progress_bar(config, len(config.episode_range()) - len(todo), progress)
-    with DatasetAppender(
+    appender = DatasetAppender(
         Path(config.out),
         features,
         robot_type,
         flush_episodes=config.flush_episodes,
         flush_seconds=config.flush_seconds,
         metadata={COLLECT_CONFIG: dataclasses.asdict(config)},
-    ) as appender:
+    )
+    with _progress_bar(config, len(config.episode_range()) - len(todo), progress) as bar, appender:
         for episode in _episodes(config, todo, workers):
             appender.add_episode(episode, RANDOM_TASK)
             bar.update(1)
-    bar.close()

@@ -1,15 +1,13 @@
 """Bulk image decoding into a memory-mapped uint8 cache, and the (s0, s_t) pair index.
 
-Training a conv VAE reads every frame hundreds of times; decoding PNGs (or video) per sample
-through `LeRobotDataset.__getitem__` would cost far more than the model. So the images of a
-dataset are decoded once, straight from the data parquet files (or the mp4 files for video
-features), resized to the model size, and written into a `.npy` file under the cache directory
-(`$CCRIG_CACHE/frames` or `~/.cache/ccrig/frames`) that training reads memory-mapped. The file name
-carries the dataset fingerprint, image key and size; it is written under a temporary name and
-renamed when complete, so an interrupted decode (Ctrl-C, kill -9) never leaves a cache that
-looks valid. It is not fsynced: it is a cache, and after a power loss deleting it is the fix.
-Datasets larger than RAM work: nothing but one chunk of images per thread is held in memory
-while decoding.
+Training a conv VAE reads every frame hundreds of times, and decoding PNGs (or video) per sample
+through `LeRobotDataset.__getitem__` would cost far more than the model. So the images are
+decoded once, straight from the data parquet files (or the mp4s of video features), resized to the
+model size, into a `.npy` file under `$CCRIG_CACHE/frames` (or `~/.cache/ccrig/frames`) that
+training reads memory-mapped; its name carries the dataset fingerprint, image key and size. It is
+written under a temporary name and renamed when complete, so an interrupted decode (Ctrl-C,
+kill -9) never leaves a cache that looks valid; it is not fsynced (after a power loss, delete it).
+Decoding holds one chunk of images per thread in memory, so datasets larger than RAM work.
 """
 
 from __future__ import annotations
@@ -68,10 +66,8 @@ def pick_image_key(features: dict, image_key: str | None) -> str:
 
 
 def resize_images(images: np.ndarray, size: int) -> np.ndarray:
-    """Resize (N, H, W, 3) uint8 to (N, size, size, 3); area filter when shrinking.
-
-    The encoder uses this too, so env images at eval time are resized exactly like the data.
-    """
+    """Resize (N, H, W, 3) uint8 to (N, size, size, 3); area filter when shrinking. The encoder
+    uses this too, so env images at eval time are resized exactly like the data."""
     if images.shape[1:3] == (size, size):
         return images
     interp = cv2.INTER_AREA if images.shape[1] > size else cv2.INTER_LINEAR
@@ -82,15 +78,12 @@ def resize_images(images: np.ndarray, size: int) -> np.ndarray:
 def _decode_run():
     """TorchScript loop over torchvision's image decoders: `(data, offsets, out, start)`.
 
-    It decodes image i = data[offsets[i]:offsets[i + 1]] (PNG, JPEG, ...; grey, palette and
-    16-bit images become 8-bit RGB, as cv2.imdecode makes them) into out[i] for i >= start,
-    and returns `(i, image)` at the first image of another size than out's frames, or
-    `(len(out), empty)`. Being TorchScript, the whole loop runs in C++ with the GIL released,
-    so decode threads scale and no Python runs per image. For the 48x48 PNGs of bench/vae.py
-    that made bulk loading 1.39x faster than a cv2.imdecode loop in threads (a one-off A/B, 10
-    alternating rounds: median 28.5k -> 39.5k frames/s). torch.jit.script is deprecated as of
-    torch 2.11, which says so in a warning, but every torch that lerobot 0.6.1 accepts
-    (2.7-2.11) has it.
+    Decodes image i = data[offsets[i]:offsets[i + 1]] (PNG, JPEG, ...; grey, palette and 16-bit
+    become 8-bit RGB, as with cv2.imdecode) into out[i] for i >= start; returns `(i, image)` at
+    the first image of another size than out's frames, else `(len(out), empty)`. The loop runs in
+    C++ with the GIL released, so decode threads scale: 1.39x a threaded cv2.imdecode loop on
+    bench/vae.py's 48x48 PNGs (median 28.5k -> 39.5k frames/s, 10 alternating rounds).
+    torch.jit.script is deprecated as of torch 2.11 but in every torch lerobot 0.6.1 accepts.
     """
     import torch
     from torchvision.io import ImageReadMode, decode_image
@@ -135,10 +128,8 @@ def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None
 
 
 def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
-    """The PNG bytes of an image struct column as one uint8 buffer plus offsets, zero-copy.
-
-    Rows stored as paths next to the data (no embedded bytes) are read from disk instead.
-    """
+    """The PNG bytes of an image struct column as one uint8 buffer plus offsets, zero-copy; rows
+    stored as paths next to the data (no embedded bytes) are read from disk instead."""
     import pyarrow as pa
 
     blobs = col.field("bytes")
@@ -154,11 +145,10 @@ def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _row_group_tasks(files: list[Path]) -> tuple[list[tuple[Path, list[int], int]], int]:
-    """Split the data files into (file, row groups, first row) tasks of about CHUNK rows.
+    """The data files as (file, row groups, first row) tasks of about CHUNK rows, and the row count.
 
-    Row counts come from the parquet footers, so every task knows where its rows go in the
-    output before anything is decoded, and the tasks can run in any order, in parallel.
-    Returns the tasks and the total row count.
+    Row counts come from the parquet footers, so every task knows where its rows go before
+    anything is decoded, and the tasks can run in any order, in parallel.
     """
     import pyarrow.parquet as pq
 
@@ -193,16 +183,15 @@ def read_rows(images: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
     if not isinstance(images, np.memmap):
         return np.array(images[rows])
     if isinstance(rows, slice):
-        starts, counts = np.array([rows.start]), np.array([rows.stop - rows.start])
-        inverse = None
+        starts, counts, inverse = [rows.start], [rows.stop - rows.start], None
     else:
-        starts, inverse = np.unique(rows, return_inverse=True)
-        counts = np.ones(len(starts), np.int64)
-    out = np.empty((int(counts.sum()), *images.shape[1:]), images.dtype)
+        unique, inverse = np.unique(rows, return_inverse=True)
+        starts, counts = unique.tolist(), [1] * len(unique)
+    out = np.empty((sum(counts), *images.shape[1:]), images.dtype)
     row_bytes = out[0].nbytes if len(out) else 0
     with open(images.filename, "rb") as f:
         at = 0
-        for start, count in zip(starts.tolist(), counts.tolist(), strict=True):
+        for start, count in zip(starts, counts, strict=True):
             view = memoryview(out[at : at + count]).cast("B")
             offset = images.offset + start * row_bytes
             while view:
@@ -213,15 +202,13 @@ def read_rows(images: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
 
 
 def _decode_image_feature(
-    root: Path, key: str, target: Path, data_offset: int, shape: tuple, threads: int, bar
+    root: Path, key: str, target: Path, data_offset: int, shape: tuple, bar
 ) -> dict[str, np.ndarray]:
     """Decode the PNG column into the .npy file `target`; the index columns come in the same pass.
 
-    Each thread reads and decodes whole row-group tasks (pyarrow and the TorchScript decoder
-    release the GIL) into its own reused buffer and `pwrite`s it at the rows' place in the
-    file. Writing through a fresh memmap instead costs a page fault per 4 KiB plus an msync (a
-    one-off A/B timing, 10k 48x48 frames in 20 alternating rounds: median 23.7k frames/s via
-    memmap, 24.7k via pwrite).
+    Each thread decodes whole tasks (pyarrow and the decoder release the GIL) into its own reused
+    buffer and `pwrite`s it at the rows' place in the file: a fresh memmap costs a page fault per
+    4 KiB plus an msync (10k 48x48 frames, 20 rounds: median 23.7k frames/s, pwrite 24.7k).
     """
     import pyarrow.parquet as pq
 
@@ -250,7 +237,7 @@ def _decode_image_feature(
     _decode_run()  # compiled once, here: threads must not race to compile it
     fd = os.open(target, os.O_WRONLY)
     try:
-        with ThreadPoolExecutor(threads) as pool:
+        with ThreadPoolExecutor(os.cpu_count() or 1) as pool:
             parts = [p for task_parts in pool.map(run, tasks) for p in task_parts]
     finally:
         os.close(fd)
@@ -266,21 +253,19 @@ def _decode_video_feature(
 
     fps, size = info["fps"], out.shape[1]
     video_cols = [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
-    cols = ["episode_index", "length", "dataset_from_index", *video_cols]
-    episodes = [
-        pq.read_table(p, columns=cols).to_pydict()
-        for p in sorted((root / "meta" / "episodes").glob("*/*.parquet"))
-    ]
-    meta = {c: np.concatenate([np.asarray(e[c]) for e in episodes]) for c in cols}
+    cols = ["length", "dataset_from_index", *video_cols]
+    paths = sorted((root / "meta" / "episodes").glob("*/*.parquet"))
+    tables = [pq.read_table(p, columns=cols) for p in paths]
+    length, from_index, chunk_of, file_of, start_of = (
+        np.concatenate([np.asarray(t[c]) for t in tables]) for c in cols
+    )
     row_of = np.full(index.max() + 1, -1, np.int64)
     row_of[index] = np.arange(len(index))
     filled = np.zeros(len(out), bool)
-    files = sorted(set(zip(meta[cols[3]].tolist(), meta[cols[4]].tolist(), strict=True)))
-    for chunk, file in files:
-        sel = np.flatnonzero((meta[cols[3]] == chunk) & (meta[cols[4]] == file))
-        sel = sel[np.argsort(meta[cols[5]][sel])]
-        starts, lengths = meta[cols[5]][sel], meta["length"][sel]
-        first_rows = meta["dataset_from_index"][sel]
+    for chunk, file in sorted(set(zip(chunk_of.tolist(), file_of.tolist(), strict=True))):
+        sel = np.flatnonzero((chunk_of == chunk) & (file_of == file))
+        sel = sel[np.argsort(start_of[sel])]
+        starts, lengths, first_rows = start_of[sel], length[sel], from_index[sel]
         rel = info["video_path"].format(video_key=key, chunk_index=chunk, file_index=file)
         with av.open(str(root / rel)) as container:
             stream = container.streams.video[0]
@@ -342,8 +327,7 @@ def load_frames(
                 else:  # only the header and the file's size come from the memmap
                     offset = out.offset
                     del out
-                    threads = os.cpu_count() or 1
-                    cols = _decode_image_feature(root, key, tmp, offset, shape, threads, bar)
+                    cols = _decode_image_feature(root, key, tmp, offset, shape, bar)
             np.savez(tmp_index, **cols)
             os.replace(tmp_index, index_path)  # the images last: their presence marks completion
             os.replace(tmp, path)
@@ -375,10 +359,8 @@ def split_episodes(
 
 
 def pair_rows(frames: Frames, episodes: np.ndarray) -> np.ndarray:
-    """Rows usable as s_t: frames of `episodes` whose episode has at least 2 frames.
-
-    The matching s0 row is `frames.first_frame[row]`, so a pair never crosses an episode.
-    """
+    """Rows usable as s_t: frames of `episodes` whose episode has at least 2 frames. The matching
+    s0 row is `frames.first_frame[row]`, so a pair never crosses an episode."""
     ids, counts = np.unique(frames.episode_index, return_counts=True)
     usable = np.isin(ids, episodes) & (counts >= 2)
     return np.flatnonzero(np.isin(frames.episode_index, ids[usable]))

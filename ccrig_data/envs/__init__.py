@@ -21,20 +21,18 @@ ENV_IDS = {"pusher": "ccrig/MultiColorPusher-v0", "nav2d": "ccrig/MultiColorNav2
 _CLASSES = {"pusher": "MultiColorPusherEnv", "nav2d": "MultiColorNav2DEnv"}
 
 for _name, _env_id in ENV_IDS.items():
-    if _env_id not in gym.registry:
-        # The envs truncate themselves at their own `horizon`, so no TimeLimit wrapper.
-        entry_point = f"ccrig_data.envs.{_name}:{_CLASSES[_name]}"
-        gym.register(id=_env_id, entry_point=entry_point, max_episode_steps=None)
+    if _env_id not in gym.registry:  # no TimeLimit wrapper: the envs truncate at their `horizon`
+        gym.register(_env_id, f"ccrig_data.envs.{_name}:{_CLASSES[_name]}", max_episode_steps=None)
 
 
-def _takes(env_id: str):
-    """Which keyword arguments the env's constructor accepts (ours take image_size and horizon;
-    a user's env gets them only if its signature names them)."""
+def _accepted(env_id: str, given: dict) -> dict:
+    """The given (not None) arguments that the env's constructor takes: ours take image_size and
+    horizon; a user's env gets them only if its signature names them."""
     entry = gym.spec(env_id).entry_point
     creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
     params = inspect.signature(creator).parameters
     anything = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
-    return lambda name: anything or name in params
+    return {k: v for k, v in given.items() if v is not None and (anything or k in params)}
 
 
 GOAL_API = ("sample_goal", "set_goal", "render_goal", *GoalEnv.__annotations__)
@@ -51,13 +49,11 @@ def make_env(
     gymnasium 1.x wrappers no longer forward attributes, and callers need the goal API directly.
     """
     env_id = ENV_IDS.get(name, name)
-    given = {"image_size": image_size, "horizon": horizon}
     try:
         if ":" in env_id:  # gymnasium's "module:id": importing the module registers the id
             module, env_id = env_id.split(":", 1)
             importlib.import_module(module)
-        takes = _takes(env_id)
-        kwargs.update({k: v for k, v in given.items() if v is not None and takes(k)})
+        kwargs.update(_accepted(env_id, {"image_size": image_size, "horizon": horizon}))
         env = gym.make(env_id, **kwargs).unwrapped
     except (gym.error.Error, ModuleNotFoundError) as exc:
         known = ", ".join([*ENV_IDS, *ENV_IDS.values()])

@@ -27,7 +27,7 @@ WALL_NAMES = ("right", "left", "bottom", "top")
 WALL_CONFIGS: tuple[tuple[str, ...], ...] = tuple(
     combo for size in range(4) for combo in itertools.combinations(WALL_NAMES, size)
 )
-# Each wall as a segment (x0, y0, x1, y1) on the central square.
+# Each wall as a segment (x0, y0, x1, y1), x0 <= x1 and y0 <= y1, on the central square.
 _H = WALL_HALF_SIZE
 WALL_SEGMENTS = {
     "right": (_H, -_H, _H, _H),
@@ -43,9 +43,7 @@ def _padded_box(wall: str) -> np.ndarray:
     """The region the ball's centre may not enter: the thin wall box grown by the ball radius."""
     x0, y0, x1, y1 = WALL_SEGMENTS[wall]
     pad = WALL_HALF_THICKNESS + BALL_RADIUS
-    return np.array(
-        [[min(x0, x1) - pad, min(y0, y1) - pad], [max(x0, x1) + pad, max(y0, y1) + pad]]
-    )
+    return np.array([[x0 - pad, y0 - pad], [x1 + pad, y1 + pad]])
 
 
 class MultiColorNav2DEnv(ImageGoalEnv):
@@ -67,6 +65,7 @@ class MultiColorNav2DEnv(ImageGoalEnv):
     ) -> None:
         space = gym.spaces.Box(-BOUND, BOUND, (2,), np.float32)
         super().__init__(image_size, horizon, render_mode, space)
+        self._scale = image_size / (2 * VIEW_BOUND)  # pixels per world unit
         self._pos = np.zeros(2)
         self._config = 0
         self._boxes: list[np.ndarray] = []
@@ -129,29 +128,28 @@ class MultiColorNav2DEnv(ImageGoalEnv):
             pos[axis] = end
         self._pos = pos
 
-    def _to_pixels(self, xy: np.ndarray, scale: float) -> tuple[float, float]:
-        """World (y up, +-VIEW_BOUND) to image coordinates (row down) at `scale` pixels/unit."""
-        return (xy[0] + VIEW_BOUND) * scale, (VIEW_BOUND - xy[1]) * scale
+    def _to_pixels(self, xy: np.ndarray) -> tuple[float, float]:
+        """World (y up, +-VIEW_BOUND) to image coordinates (row down)."""
+        return (xy[0] + VIEW_BOUND) * self._scale, (VIEW_BOUND - xy[1]) * self._scale
 
     def _draw_walls(self, walls: tuple[str, ...]) -> np.ndarray:
         image = np.full((self.image_size, self.image_size, 3), 255, np.uint8)
-        scale = self.image_size / (2 * VIEW_BOUND)
         thickness = max(1, round(self.image_size / 48))
         for wall in walls:
             segment = WALL_SEGMENTS[wall]
-            ends = [self._to_pixels(np.array(xy), scale) for xy in (segment[:2], segment[2:])]
+            ends = [self._to_pixels(np.array(xy)) for xy in (segment[:2], segment[2:])]
             cv2.line(image, *[(round(x), round(y)) for x, y in ends], (0, 0, 0), thickness)
         return image
 
     def _draw(self, pos: np.ndarray) -> np.ndarray:
         """Draw the ball at `pos` over the walls, anti-aliased at sub-pixel precision."""
-        scale = self.image_size / (2 * VIEW_BOUND)
-        cx, cy = self._to_pixels(pos, scale)
+        cx, cy = self._to_pixels(pos)
         f = 2**_SHIFT
         image = self._background.copy()
         color = tuple(float(c) for c in self._color * 255.0)
         centre = (round(cx * f), round(cy * f))
-        cv2.circle(image, centre, round(BALL_RADIUS * scale * f), color, -1, cv2.LINE_AA, _SHIFT)
+        radius = round(BALL_RADIUS * self._scale * f)
+        cv2.circle(image, centre, radius, color, -1, cv2.LINE_AA, _SHIFT)
         return image
 
     def _state(self) -> np.ndarray:
