@@ -1,13 +1,12 @@
 """LeRobot v3.0 datasets: the feature schema, crash-safe appending, opening and bulk column reads.
 
-Appending goes through lerobot's own `LeRobotDataset` (`create` / `resume` / `add_frame` /
-`save_episode` / `finalize`), but never into the user's dataset directly: lerobot keeps parquet
-writers open until `finalize()`, so a kill -9 would leave footer-less files that make the whole
-dataset unreadable. Instead `DatasetAppender` writes into a staging copy next to the dataset
-(just the metadata that lerobot's `resume` reads), finalizes it every few episodes and
-then *commits*: the new complete files are moved into the dataset, `meta/info.json` last, under
-a journal (`meta/ccrig_commit.json`) so that a crash mid-commit is rolled forward by
-`recover()`. At any moment the dataset directory is a finalized dataset that lerobot opens.
+Appending goes through lerobot's `LeRobotDataset`, never into the user's dataset directly:
+lerobot keeps parquet writers open until `finalize()`, so a kill -9 would leave footer-less
+files that make the whole dataset unreadable. `DatasetAppender` writes into a staging copy
+beside the dataset (just the metadata lerobot's `resume` reads), finalizes it every few episodes
+and commits: the new files move into the dataset, `meta/info.json` last, under a journal
+(`meta/ccrig_commit.json`) that `recover()` rolls forward after a crash. At any moment the
+dataset directory is a finalized dataset that lerobot opens.
 """
 
 from __future__ import annotations
@@ -38,6 +37,7 @@ from ccrig_data.storage.manifest import PENDING_JOURNAL
 # datasets never decode video, so keep that out of users' terminals.
 logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
+import lerobot.datasets.aggregate as _lerobot_aggregate  # noqa: E402
 import lerobot.datasets.compute_stats as _lerobot_stats  # noqa: E402
 import lerobot.datasets.dataset_writer as _lerobot_writer  # noqa: E402
 import lerobot.datasets.io_utils as _lerobot_io  # noqa: E402
@@ -64,11 +64,10 @@ EPISODE_RECORDS = "meta/ccrig_episodes.jsonl"
 
 
 def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
-    """lerobot's `embed_images` with `batched=True`: identical bytes, far less per-row overhead.
+    """lerobot's `embed_images` with `batched=True`: the same table, far less per-row overhead.
 
-    lerobot 0.6.1 maps `embed_table_storage` one row at a time, ~1.7-1.9 ms per frame (cProfile) and
-    the largest cost of collection; batched, ~0.25 ms. Same table (tests/test_collect.py).
-    """
+    lerobot 0.6.1 maps `embed_table_storage` one row at a time, ~1.8 ms per frame (cProfile) and
+    the largest cost of collection; batched, ~0.25 ms."""
     fmt = dataset.format
     dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=1000)
     return dataset.with_format(**fmt)
@@ -98,19 +97,19 @@ def _aggregate_metadata_one_file_per_input(
     same rows in the same order, and their `meta/episodes/*` indices name the file that holds them
     (lerobot's name the input's file index shifted, which need not exist in the output).
     """
-    import lerobot.datasets.aggregate as aggregate
 
     def episodes_path(root: Path, chunk: int, file: int) -> Path:
-        return root / aggregate.DEFAULT_EPISODES_PATH.format(chunk_index=chunk, file_index=file)
+        template = _lerobot_aggregate.DEFAULT_EPISODES_PATH
+        return root / template.format(chunk_index=chunk, file_index=file)
 
     where = src_meta.episodes
     files = zip(where["meta/episodes/chunk_index"], where["meta/episodes/file_index"], strict=True)
     inputs = [pd.read_parquet(episodes_path(src_meta.root, *cf)) for cf in sorted(set(files))]
     df = pd.concat(inputs).reset_index(drop=True)
-    df = aggregate.update_meta_data(df, dst_meta, meta_idx, data_idx, videos_idx)
+    df = _lerobot_aggregate.update_meta_data(df, dst_meta, meta_idx, data_idx, videos_idx)
     if episodes_path(dst_meta.root, meta_idx["chunk"], meta_idx["file"]).exists():
-        meta_idx["chunk"], meta_idx["file"] = aggregate.update_chunk_file_indices(
-            meta_idx["chunk"], meta_idx["file"], aggregate.DEFAULT_CHUNK_SIZE
+        meta_idx["chunk"], meta_idx["file"] = _lerobot_aggregate.update_chunk_file_indices(
+            meta_idx["chunk"], meta_idx["file"], _lerobot_aggregate.DEFAULT_CHUNK_SIZE
         )
     df["meta/episodes/chunk_index"] = meta_idx["chunk"]
     df["meta/episodes/file_index"] = meta_idx["file"]
@@ -128,14 +127,12 @@ _lerobot_stats_update = _lerobot_stats.RunningQuantileStats.update
 def _stats_update_by_pixel_value(self: Any, batch: np.ndarray) -> None:
     """lerobot's first stats update of a uint8 image batch, from per-channel value counts.
 
-    lerobot 0.6.1 reduces every pixel of the episode several times over a strided axis and
-    bins them with `np.histogram` against 5000 explicit edges (a sort per channel): ~30 ms of
-    the ~50 ms that a 100-frame 48x48 episode's stats cost. A uint8 channel holds at most 256
-    distinct values, so one `bincount` per channel gives everything: min and max exactly, the
-    histogram exactly (the distinct values binned against lerobot's own edges, weighted by their
-    counts), and mean / mean of squares summed exactly in float64 (lerobot's float32 sums
-    drift: on a narrow channel its std can be ~20% off). Any other batch takes lerobot's path.
-    tests/test_collect.py compares.
+    lerobot 0.6.1 bins every pixel with `np.histogram` against 5000 explicit edges (a sort per
+    channel): ~30 ms of a 100-frame 48x48 episode's ~50 ms of stats. A uint8 channel holds at
+    most 256 values, so one `bincount` per channel gives min, max and the histogram exactly (the
+    values binned against lerobot's own edges, weighted by their counts), and the mean / mean of
+    squares summed exactly in float64 (lerobot's float32 sums drift: on a narrow channel its std
+    can be ~20% off). Any other batch takes lerobot's path.
     """
     flat = batch.reshape(-1, batch.shape[-1])
     if self._count or flat.dtype != np.uint8 or len(flat) < 2:
@@ -149,9 +146,8 @@ def _stats_update_by_pixel_value(self: Any, batch: np.ndarray) -> None:
     self._mean_of_squares = (counts @ values**2 / len(flat)).astype(np.float32)
     self._min = np.argmax(present, axis=1).astype(np.float32)
     self._max = (255 - np.argmax(present[:, ::-1], axis=1)).astype(np.float32)
-    bins = self._num_quantile_bins
     self._bin_edges = [
-        np.linspace(lo - 1e-10, hi + 1e-10, bins + 1)
+        np.linspace(lo - 1e-10, hi + 1e-10, self._num_quantile_bins + 1)
         for lo, hi in zip(self._min, self._max, strict=True)
     ]
     self._histograms = []
@@ -169,24 +165,20 @@ _speedup_depth = 0
 
 @contextlib.contextmanager
 def lerobot_speedups() -> Iterator[bool]:
-    """Swap in the faster image embedding and image statistics while ccrig writes or merges.
-
-    Only inside this context (re-entrant) and only on the verified lerobot version, so no other
-    caller of lerobot in the process ever sees them. Yields whether they are active.
-    """
+    """Swap in the faster lerobot functions above while ccrig writes or merges: only inside this
+    context (re-entrant) and only on the verified lerobot version, so no other caller of lerobot
+    in the process sees them. Yields whether they are active."""
     global _speedup_depth
     from importlib.metadata import version
 
     if version("lerobot") != SPEEDUPS_VERIFIED_FOR:
         yield False
         return
-    import lerobot.datasets.aggregate as aggregate
-
-    swaps = [  # the writer's and aggregation's image embedding, image stats
+    swaps = [
         (_lerobot_writer, "embed_images", _embed_images_batched),
         (_lerobot_io, "embed_images", _embed_images_batched),
-        (aggregate, "to_parquet_with_hf_images", _to_parquet_with_hf_images_arrow),
-        (aggregate, "aggregate_metadata", _aggregate_metadata_one_file_per_input),
+        (_lerobot_aggregate, "to_parquet_with_hf_images", _to_parquet_with_hf_images_arrow),
+        (_lerobot_aggregate, "aggregate_metadata", _aggregate_metadata_one_file_per_input),
         (_lerobot_stats.RunningQuantileStats, "update", _stats_update_by_pixel_value),
     ]
     saved = [getattr(owner, name) for owner, name, _ in swaps]
@@ -224,18 +216,16 @@ def dataset_features(env: Any) -> dict[str, dict]:
     return features
 
 
-def image_size(info: dict) -> int | None:
-    """The (square) size of a dataset's observation image, which envs render at for its policies."""
-    shape = info["features"].get(IMAGE_KEY, {}).get("shape")
-    return int(shape[0]) if shape else None
-
-
 def is_lerobot_dataset(root: Path) -> bool:
     return (Path(root) / "meta" / "info.json").is_file()
 
 
+_RESTORE = "restore it from a copy (`ccrig pull`) or recollect"
+
+
 def check_version(root: Path) -> dict:
-    """Read `meta/info.json` and refuse anything but LeRobot v3.0, saying how to convert."""
+    """Read `meta/info.json`, refusing anything but LeRobot v3.0 (saying how to convert) and
+    damaged metadata or parquet files."""
     info_path = Path(root) / "meta" / "info.json"
     if not info_path.is_file():
         raise CcrigError(f"{root} is not a LeRobot dataset (no meta/info.json)")
@@ -249,36 +239,25 @@ def check_version(root: Path) -> dict:
             f"{root} is a LeRobot {version} dataset; ccrig reads {CODEBASE_VERSION}. Convert it with "
             "`python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id=<id>` (lerobot docs)"
         )
-    _check_parquet(root)
-    return info
-
-
-_RESTORE = "restore it from a copy (`ccrig pull`) or recollect"
-
-
-def _check_parquet(root: Path) -> None:
-    """Every data and metadata parquet must have its footer (a truncated file would fail later,
-    deep inside pyarrow or lerobot, or worse, be read as fewer rows); footers only, cheap."""
+    # every parquet must have its footer: a truncated file would fail later, deep inside pyarrow
+    # or lerobot, or worse, be read as fewer rows (footers only, cheap)
     for pattern in ("data/*/*.parquet", "meta/episodes/*/*.parquet", "meta/*.parquet"):
         for path in sorted(Path(root).glob(pattern)):
             try:
                 pq.read_metadata(path)
             except (OSError, ValueError) as exc:
-                raise CcrigError(f"{path} is damaged ({_first_line(exc)}); {_RESTORE}") from None
-
-
-def _first_line(exc: BaseException) -> str:
-    return (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
+                raise CcrigError(f"{path} is damaged ({why}); {_RESTORE}") from None
+    return info
 
 
 def recover(root: Path) -> None:
     """Finish a commit that a crash interrupted (roll forward from the staging copy).
 
-    The journal is a file inside the dataset, so it arrives with anything that copies the
-    dataset (push / pull, rsync, a download): it is trusted for nothing. The staging directory
-    is always this dataset's own (`_staging_dir(root)`; a journal naming another is refused), and
-    every listed path must be a plain relative path that stays inside both the staging copy
-    and the root. Anything else is refused before a single file moves.
+    The journal arrives with anything that copies the dataset (push / pull, rsync, a download),
+    so it is trusted for nothing: the staging directory is always this dataset's own, and every
+    listed path must be a plain relative path inside both it and the root. Anything else is
+    refused before a single file moves.
     """
     root = Path(root)
     journal_path = root / COMMIT_JOURNAL
@@ -359,11 +338,10 @@ def dataset_fingerprint(root: Path) -> str:
     appending episodes rewrites info.json and adds or grows files, so the cache is invalidated."""
     root = Path(root)
     h = hashlib.sha256((root / "meta" / "info.json").read_bytes())
-    for sub in ("data", "videos"):
-        for path in sorted((root / sub).rglob("*")) if (root / sub).is_dir() else []:
-            if path.is_file():
-                st = path.stat()
-                h.update(f"{path.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
+    files = sorted(p for sub in ("data", "videos") for p in (root / sub).rglob("*") if p.is_file())
+    for path in files:
+        st = path.stat()
+        h.update(f"{path.relative_to(root)}:{st.st_size}:{st.st_mtime_ns}\n".encode())
     return h.hexdigest()[:16]
 
 
@@ -371,10 +349,9 @@ class Dataset:
     """One dataset as every stage sees it, opened once per command (`Dataset.open`).
 
     Opening resolves the root (a directory, or a repo id in lerobot's cache), rolls an
-    interrupted commit forward, checks the version and files and reads info.json. Columns, the
-    on-policy episode records and the fingerprint (which keys caches of decoded frames and
-    latents) are read on first use and kept. It is os.PathLike, so path-taking code accepts it.
-    A handle describes the dataset as it was opened: a writer appending to it opens a new one.
+    interrupted commit forward, checks the version and files and reads info.json; columns,
+    episode records and the fingerprint (the key of frame and latent caches) are read on first
+    use and kept. It is os.PathLike. A handle describes the dataset as it was opened.
     """
 
     def __init__(self, root: Path, info: dict) -> None:
@@ -400,7 +377,9 @@ class Dataset:
 
     @property
     def image_size(self) -> int | None:
-        return image_size(self.info)
+        """The (square) observation image size, which envs render at for its policies."""
+        shape = self.features.get(IMAGE_KEY, {}).get("shape")
+        return int(shape[0]) if shape else None
 
     def columns(self, names: Iterable[str]) -> dict[str, np.ndarray]:
         """Non-image columns of every frame, in dataset order (read once, then kept)."""
@@ -411,9 +390,14 @@ class Dataset:
         return {n: self._columns[n] for n in names}
 
     def checked_columns(self, names: Iterable[str]) -> dict[str, np.ndarray]:
-        """`columns`, refusing NaN / inf (what training reads)."""
+        """`columns`, refusing NaN / inf before they reach training (they poison every weight)."""
         cols = self.columns(names)
-        check_finite(self.root, cols)
+        for name, where in non_finite(self.root, cols).items():
+            raise CcrigError(
+                f"{self.root}: column {name!r} has {where['count']} frames with NaN/inf values, "
+                f"the first at episode {where['first_episode']} frame {where['first_frame']}; "
+                "repair or drop those episodes (`ccrig info` lists every such column)"
+            )
         return cols
 
     @cached_property
@@ -465,16 +449,6 @@ def non_finite(root: Path, cols: dict[str, np.ndarray]) -> dict[str, dict[str, i
     return out
 
 
-def check_finite(root: Path, cols: dict[str, np.ndarray]) -> None:
-    """Refuse columns with NaN / inf before they reach training (they poison every weight)."""
-    for name, where in non_finite(root, cols).items():
-        raise CcrigError(
-            f"{root}: column {name!r} has {where['count']} frames with NaN/inf values, the first "
-            f"at episode {where['first_episode']} frame {where['first_frame']}; repair or drop "
-            "those episodes (`ccrig info` lists every such column)"
-        )
-
-
 def episode_spans(episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(first row, length) of each run of equal episode indices, for rows sorted by episode:
     the one place episode boundaries are computed."""
@@ -519,25 +493,21 @@ def _stage_metadata(root: Path, staging: Path) -> None:
 DISK_FULL_BYTES = 2**21  # less free space than this after a failed write: the disk filled
 
 
-def _raise_if_disk_full(path: Path, exc: Exception) -> None:
-    """lerobot's image-writer threads log ENOSPC and leave a truncated PNG, so a full disk
-    surfaces later as an unreadable image; name it for what it is."""
-    if isinstance(exc, OSError) and exc.errno == errno.ENOSPC:
-        return
-    if shutil.disk_usage(path).free < DISK_FULL_BYTES:
-        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from exc
-
-
 @contextlib.contextmanager
-def _image_writer_errors_raised_later() -> Iterator[None]:
-    """lerobot's image-writer threads log a failed PNG write and go on; the episode's stats then
-    fail on the truncated file, and that error (one line, via `_raise_if_disk_full`) is the one
-    the user sees, so the writer's own log lines are held back."""
+def _image_write_failures_named(staging: Path) -> Iterator[None]:
+    """lerobot's image-writer threads log a failed PNG write (ENOSPC) and go on, so a full disk
+    surfaces later as the episode's stats failing on a truncated PNG: hold the writer's log
+    lines back and raise that failure as what it is, one line."""
     logger = logging.getLogger("lerobot.datasets.image_writer")
     level = logger.level
     logger.setLevel(logging.CRITICAL)
     try:
         yield
+    except Exception as exc:
+        enospc = isinstance(exc, OSError) and exc.errno == errno.ENOSPC
+        if not enospc and shutil.disk_usage(staging).free < DISK_FULL_BYTES:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from exc
+        raise
     finally:
         logger.setLevel(level)
 
@@ -545,13 +515,12 @@ def _image_writer_errors_raised_later() -> Iterator[None]:
 class DatasetAppender:
     """Append episodes to a LeRobot v3 dataset so that a crash loses only uncommitted episodes.
 
-    Use as a context manager; `add_episode` writes through lerobot into the staging copy and
-    commits every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first
-    (`math.inf` for both: only when `flush()` is called, e.g. beside a training checkpoint).
-    `metadata` maps a relative path to a JSON object written into a newly created dataset
-    (e.g. the collection config). `image_writer` is lerobot's (threads, processes) for writing
-    frames' PNGs in the background (its default (0, 0): in `add_frame`; bench/collect.py
-    measures both).
+    A context manager; `add_episode` writes through lerobot into the staging copy and commits
+    every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first (`math.inf`
+    for both: only on `flush()`, e.g. beside a training checkpoint). `metadata` maps a relative
+    path to a JSON object written into a newly created dataset (e.g. the collection config).
+    `image_writer` is lerobot's (threads, processes) writing PNGs in the background ((0, 0): in
+    `add_frame`; bench/collect.py measures both).
     """
 
     def __init__(
@@ -559,7 +528,6 @@ class DatasetAppender:
         root: Path,
         features: dict[str, dict] | None = None,
         robot_type: str | None = None,
-        fps: int = FPS,
         flush_episodes: float = 10,
         flush_seconds: float = 30.0,
         metadata: dict[str, Any] | None = None,
@@ -569,7 +537,7 @@ class DatasetAppender:
             raise CcrigError("lerobot's image-writer processes need at least one thread each")
         self.root, self.image_writer = Path(root), image_writer
         self.staging = _staging_dir(self.root)
-        self.features, self.robot_type, self.fps = features, robot_type, fps
+        self.features, self.robot_type = features, robot_type
         self.flush_episodes, self.flush_seconds = flush_episodes, flush_seconds
         self.metadata = metadata or {}
         self._writer: LeRobotDataset | None = None
@@ -603,7 +571,7 @@ class DatasetAppender:
         if not self.root.exists():
             writer = LeRobotDataset.create(
                 repo_id_for(self.root),
-                self.fps,
+                FPS,
                 self.features,
                 root=self.staging,
                 robot_type=self.robot_type,
@@ -634,14 +602,10 @@ class DatasetAppender:
             keep = ~frames[CONTEXT_FRAME_KEY].reshape(-1)  # a dataset from before the column:
             frames = {k: v[keep] for k, v in frames.items() if k != CONTEXT_FRAME_KEY}  # drop s0
         length = len(next(iter(frames.values())))
-        try:
-            with lerobot_speedups(), _image_writer_errors_raised_later():
-                for i in range(length):
-                    self._writer.add_frame({k: v[i] for k, v in frames.items()} | {"task": task})
-                self._writer.save_episode()
-        except Exception as exc:
-            _raise_if_disk_full(self.staging, exc)
-            raise
+        with lerobot_speedups(), _image_write_failures_named(self.staging):
+            for i in range(length):
+                self._writer.add_frame({k: v[i] for k, v in frames.items()} | {"task": task})
+            self._writer.save_episode()
         self._pending += 1
         elapsed = time.monotonic() - self._last_flush
         if self._pending >= self.flush_episodes or elapsed >= self.flush_seconds:

@@ -40,7 +40,6 @@ def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
     context_frames = 0
     if CONTEXT_FRAME_KEY in features and info["total_frames"]:
         context_frames = int(ds.columns([CONTEXT_FRAME_KEY])[CONTEXT_FRAME_KEY].sum())
-    size = sum(p.stat().st_size for p in root.rglob("*") if p.is_file())
     return {
         "root": str(root),
         "codebase_version": info["codebase_version"],
@@ -53,7 +52,7 @@ def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
         "tasks": dict(task_counts),
         "contexts": contexts,
         "non_finite": bad,
-        "disk_bytes": size,
+        "disk_bytes": sum(p.stat().st_size for p in root.rglob("*") if p.is_file()),
     }
 
 

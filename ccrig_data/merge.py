@@ -1,16 +1,14 @@
 """`ccrig merge`: join datasets through lerobot's own aggregation, keeping ccrig's metadata.
 
-- Inputs are shards of one collection (`ccrig collect --shard I/N`) or any LeRobot v3 datasets
-  with the same features, fps and robot type; for ccrig collections also the same env, image
-  size, seed and noise. A mismatch is one line, and nothing is written.
-- Shards of one collection are put in shard order, whatever order they were given in, so the
-  merge of all N shards is the unsharded collection: the same episodes in the same order.
+- Inputs: shards of one collection (`ccrig collect --shard I/N`) or any LeRobot v3 datasets with
+  the same features, fps and robot type (ccrig collections: also env and image size); a mismatch
+  is one line, and nothing is written. Shards of one collection go in shard order, so the merge
+  of all N shards is the unsharded collection: the same episodes in the same order.
 - `meta/ccrig_collect.json`: for all N shards of one collection, the unsharded config (so
-  `ccrig collect --resume` can extend the merged dataset); otherwise `meta/ccrig_merged_from.json`
-  lists each input with its collect config. `meta/ccrig_episodes.jsonl` (on-policy records) is kept, its episode indices
-  shifted by the episodes merged before each input.
-- Stats are lerobot's aggregate of the inputs' stats, with the moments of the renumbered
-  `episode_index` and `index` columns recomputed.
+  `ccrig collect --resume` can extend the merge); otherwise `meta/ccrig_merged_from.json` lists
+  each input with its collect config. `meta/ccrig_episodes.jsonl` (on-policy records) is kept,
+  its episode indices shifted by the episodes merged before each input.
+- Stats are lerobot's aggregate, with the renumbered `episode_index` / `index` moments recomputed.
 - The merge is written beside OUT and renamed into place: an interrupted merge leaves no OUT.
 """
 
