@@ -31,20 +31,18 @@ POLICY_FILE = "policy.json"
 VIDEO_SCALE = 4  # 48 px -> 192 px per panel
 
 
+@dataclasses.dataclass(eq=False)
 class GoalReachingPolicy:
     """A trained goal-conditioned policy: images (or states, oracle) in, actions out."""
 
-    def __init__(
-        self,
-        agent: TD3,
-        observer: Observer,
-        vae_dir: str | None = None,
-        image_size: int | None = None,
-    ) -> None:
-        self.agent, self.observer = agent, observer
-        self.method = observer.method
-        self.vae_dir = vae_dir  # where the VAE run (and its latent cache) lives
-        self.image_size = image_size  # of the data it learned from; None: the env's default
+    agent: TD3
+    observer: Observer
+    vae_dir: str | None = None  # where the VAE run (and its latent cache) lives
+    image_size: int | None = None  # of the data it learned from; None: the env's default
+
+    @property
+    def method(self) -> str:
+        return self.observer.method
 
     def save_spec(self, run_dir: Path) -> None:
         """Record how the policy encodes observations (policy.json), so `load` rebuilds it: the

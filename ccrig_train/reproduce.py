@@ -10,9 +10,8 @@ samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and resul
 Every stage is skipped when its output is already complete, so an interrupted reproduction
 continues where it stopped.
 
-Scales: `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per env), `medium`
-(small with 3x the VAE steps and no finetune), `paper` (the authors' sizes: 1000 x 100 random
-samples, 150k VAE steps, 100k TD3 updates; for a GPU machine).
+Scales (`SCALES`): `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per
+env), `medium`, `cpu` (hours) and `paper` (the authors' sizes, for a GPU machine).
 """
 
 from __future__ import annotations
@@ -118,11 +117,10 @@ class ReproduceConfig:
     def validate(self) -> None:
         if self.scale not in SCALES:
             raise CcrigError(f"unknown --scale {self.scale!r}; choose one of {', '.join(SCALES)}")
+        envs = SCALES[self.scale]
         for env in self.envs:
-            if env not in SCALES[self.scale]:
-                raise CcrigError(
-                    f"unknown env {env!r}; choose from {', '.join(SCALES[self.scale])}"
-                )
+            if env not in envs:
+                raise CcrigError(f"unknown env {env!r}; choose from {', '.join(envs)}")
         for method in self.methods:
             if method not in METHODS:
                 raise CcrigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
@@ -316,8 +314,7 @@ def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -
         rows.append(ccvae.decode(torch.cat([z, z_c], dim=1)))
     if "vae" in vaes:
         vae = load_encoder(vaes["vae"], "cpu")
-        for _ in range(3):
-            rows.append(vae.decode(torch.randn(len(s0), vae.latent_dim, generator=gen)))
+        rows += [vae.decode(torch.randn(len(s0), vae.latent_dim, generator=gen)) for _ in range(3)]
     write_png(path, image_grid(rows))
 
 

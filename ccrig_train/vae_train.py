@@ -25,6 +25,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -45,9 +46,8 @@ from ccrig_train.distributed import ProcessGroup
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.models import build_model
 
-# Per-env defaults keyed by the dataset's robot_type: (z_t, z_c) for the CC-VAE and the VAE
-# latent size from the authors' scripts; Adam lr and weight decay as measured (module docstring).
-# Any other dataset (e.g. a user's real robot) gets the pusher's, the richer scene.
+# Keyed by the dataset's robot_type: the authors' latent sizes (but nav2d's z_c), lr and weight
+# decay as measured (module docstring); any other dataset gets the pusher's, the richer scene.
 ENV_DEFAULTS = {
     "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 0.0},
     "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
@@ -76,10 +76,9 @@ def validate(config: VAETrainConfig) -> None:
     if config.model not in ("ccvae", "vae"):
         raise CcrigError(f"--model must be ccvae or vae, got {config.model!r}")
     for name in ("steps", "batch_size", "eval_every", "save_every", "log_every", "z_dim"):
-        if getattr(config, name) <= 0:
-            raise CcrigError(
-                f"--{name.replace('_', '-')} must be positive, got {getattr(config, name)}"
-            )
+        value = getattr(config, name)
+        if value <= 0:
+            raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {value}")
     if config.model == "ccvae" and config.context_dim <= 0:
         raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {config.context_dim}")
     if config.image_size < 32:
@@ -162,32 +161,23 @@ def sample_batch(
     return s_t, to_tensor(frames.images[frames.first_frame[picked]], device)
 
 
-def jitter_pairs(
-    jitter: nn.Module, s_t: torch.Tensor, s0: torch.Tensor
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Colour jitter with one draw of parameters per pair, shared by s_t and its s0."""
-    pairs = torch.stack([s_t, s0], dim=1)  # (B, 2, 3, H, W)
-    pairs = torch.stack([jitter(p) for p in pairs])
-    return pairs[:, 0], pairs[:, 1]
-
-
 def image_grid(rows: list[np.ndarray], scale: int = 2) -> np.ndarray:
     """Rows of (n, S, S, 3) uint8 images -> one RGB image with thin white gaps."""
     gap = 2
-    s = rows[0].shape[1]
+    size = rows[0].shape[1]
     width = max(len(r) for r in rows)
-    grid = np.full((len(rows) * (s + gap) + gap, width * (s + gap) + gap, 3), 255, np.uint8)
+    grid = np.full((len(rows) * (size + gap) + gap, width * (size + gap) + gap, 3), 255, np.uint8)
     for i, row in enumerate(rows):
         for j, im in enumerate(row):
-            y, x = gap + i * (s + gap), gap + j * (s + gap)
-            grid[y : y + s, x : x + s] = im
+            y, x = gap + i * (size + gap), gap + j * (size + gap)
+            grid[y : y + size, x : x + size] = im
     return grid.repeat(scale, 0).repeat(scale, 1)
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:
     import cv2
 
-    ok, data = cv2.imencode(".png", rgb[:, :, ::-1])
+    _, data = cv2.imencode(".png", rgb[:, :, ::-1])
     write_atomic(path, data.tobytes())
 
 
@@ -210,76 +200,94 @@ def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool, dataset: Path
     return False
 
 
+def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETrainConfig:
+    """The validated config of the run: a resumed run's saved one (but for its length and where
+    it runs), else `config` with its defaults resolved."""
+    if resuming:
+        saved = load_config(VAETrainConfig, Path(config.out) / "config.json")
+        config = dataclasses.replace(
+            saved, steps=config.steps, device=config.device, out=config.out
+        )
+    else:
+        config = resolve_defaults(config, ds.info.get("robot_type"))
+    validate(config)
+    if config.batch_size % world:
+        raise CcrigError(
+            f"--batch-size {config.batch_size} must split evenly over {world} processes"
+        )
+    return config
+
+
+def _split_rows(frames, config: VAETrainConfig, ds) -> tuple[np.ndarray, np.ndarray]:
+    """(training rows, sorted validation rows): the seeded episode split, then the pairs."""
+    from ccrig_data.frames import pair_rows, split_episodes
+
+    train_eps, val_eps = split_episodes(frames.episode_index, config.val_fraction, config.seed)
+    train_rows = pair_rows(frames, train_eps)
+    short = np.setdiff1d(train_eps, frames.episode_index[train_rows])
+    if len(short):
+        warnings.warn(f"skipping {len(short)} episodes with fewer than 2 frames", stacklevel=3)
+    if len(train_rows) == 0:
+        raise CcrigError(f"{ds}: no training episode has 2 or more frames; a pair needs s0 and s_t")
+    check_batch_size(config.batch_size, len(train_rows), "training frames")
+    val_rows = np.random.default_rng(config.seed).permutation(pair_rows(frames, val_eps))
+    return train_rows, np.sort(val_rows[: config.val_pairs])
+
+
+@dataclasses.dataclass(eq=False)
 class Evaluator:
     """Validation loss and figures on fixed pairs, with its own RNG (never the training one)."""
 
-    def __init__(
-        self,
-        model: nn.Module,
-        frames,
-        rows: np.ndarray,
-        config: VAETrainConfig,
-        device: torch.device,
-    ) -> None:
-        self.model, self.frames, self.rows = model, frames, rows
-        self.config, self.device = config, device
-        self.contexts = frames.first_frame[rows]
+    model: nn.Module
+    frames: Any
+    rows: np.ndarray
+    config: VAETrainConfig
+    device: torch.device
+    run_dir: Path
+
+    def _images(self, rows: np.ndarray) -> torch.Tensor:
+        return to_tensor(self.frames.images[rows], self.device)
 
     @torch.no_grad()
-    def __call__(self, step: int, run_dir: Path) -> dict[str, float]:
-        model, cfg, frames = self.model, self.config, self.frames
+    def __call__(self, step: int) -> dict[str, float]:
+        cfg = self.config
         gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
-        model.eval()
+        self.model.eval()
         sums: dict[str, float] = {}
         for i in range(0, len(self.rows), 256):
-            rows, ctx = self.rows[i : i + 256], self.contexts[i : i + 256]
-            s_t, s0 = (
-                to_tensor(frames.images[rows], self.device),
-                to_tensor(frames.images[ctx], self.device),
-            )
-            terms = vae_loss(
-                model(s_t, s0, generator=gen), s_t, s0, beta_at(cfg, step), cfg.context_weight
-            )
-            for k, v in terms.items():
+            rows = self.rows[i : i + 256]
+            s_t, s0 = self._images(rows), self._images(self.frames.first_frame[rows])
+            out = self.model(s_t, s0, generator=gen)
+            for k, v in vae_loss(out, s_t, s0, beta_at(cfg, step), cfg.context_weight).items():
                 sums[k] = sums.get(k, 0.0) + v.item() * len(rows)
-        self._figures(run_dir, gen)
-        model.train()
+        self._figures(gen)
+        self.model.train()
         return {k: v / len(self.rows) for k, v in sums.items()}
 
-    def _figures(self, run_dir: Path, gen: torch.Generator) -> None:
-        model, frames = self.model, self.frames
-        _, first = np.unique(frames.episode_index[self.rows], return_index=True)
-        rows = self.rows[first[:8]]  # one frame from each of up to 8 validation episodes
+    def _figures(self, gen: torch.Generator) -> None:
+        model, first_frame = self.model, self.frames.first_frame
         mid = self.rows[np.linspace(0, len(self.rows) - 1, 8).astype(int)]
-        s_t = to_tensor(frames.images[mid], self.device)
-        s0 = to_tensor(frames.images[frames.first_frame[mid]], self.device)
-        n_samples = 6
+        s_t, s0 = self._images(mid), self._images(first_frame[mid])
+
+        def noise(n: int) -> torch.Tensor:
+            return torch.randn(n, model.z_dim, device=self.device, generator=gen)
+
         if model.kind == "ccvae":
             z_c = model.encode_context(s0)
             mu, _ = model.encode(s_t, z_c)
-            recon_rows = [
-                to_uint8(s_t),
-                to_uint8(model.decode(mu, z_c)),
-                to_uint8(s0),
-                to_uint8(model.context_decoder(z_c)),
-            ]
-            ctx = to_tensor(frames.images[frames.first_frame[rows]], self.device)
-            z_c = model.encode_context(ctx)
-            samples = [to_uint8(ctx)]
-            for _ in range(n_samples):
-                z = torch.randn(len(ctx), model.z_dim, device=self.device, generator=gen)
-                samples.append(to_uint8(model.decode(z, z_c)))
+            recons = [s_t, model.decode(mu, z_c), s0, model.context_decoder(z_c)]
+            # samples on the context of each of up to 8 validation episodes
+            _, first = np.unique(self.frames.episode_index[self.rows], return_index=True)
+            contexts = self._images(first_frame[self.rows[first[:8]]])
+            z_c = model.encode_context(contexts)
+            samples = [contexts] + [model.decode(noise(len(contexts)), z_c) for _ in range(6)]
         else:
             mu, _ = model.encode(s_t)
-            recon_rows = [to_uint8(s_t), to_uint8(model.decode(mu))]
-            samples = [
-                to_uint8(
-                    model.decode(torch.randn(8, model.z_dim, device=self.device, generator=gen))
-                )
-                for _ in range(n_samples)
-            ]
-        write_png(run_dir / "figures" / "reconstructions.png", image_grid(recon_rows))
-        write_png(run_dir / "figures" / "samples.png", image_grid(samples))
+            recons = [s_t, model.decode(mu)]
+            samples = [model.decode(noise(8)) for _ in range(6)]
+        figures = self.run_dir / "figures"
+        write_png(figures / "reconstructions.png", image_grid([to_uint8(x) for x in recons]))
+        write_png(figures / "samples.png", image_grid([to_uint8(x) for x in samples]))
 
 
 def train_vae(
@@ -287,7 +295,7 @@ def train_vae(
 ) -> Path:
     """Train and return the run directory (config.json, checkpoints/, tb/, figures/)."""
     from ccrig_data.dataset import Dataset
-    from ccrig_data.frames import load_frames, pair_rows, split_episodes
+    from ccrig_data.frames import load_frames
     from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
     from ccrig_train.device import seed_everything
     from ccrig_train.distributed import process_group
@@ -298,27 +306,11 @@ def train_vae(
     resuming = group.share(
         _prepare_run_dir(run_dir, resume, overwrite, ds.root) if group.main else None
     )
-    if resuming:  # the saved run decides everything but its length and where it runs
-        saved = load_config(VAETrainConfig, run_dir / "config.json")
-        config = dataclasses.replace(
-            saved, steps=config.steps, device=config.device, out=config.out
-        )
-    else:
-        config = resolve_defaults(config, ds.info.get("robot_type"))
-    validate(config)
-    if config.batch_size % group.world:
-        raise CcrigError(
-            f"--batch-size {config.batch_size} must split evenly over {group.world} processes"
-        )
+    config = _run_config(config, ds, resuming, group.world)
     if not group.main:
         group.barrier()  # rank 0 decodes the frame cache first; the others then read it
-    frames = load_frames(
-        ds,
-        config.image_key,
-        config.image_size,
-        Path(config.cache_dir) if config.cache_dir else None,
-        progress=progress,
-    )
+    cache_dir = Path(config.cache_dir) if config.cache_dir else None
+    frames = load_frames(ds, config.image_key, config.image_size, cache_dir, progress=progress)
     if group.main:
         group.barrier()
     config = dataclasses.replace(config, image_key=frames.image_key)
@@ -327,25 +319,17 @@ def train_vae(
     model = make_model(config).to(device)
     opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     rng = np.random.default_rng(config.seed)
-    train_eps, val_eps = split_episodes(frames.episode_index, config.val_fraction, config.seed)
-    train_rows = pair_rows(frames, train_eps)
-    short = np.setdiff1d(train_eps, frames.episode_index[train_rows])
-    if len(short):
-        warnings.warn(f"skipping {len(short)} episodes with fewer than 2 frames", stacklevel=2)
-    if len(train_rows) == 0:
-        raise CcrigError(f"{ds}: no training episode has 2 or more frames; a pair needs s0 and s_t")
-    check_batch_size(config.batch_size, len(train_rows), "training frames")
+    train_rows, val_rows = _split_rows(frames, config, ds)
     if group.main:
         save_config(config, run_dir)
-    val_rows = pair_rows(frames, val_eps)
-    val_rows = np.sort(np.random.default_rng(config.seed).permutation(val_rows)[: config.val_pairs])
-    evaluator = Evaluator(model, frames, val_rows, config, device) if len(val_rows) else None
+    evaluator = (
+        Evaluator(model, frames, val_rows, config, device, run_dir) if len(val_rows) else None
+    )
     jitter = None
     if any(config.color_jitter):
         from torchvision.transforms import v2
 
-        b, c, s, h = config.color_jitter
-        jitter = v2.ColorJitter(brightness=b, contrast=c, saturation=s, hue=h)
+        jitter = v2.ColorJitter(*config.color_jitter)  # brightness, contrast, saturation, hue
 
     fingerprint = ds.fingerprint
     start = 0
@@ -368,17 +352,14 @@ def train_vae(
     if group.rank:  # the other processes' noise and dropout must differ from rank 0's
         torch.manual_seed(hash((config.seed, group.rank, start)) % 2**63)
     train_model, train_opt = group.prepare(model, opt)
-    threads = torch.get_num_threads()
-    if config.threads > 0:  # on a busy CPU, 1 thread can be several times faster than 2
-        torch.set_num_threads(config.threads)
-    model.train()
 
     def step(done: int) -> dict[str, torch.Tensor | float]:
         s_t, s0 = sample_batch(
             frames, train_rows, rng, config.batch_size, device, model.kind, group
         )
-        if jitter is not None:
-            s_t, s0 = jitter_pairs(jitter, s_t, s0)
+        if jitter is not None:  # one draw of parameters per pair, shared by s_t and its s0
+            pairs = torch.stack([jitter(pair) for pair in torch.stack([s_t, s0], dim=1)])
+            s_t, s0 = pairs[:, 0], pairs[:, 1]
         beta = beta_at(config, done - 1)
         terms = vae_loss(train_model(s_t, s0), s_t, s0, beta, config.context_weight)
         train_opt.zero_grad(set_to_none=True)
@@ -405,13 +386,11 @@ def train_vae(
         progress=progress,
         writes=group.main,
     )
+    threads = torch.get_num_threads()
+    if config.threads > 0:  # on a busy CPU, 1 thread can be several times faster than 2
+        torch.set_num_threads(config.threads)
     try:
-        loop.fit(
-            step,
-            save=checkpoint,
-            evaluate=(lambda done: evaluator(done, run_dir)) if evaluator is not None else None,
-            postfix=("loss",),
-        )
+        loop.fit(step, save=checkpoint, evaluate=evaluator, postfix=("loss",))
     finally:
         torch.set_num_threads(threads)
     return run_dir

@@ -15,8 +15,6 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from ccrig_train.configs import CONV_CHANNELS, ENCODER_HIDDEN
-
 CONV_KERNELS = (5, 3, 3)
 CONV_STRIDES = (3, 2, 2)
 DECONV_CHANNELS = (32, 16)
@@ -34,12 +32,7 @@ def mlp(sizes: Sequence[int]) -> nn.Sequential:
 class ConvEncoder(nn.Module):
     """Image (B, 3, S, S) in [0, 1] -> features (B, hidden[-1])."""
 
-    def __init__(
-        self,
-        image_size: int,
-        channels: Sequence[int] = CONV_CHANNELS,
-        hidden: Sequence[int] = ENCODER_HIDDEN,
-    ) -> None:
+    def __init__(self, image_size: int, channels: Sequence[int], hidden: Sequence[int]) -> None:
         super().__init__()
         layers: list[nn.Module] = []
         ins = (3, *channels[:-1])
@@ -61,13 +54,7 @@ class ConvDecoder(nn.Module):
     """Latent (B, in_dim) -> image (B, 3, S, S) in [0, 1]."""
 
     def __init__(
-        self,
-        image_size: int,
-        in_dim: int,
-        spatial: int,
-        top_channels: int = CONV_CHANNELS[-1],
-        hidden: Sequence[int] = ENCODER_HIDDEN[::-1],
-        channels: Sequence[int] = DECONV_CHANNELS,
+        self, image_size: int, in_dim: int, spatial: int, top_channels: int, hidden: Sequence[int]
     ) -> None:
         super().__init__()
         self.top_shape = (top_channels, spatial, spatial)
@@ -78,7 +65,7 @@ class ConvDecoder(nn.Module):
         )
         layers: list[nn.Module] = []
         c_in, size = top_channels, spatial
-        for c in channels:
+        for c in DECONV_CHANNELS:
             deconv = nn.ConvTranspose2d(c_in, c, DECONV_KERNEL, DECONV_STRIDE)
             layers += [deconv, nn.BatchNorm2d(c), nn.ReLU()]
             c_in, size = c, (size - 1) * DECONV_STRIDE + DECONV_KERNEL
