@@ -10,6 +10,7 @@ import json
 import os
 import shutil
 import tempfile
+import typing
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,7 @@ def write_atomic(path: Path, data: bytes) -> None:
 
 def write_json(path: Path, obj: Any) -> None:
     text = json.dumps(obj, indent=2, sort_keys=True, default=str) + "\n"
-    write_atomic(Path(path), text.encode())
+    write_atomic(path, text.encode())
 
 
 def read_json(path: Path) -> Any:
@@ -50,18 +51,21 @@ def read_json(path: Path) -> Any:
         return json.load(f)
 
 
-def save_config(config: Any, directory: Path, name: str = "config.json") -> Path:
-    """Save a config dataclass next to the outputs it produced."""
-    path = Path(directory) / name
-    write_json(path, dataclasses.asdict(config))
-    return path
+def save_config(config: Any, directory: Path) -> None:
+    """Save a config dataclass as config.json next to the outputs it produced."""
+    write_json(Path(directory) / "config.json", dataclasses.asdict(config))
 
 
-def load_config[T](cls: type[T], path: Path) -> T:
-    """Rebuild a config dataclass from JSON, ignoring keys the class no longer has."""
-    raw = read_json(path)
-    names = {f.name for f in dataclasses.fields(cls)}
-    return cls(**{k: v for k, v in raw.items() if k in names})
+def load_config[T](cls: type[T], source: Path | dict) -> T:
+    """Rebuild a config dataclass (nested ones too) from its JSON, ignoring keys it no longer has."""
+    raw = source if isinstance(source, dict) else read_json(source)
+    hints = typing.get_type_hints(cls)
+    values = {}
+    for f in dataclasses.fields(cls):
+        if f.name in raw:
+            nested = dataclasses.is_dataclass(hints[f.name])
+            values[f.name] = load_config(hints[f.name], raw[f.name]) if nested else raw[f.name]
+    return cls(**values)
 
 
 def safe_join(root: Path, relative: str) -> Path:
@@ -175,11 +179,10 @@ _held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant
 def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
     """Hold the one-writer lock of a dataset or pull destination (collect, finetune, pull).
 
-    An `fcntl.flock` on `.<name>.ccrig-lock` beside `root` (inside it, push would carry it):
-    the kernel drops it when the process ends, kill -9 included, so a crash never leaves it
-    held; the holder deletes the file when it is done. Re-entrant within a process. A second
-    writer gets a one-line error naming the pid that holds it; with `wait=True` nothing is
-    raised and the context yields whether it got the lock.
+    An `fcntl.flock` on `.<name>.ccrig-lock` beside `root` (inside it, push would carry it): the
+    kernel drops it when the process ends, kill -9 included; the holder deletes the file when
+    done. Re-entrant within a process. A second writer gets a one-line error naming the holder's
+    pid; with `wait=True` nothing is raised and the context yields whether it got the lock.
     """
     where = Path(root).absolute()
     path = where.parent / f".{where.name}.ccrig-lock"

@@ -8,14 +8,14 @@ here (`vae_train`, `offline`, `finetune`, `evaluate` re-export theirs).
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, fields
-from typing import Any, Literal
+from dataclasses import dataclass, field
+from typing import Literal
 
 from ccrig_data.config import Device, option
 from ccrig_data.errors import CcrigError, check_range
 
 Method = Literal["ccrig", "rig", "oracle"]
-CONV_CHANNELS = (16, 32, 64)  # the authors' encoder (docs/original-settings.md); models/blocks.py
+CONV_CHANNELS = (16, 32, 64)  # the authors' encoder (docs/original-settings.md)
 ENCODER_HIDDEN = (500, 300, 150)
 
 
@@ -138,14 +138,6 @@ class OfflineRLConfig:
             raise CcrigError("--eval-every needs --eval-env (pusher or nav2d)")
         if self.vae is None:  # the method name, and the VAE that ccrig / rig need
             check_method(self.method, None)
-
-    @classmethod
-    def from_dict(cls, raw: dict[str, Any]) -> OfflineRLConfig:
-        names = {f.name for f in fields(cls)}
-        raw = {k: v for k, v in raw.items() if k in names}
-        raw["td3"] = TD3Config(**raw.get("td3", {}))
-        raw["relabel"] = RelabelConfig(**raw.get("relabel", {}))
-        return cls(**raw)
 
 
 @dataclass

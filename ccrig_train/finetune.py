@@ -28,7 +28,7 @@ import numpy as np
 import torch
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import prepare_run_dir, read_json, save_config
+from ccrig_data.io import load_config, prepare_run_dir, save_config
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
 
 if TYPE_CHECKING:
@@ -130,7 +130,7 @@ def finetune(
     run = Path(config.run)
     if not (run / "config.json").is_file() or not (run / "agent.json").is_file():
         raise CcrigError(f"{run} is not an offline-rl run (no config.json / agent.json)")
-    offline = OfflineRLConfig.from_dict(read_json(run / "config.json"))
+    offline = load_config(OfflineRLConfig, run / "config.json")
     root = resolve_root(config.dataset)
     with writer_lock(root):  # one writer: a concurrent collect or finetune is refused
         return _finetune(config, offline, Dataset.open(root), resume, overwrite, progress)
