@@ -1,10 +1,15 @@
-"""Config dataclass fields that carry their own CLI help (cli/options.py makes the options)."""
+"""Config fields that carry their own CLI help (cli/options.py makes the options), and the
+collection's config (light: merge and the CLI read it without importing the collector)."""
 
 from __future__ import annotations
 
 import dataclasses
+from dataclasses import dataclass
 from typing import Any, Literal
 
+from ccrig_data.errors import CcrigError, check_range
+
+COLLECT_CONFIG = "meta/ccrig_collect.json"
 Device = Literal["auto", "cpu", "cuda"]
 
 
@@ -16,3 +21,60 @@ def option(default: Any = dataclasses.MISSING, help: str = "", **metadata: Any) 
     if isinstance(default, list):
         return dataclasses.field(default_factory=lambda: list(default), metadata=meta)
     return dataclasses.field(default=default, metadata=meta)
+
+
+@dataclass
+class CollectConfig:
+    """What `ccrig collect` writes; saved in the dataset as meta/ccrig_collect.json."""
+
+    env: str = option(
+        "pusher", "pusher, nav2d, or your goal env as a gymnasium id (my_pkg.module:MyEnv-v0)"
+    )
+    episodes: int = option(100, "total episodes of the collection (all shards together)")
+    horizon: int | None = option(
+        None, "steps per episode (default: the env's, pusher 100, nav2d 20)"
+    )
+    out: str = option("datasets/pusher", "dataset directory to write", required=True)
+    seed: int = option(0, "seed of the collection (episode i is seeded from (seed, i))")
+    workers: int = option(
+        0, "worker processes (0: one per CPU core); 2+ write a part each, merged at the end"
+    )
+    image_size: int = option(48, "rendered image size in pixels (square)")
+    ou_theta: float = option(0.15, "Ornstein-Uhlenbeck noise: mean reversion (authors: 0.15)")
+    ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
+    flush_episodes: int = option(50, "commit the dataset every N episodes")
+    flush_seconds: float = option(30.0, "... or every N seconds, whichever comes first")
+    shard: str | None = option(
+        None, "I/N: write only shard I (0-based) of N, a contiguous block of the episodes"
+    )
+
+    def validate(self) -> None:
+        check_range("--episodes", self.episodes, 1, 10_000_000)
+        self.episode_range()
+        check_range("--image-size", self.image_size, 8, 1024)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
+        check_range("flush_episodes", self.flush_episodes, 1, 1_000_000)
+        if self.horizon is not None:  # 2: one transition
+            check_range("--horizon", self.horizon, 2, 100_000)
+        if self.workers < 0:
+            raise CcrigError(f"--workers must be >= 0 (0 = one per core), got {self.workers}")
+
+    def identity(self) -> dict:
+        """The settings that must match for --resume to continue the same collection (a shard's
+        block depends on --episodes too; a whole collection may grow)."""
+        keys = ("env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma", "shard")
+        keys += ("episodes",) if self.shard else ()
+        return {k: getattr(self, k) for k in keys}
+
+    def episode_range(self) -> range:
+        """The global episode indices this dataset holds: shard I of N is the I-th of N contiguous
+        blocks (sizes differ by at most one), so shards merged in order are the collection."""
+        if self.shard is None:
+            return range(self.episodes)
+        i, sep, n = self.shard.partition("/")
+        if not (sep and i.isdigit() and n.isdigit() and int(i) < int(n)):
+            raise CcrigError(f"--shard must be I/N with 0 <= I < N (e.g. 0/4), got {self.shard!r}")
+        i, n = int(i), int(n)
+        if n > self.episodes:
+            raise CcrigError(f"--shard {self.shard}: more shards than the {self.episodes} episodes")
+        return range(i * self.episodes // n, (i + 1) * self.episodes // n)

@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ccrig_data.collect import COLLECT_CONFIG, CollectConfig
+from ccrig_data.config import COLLECT_CONFIG, CollectConfig
 from ccrig_data.dataset import (
     EPISODE_RECORDS,
     Dataset,
