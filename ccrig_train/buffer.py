@@ -1,25 +1,22 @@
 """The relabelling replay buffer shared by `offline-rl` and `finetune`.
 
 It stores whole episodes of per-frame observations (latents or states) and actions; a transition
-is a frame t with a successor t+1 *in the same episode* (an episode of T frames gives T-1), so no
-transition ever crosses an episode boundary. Goals and rewards are made at sample time, for each
-batch, vectorised (one numpy call per column, no per-sample Python):
+is a frame t with a successor t+1 *in the same episode* (T frames give T-1), so none crosses an
+episode boundary. Goals and rewards are made per batch at sample time, one numpy call per column:
 
 - rollout goal: the goal the episode's policy pursued (online episodes; `add_episode(goal=...)`);
 - prior goal: `gaussian` draws z_g ~ N(0, I) for the z_t part and keeps the transition's *own*
-  z_c (the last `context_dim` entries; `rig` has none, so the whole latent is drawn), `states`
-  draws a stored observation uniformly (oracle: the state space has no N(0, I) prior, and
-  dataset states are reachable by construction - works for any dataset, no env needed);
+  z_c (the last `context_dim` entries; `rig` has none); `states` draws a stored observation
+  uniformly (oracle: the state space has no N(0, I) prior, and dataset states are reachable);
 - future goal: a later observation t' in (t, episode end] of the same episode (hindsight).
 
 Fractions default to the authors' 0.2 / 0.5 / 0.3 (rollout / prior / future). A transition whose
 episode has no rollout goal (all random data) gets a prior goal instead: in the original the
-rollout goal *is* a prior sample (exploration goals are z_g ~ N(0, I) with the episode's z_c), so
-this keeps the authors' prior : hindsight balance of 0.7 : 0.3 for random data.
+rollout goal *is* a prior sample (z_g ~ N(0, I) with the episode's z_c), so random data keeps the
+authors' prior : hindsight balance of 0.7 : 0.3.
 
-Reward r = -||obs' - goal|| (zbar for the latent methods, the state for oracle); there are no
-terminals. The numpy generator (`self.rng`) is the only randomness and is checkpointed with the
-agent, so a resumed run samples the same batches as an uninterrupted one.
+Reward r = -||obs' - goal||; there are no terminals. `self.rng` is the only randomness and is
+checkpointed with the agent, so a resumed run samples the same batches as an uninterrupted one.
 """
 
 from __future__ import annotations
@@ -80,7 +77,6 @@ class ReplayBuffer:
         self._online = np.zeros(0, bool)
         self._rows: tuple[np.ndarray, np.ndarray] | None = None  # (offline, online) transitions
 
-    # --- filling ---------------------------------------------------------------------------
     def add_episode(
         self,
         obs: np.ndarray,
@@ -88,11 +84,8 @@ class ReplayBuffer:
         goal: np.ndarray | None = None,
         online: bool = False,
     ) -> None:
-        """Append one episode of T frames (obs (T, D), action (T, A)); `goal` is its rollout goal.
-
-        `online` marks on-policy episodes for `sample(online_fraction=...)`. When `capacity`
-        frames are exceeded the oldest whole episodes are dropped.
-        """
+        """Append one episode (obs (T, D), action (T, A)) with its rollout goal; `online` marks it
+        for `sample(online_fraction=...)`. Beyond `capacity` frames the oldest episodes go."""
         obs = np.asarray(obs, np.float32)
         action = np.asarray(action, np.float32)
         if obs.shape[1:] != (self.obs_dim,) or action.shape != (len(obs), self.action_dim):
@@ -135,7 +128,6 @@ class ReplayBuffer:
         self._end[: self._size - cut] -= cut
         self._size -= cut
 
-    # --- sampling --------------------------------------------------------------------------
     @property
     def num_frames(self) -> int:
         return self._size
@@ -202,11 +194,8 @@ class ReplayBuffer:
         }
 
     def sample(self, batch_size: int, online_fraction: float | None = None) -> Batch:
-        """A relabelled batch on the device, moved in one host-to-device copy.
-
-        `online_fraction` (finetune): that share of the batch comes from online episodes while
-        there are any; None samples all transitions uniformly.
-        """
+        """A relabelled batch on the device, moved in one host-to-device copy. `online_fraction`
+        (finetune): that share comes from online episodes while there are any; None: uniform."""
         a = self.sample_arrays(batch_size, online_fraction)
         d, k = self.obs_dim, self.action_dim
         packed = np.concatenate(

@@ -1,28 +1,28 @@
 """`ccrig finetune`: online finetuning of an offline-rl policy; every rollout joins the dataset.
 
-The loop is the authors' online schedule at episode granularity: explore one episode, append it
-(to the LeRobot dataset *and* the replay buffer), take `updates_per_episode` TD3 steps, and
-evaluate every `eval_every` episodes. It reuses the offline stage's pieces unchanged: the same
-`ReplayBuffer` (built from the dataset by `offline.build_buffer`, then grown online) and the
-same `TD3` (loaded from the offline run with its critics, targets and optimizers).
+The authors' online schedule at episode granularity: explore one episode, append it to the
+LeRobot dataset *and* the replay buffer, take `updates_per_episode` TD3 steps, evaluate every
+`eval_every` episodes. The buffer is `offline.build_buffer`'s, grown online; the `TD3` is the
+offline run's, with its critics, targets and optimizers.
 
-Exploration: each episode resets the env (new context), encodes s0, imagines a goal — ccrig:
-z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state —
+Exploration: each episode resets the env (new context), encodes s0, imagines a goal (ccrig:
+z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state)
 and acts with Gaussian noise plus epsilon-random actions. The episode is written with task
-`policy rollout` and a record in `meta/ccrig_episodes.jsonl` holding the goal it pursued (and the
-latents its buffer used, so a resume rebuilds exactly that buffer), which
-the buffer uses as its rollout goal, now and when the dataset is loaded again.
+`policy rollout` and a record in `meta/ccrig_episodes.jsonl`: the goal it pursued (the buffer's
+rollout goal, now and whenever the dataset is loaded again) and the latents its buffer used, so
+a resume rebuilds exactly that buffer.
 
-Crash safety: the dataset is committed, then the agent checkpointed, every `save_every`
-episodes. Progress is counted from the dataset's records (those tagged with this run), so a
-resume after kill -9 never duplicates an episode; the agent restarts from its last checkpoint.
+Crash safety: every `save_every` episodes the dataset is committed, then the agent checkpointed.
+Progress is counted from the dataset's records tagged with this run, so a resume after kill -9
+never duplicates an episode; the agent restarts from its last checkpoint.
 """
 
 from __future__ import annotations
 
 import math
+from contextlib import ExitStack, closing
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 import torch
@@ -31,15 +31,14 @@ from ccrig_data.errors import CcrigError
 from ccrig_data.io import load_config, prepare_run_dir, save_config
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
 
-if TYPE_CHECKING:
-    from ccrig_data.dataset import Dataset
-
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
 DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # docs/original-settings.md (TD3)
 RESUMABLE = frozenset(
     {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
 )
+# lerobot's own columns, which no env produces
+_INDEX_FEATURES = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
 
 def _check_features(env: Any, info: dict) -> None:
@@ -50,29 +49,12 @@ def _check_features(env: Any, info: dict) -> None:
     if CONTEXT_FRAME_KEY not in info["features"]:  # optional: datasets from before it, yours
         del mine[CONTEXT_FRAME_KEY]
     theirs = {k: list(info["features"][k]["shape"]) for k in info["features"] if k in mine}
-    missing = sorted(
-        set(info["features"])
-        - set(mine)
-        - {"timestamp", "frame_index", "episode_index", "index", "task_index"}
-    )
+    missing = sorted(set(info["features"]) - set(mine) - _INDEX_FEATURES)
     if mine != theirs or missing:
         raise CcrigError(
             f"the env's frames {mine} do not match the dataset's features "
             f"(missing {missing}, dataset {theirs}); finetune in the env the data came from"
         )
-
-
-def _imagined_goal(
-    method: str, s0_obs: np.ndarray, context_dim: int, env: Any, rng: np.random.Generator
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """(goal in the method's space, goal state or None) for one exploration episode."""
-    if method == "oracle":
-        state = env.sample_goal().astype(np.float32)
-        return state, state
-    goal = rng.standard_normal(len(s0_obs)).astype(np.float32)
-    if context_dim:
-        goal[-context_dim:] = s0_obs[-context_dim:]  # the episode's own z_c
-    return goal, None
 
 
 def explore_episode(
@@ -93,9 +75,13 @@ def explore_episode(
     reset_obs = info.get("reset_observation")  # the episode's s0, stored as its context frame
     policy.observer.reset((obs if reset_obs is None else reset_obs)["image"])
     latent = policy.observer.observe(obs["image"], obs["state"])
-    goal, goal_state = _imagined_goal(method, latent, context_dim, env, rng)
-    if goal_state is not None:
+    if method == "oracle":
+        goal = goal_state = env.sample_goal().astype(np.float32)
         env.set_goal(goal_state)
+    else:
+        goal, goal_state = rng.standard_normal(len(latent)).astype(np.float32), None
+        if context_dim:
+            goal[-context_dim:] = latent[-context_dim:]  # the episode's own z_c
     low, high = env.action_space.low, env.action_space.high
     observations, actions, latents = [obs], [], [latent]
     for _ in range(env.horizon):
@@ -123,29 +109,9 @@ def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from ccrig_data.dataset import Dataset, resolve_root
-    from ccrig_data.io import writer_lock
-
-    config.validate()
-    run = Path(config.run)
-    if not (run / "config.json").is_file() or not (run / "agent.json").is_file():
-        raise CcrigError(f"{run} is not an offline-rl run (no config.json / agent.json)")
-    offline = load_config(OfflineRLConfig, run / "config.json")
-    root = resolve_root(config.dataset)
-    with writer_lock(root):  # one writer: a concurrent collect or finetune is refused
-        return _finetune(config, offline, Dataset.open(root), resume, overwrite, progress)
-
-
-def _finetune(
-    config: FinetuneConfig,
-    offline: OfflineRLConfig,
-    ds: Dataset,
-    resume: bool,
-    overwrite: bool,
-    progress: bool,
-) -> Path:
-    from ccrig_data.dataset import POLICY_TASK, DatasetAppender
+    from ccrig_data.dataset import POLICY_TASK, Dataset, DatasetAppender, resolve_root
     from ccrig_data.envs import make_env
+    from ccrig_data.io import writer_lock
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
     from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, plot_curves
@@ -154,48 +120,50 @@ def _finetune(
     from ccrig_train.offline import build_buffer
     from ccrig_train.td3 import TD3
 
-    env = make_env(config.env, image_size=ds.image_size)
-    try:
+    config.validate()
+    run = Path(config.run)
+    if not (run / "config.json").is_file() or not (run / "agent.json").is_file():
+        raise CcrigError(f"{run} is not an offline-rl run (no config.json / agent.json)")
+    offline = load_config(OfflineRLConfig, run / "config.json")
+    root = resolve_root(config.dataset)
+    method = offline.method
+    with ExitStack() as stack:
+        # one writer: a concurrent collect or finetune is refused
+        stack.enter_context(writer_lock(root))
+        ds = Dataset.open(root)
+        env = stack.enter_context(closing(make_env(config.env, image_size=ds.image_size)))
         _check_features(env, ds.info)
         device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
-        inputs = (ds.root, Path(config.run), *([Path(offline.vae)] if offline.vae else []))
+        vae_dir = Path(offline.vae) if offline.vae else None
+        inputs = (ds.root, Path(config.run), *([vae_dir] if vae_dir else []))
         out = prepare_run_dir(
             config.out, config, resume, overwrite, RESUMABLE, "finetune-run", inputs
         )
         seed_everything(config.seed)
         encoder = load_encoder(offline.vae, str(device)) if offline.vae is not None else None
-        vae_dir = Path(offline.vae) if offline.vae else None
-        latents = dataset_latents(ds, offline.method, encoder, vae_dir, progress=progress)
+        latents = dataset_latents(ds, method, encoder, vae_dir, progress=progress)
         episodes = np.unique(latents.episode_index)
-        buffer = build_buffer(
-            latents, episodes, offline.method, offline.relabel, config.seed, device
-        )
+        buffer = build_buffer(latents, episodes, method, offline.relabel, config.seed, device)
         run_id = str(out.resolve())
         done = sum(r.get("finetune_run") == run_id for r in ds.records.values())
-        has_checkpoint = resume and (out / "agent.json").is_file()
-        agent, state = TD3.load(
-            out if has_checkpoint else Path(config.run),
-            device,
-            rng=buffer.rng if has_checkpoint else None,
-        )
-        env_steps = int(state.get("env_steps", 0)) if has_checkpoint else 0
+        if resume and (out / "agent.json").is_file():
+            agent, state = TD3.load(out, device, rng=buffer.rng)
+            env_steps = int(state.get("env_steps", 0))
+        else:
+            agent, _ = TD3.load(Path(config.run), device)
+            env_steps = 0
         save_config(config, out)
-        observer = Observer(offline.method, encoder)
+        observer = Observer(method, encoder)
         policy = GoalReachingPolicy(agent, observer, offline.vae, ds.image_size)
         policy.save_spec(out)
         epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
-        updates = config.updates_per_episode
-        updates = env.horizon if updates is None else updates
+        updates = env.horizon if config.updates_per_episode is None else config.updates_per_episode
         online_fraction = 1.0 - config.offline_fraction
+        eval_seed = config.seed + 10_000
         periodic = PeriodicEval(
-            policy,
-            config.env,
-            config.eval_episodes,
-            config.seed + 10_000,
-            out / CURVE_CSV,
-            env_steps,
+            policy, config.env, config.eval_episodes, eval_seed, out / CURVE_CSV, env_steps
         )
 
         def evaluate(_: int) -> dict[str, float]:
@@ -207,16 +175,10 @@ def _finetune(
             nonlocal done, env_steps
             seeds = np.random.SeedSequence([config.seed, 7, done])
             ep = explore_episode(
-                policy,
-                env,
-                offline.method,
-                latents.context_dim,
-                config.exploration_sigma,
-                epsilon,
-                seeds,
+                policy, env, method, latents.context_dim, config.exploration_sigma, epsilon, seeds
             )
             record = {
-                "method": offline.method,
+                "method": method,
                 "encoder": encoder.fingerprint if encoder else None,
                 "goal_latent": ep["goal"].tolist(),
                 "goal_state": None if ep["goal_state"] is None else ep["goal_state"].tolist(),
@@ -247,7 +209,7 @@ def _finetune(
             done,
             Cadence(1, config.save_every, config.eval_every, eval_at_start=True, eval_at_end=True),
             unit="episode",
-            desc=f"finetune {offline.method}",
+            desc=f"finetune {method}",
             progress=progress,
             x_axis=lambda: env_steps,
         )
@@ -256,5 +218,3 @@ def _finetune(
         with DatasetAppender(ds.root, flush_episodes=math.inf, flush_seconds=math.inf) as appender:
             loop.fit(episode, save, evaluate)
         return out
-    finally:
-        env.close()

@@ -59,15 +59,13 @@ def check_method(method: str, encoder: Any | None) -> None:
     if method == "oracle":
         if encoder is not None:
             raise CcrigError("--method oracle uses the true state; drop --vae")
-        return
-    if encoder is None:
+    elif encoder is None:
         kind = "CC-VAE" if method == "ccrig" else "VAE"
         raise CcrigError(f"--method {method} needs a trained {kind} run: pass --vae RUN_DIR")
-    if encoder.kind != _ENCODER_KIND[method]:
-        want = _ENCODER_KIND[method]
+    elif encoder.kind != _ENCODER_KIND[method]:
         raise CcrigError(
-            f"--method {method} needs a {want} run but --vae is a {encoder.kind} run; "
-            f"use --method {'ccrig' if encoder.kind == 'ccvae' else 'rig'} or another --vae"
+            f"--method {method} needs a {_ENCODER_KIND[method]} run but --vae is a {encoder.kind} "
+            f"run; use --method {'ccrig' if encoder.kind == 'ccvae' else 'rig'} or another --vae"
         )
 
 
@@ -86,14 +84,6 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     return low.astype(np.float32), high.astype(np.float32)
 
 
-def _cache_path(encoder: Any, ds: Dataset, vae_dir: Path | None, cache_dir: Path | None) -> Path:
-    """cache_dir, else $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents."""
-    if cache_dir is None:
-        in_run = vae_dir is not None and not os.environ.get("CCRIG_CACHE")
-        cache_dir = Path(vae_dir) / "latents" if in_run else default_cache_dir("latents")
-    return Path(cache_dir) / f"{encoder.fingerprint}-{ds.fingerprint}.npy"
-
-
 def encode_frames(
     encoder: Any,
     dataset: Dataset | str | Path,
@@ -107,7 +97,10 @@ def encode_frames(
     from ccrig_data.frames import load_frames, read_rows
 
     ds = Dataset.open(dataset)
-    path = _cache_path(encoder, ds, vae_dir, cache_dir)
+    if cache_dir is None:  # $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents
+        in_run = vae_dir is not None and not os.environ.get("CCRIG_CACHE")
+        cache_dir = Path(vae_dir) / "latents" if in_run else default_cache_dir("latents")
+    path = Path(cache_dir) / f"{encoder.fingerprint}-{ds.fingerprint}.npy"
     if path.is_file():
         return np.load(path)
     frames = load_frames(ds, image_size=encoder.image_size, progress=progress)
@@ -130,11 +123,8 @@ def encode_frames(
 def _rollout_goals(
     records: dict[int, dict], method: str, dim: int, fingerprint: str | None
 ) -> dict:
-    """Goals of on-policy episodes (meta/ccrig_episodes.jsonl) that live in this method's space.
-
-    A latent goal is only meaningful for the encoder that produced it, so a record must name
-    that encoder (`encoder`, its fingerprint); oracle runs use `goal_state`.
-    """
+    """Goals of on-policy episodes (meta/ccrig_episodes.jsonl) in this method's space: a latent
+    goal only means something to the encoder whose fingerprint its record names."""
     goals = {}
     for episode, record in records.items():
         if method == "oracle" or record.get("encoder") == fingerprint:
@@ -180,43 +170,38 @@ def dataset_latents(
     order = np.lexsort((frame, episode))
     if CONTEXT_FRAME_KEY in cols:  # s0 only (already encoded into z_c): no transition leaves it
         order = order[~cols[CONTEXT_FRAME_KEY].reshape(-1)[order].astype(bool)]
-    action = cols[ACTION_KEY].astype(np.float32).reshape(len(episode), -1)
-    obs, episode = np.ascontiguousarray(obs[order]), episode[order]
-    if fingerprint is not None:
-        _use_recorded_latents(obs, episode, ds.records, fingerprint)
-    return DatasetLatents(
-        obs=obs,
-        action=np.ascontiguousarray(action[order]),
-        episode_index=episode,
+    latents = DatasetLatents(
+        obs=np.ascontiguousarray(obs[order]),
+        action=cols[ACTION_KEY].astype(np.float32).reshape(len(episode), -1)[order],
+        episode_index=episode[order],
         frame_index=frame[order],
         context_dim=context_dim,
         rollout_goals=_rollout_goals(ds.records, method, obs.shape[1], fingerprint),
         online=set(ds.records),
     )
+    if fingerprint is not None:
+        _use_recorded_latents(latents, ds.records, fingerprint)
+    return latents
 
 
 def _use_recorded_latents(
-    obs: np.ndarray, episode: np.ndarray, records: dict[int, dict], fingerprint: str
+    latents: DatasetLatents, records: dict[int, dict], fingerprint: str
 ) -> None:
     """On-policy episodes keep the latents their rollout computed (recorded beside the episode
     by finetune, for the same encoder), not a re-encoding of their stored frames: one frame at a
     time and in bulk batches, the encoder differs in the last float bits, and a resumed finetune
     must see exactly the buffer an uninterrupted one had."""
-    starts, lengths = episode_spans(episode)
-    for start, length in zip(starts, lengths, strict=True):
-        record = records.get(int(episode[start]), {})
-        latents = record.get("latents")
-        if record.get("encoder") == fingerprint and latents is not None:
-            recorded = np.asarray(latents, np.float32)
-            if recorded.shape == (length, obs.shape[1]):
-                obs[start : start + length] = recorded
+    for episode, rows in latents.episodes():
+        record = records.get(episode, {})
+        if record.get("encoder") == fingerprint and record.get("latents") is not None:
+            recorded = np.asarray(record["latents"], np.float32)
+            if recorded.shape == latents.obs[rows].shape:
+                latents.obs[rows] = recorded
 
 
 class Observer:
-    """Env observations, goal states and goal images -> the method's space (one episode at a time).
-
-    For `ccrig` the episode's context image s0 must be set with `reset(s0)` before `observe`.
-    """
+    """Env observations, goal states and goal images -> the method's space, one episode at a time
+    (`ccrig`: after `reset(s0)` with the episode's context image)."""
 
     def __init__(self, method: str, encoder: Any | None = None) -> None:
         check_method(method, encoder)

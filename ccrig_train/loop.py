@@ -6,15 +6,15 @@ around them, in one order for every stage (LeRobot's `train()` around `update_po
 1. `step(i)` does one unit of work (a VAE update, a TD3 update, one finetune episode) and
    returns its scalars (tensors stay on the device; they are summed there);
 2. every `log_every` steps (and at the last) the means go to TensorBoard as `train/*`, with
-   `train/<unit>s_per_s` (throughput) and the progress bar's postfix; a non-finite mean stops
-   the run with a one-line error, before anything is saved, so the last checkpoint stays good;
-3. every `eval_every` steps (and at the last; `eval_at_start` also at the start) `evaluate(i)`
-   returns scalars logged as `eval/*`;
+   `train/<unit>s_per_s` and the progress bar's postfix; a non-finite mean stops the run with a
+   one-line error before anything is saved, so the last checkpoint stays good;
+3. every `eval_every` steps (and as `eval_at_start` / `eval_at_end` ask) `evaluate(i)` returns
+   scalars logged as `eval/*`;
 4. every `save_every` steps (and at the last) `save(i)` checkpoints. Evaluation comes first, so
    a kill between the two re-evaluates after resume instead of leaving a hole in the curve.
 
-Ctrl-C saves the last completed step before it propagates, so no finished work is lost.
-TensorBoard's `purge_step` drops only the events after the checkpoint a resume starts from.
+Ctrl-C saves the last completed step before it propagates; on resume TensorBoard's `purge_step`
+drops only the events after the checkpoint.
 """
 
 from __future__ import annotations
@@ -52,7 +52,7 @@ class TrainingLoop:
     def __init__(
         self,
         out: Path,
-        config: Any,
+        config: Any,  # a dataclass, shown in TensorBoard
         total: int,
         start: int,
         cadence: Cadence,
@@ -68,19 +68,16 @@ class TrainingLoop:
         from torch.utils.tensorboard import SummaryWriter
 
         self.total, self.start, self.cadence, self.unit = total, start, cadence, unit
-        self.step, self._x, self.writes = start, x_axis, writes
+        self.step, self.writes = start, writes
+        self.x = x_axis or (lambda: self.step)
         self.quiet, self.desc = not (progress and writes), desc  # quiet: no progress bar
         self.tb = None
         if writes:
             purge = self.x() + 1 if start else None
             self.tb = SummaryWriter(str(Path(out) / "tb"), purge_step=purge)
         if writes and not start:
-            raw = dataclasses.asdict(config) if dataclasses.is_dataclass(config) else config
-            text = json.dumps(raw, indent=2, default=str)
+            text = json.dumps(dataclasses.asdict(config), indent=2, default=str)
             self.tb.add_text("config", f"```\n{text}\n```", 0)
-
-    def x(self) -> int:
-        return self._x() if self._x is not None else self.step
 
     def log(self, prefix: str, scalars: Mapping[str, float]) -> None:
         if self.tb is None:

@@ -11,6 +11,7 @@ evaluation consumes neither.
 from __future__ import annotations
 
 import dataclasses
+from contextlib import closing
 from pathlib import Path
 
 import numpy as np
@@ -19,7 +20,7 @@ import torch
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import ReplayBuffer
-from ccrig_train.configs import OfflineRLConfig, RelabelConfig, TD3Config  # noqa: F401  (API)
+from ccrig_train.configs import OfflineRLConfig, RelabelConfig
 from ccrig_train.latents import DatasetLatents, check_method
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.td3 import TD3
@@ -52,9 +53,8 @@ def build_buffer(
     for episode, rows in latents.episodes():
         if episode in keep:
             goal = latents.rollout_goals.get(episode)
-            buffer.add_episode(
-                latents.obs[rows], latents.action[rows], goal, online=episode in latents.online
-            )
+            online = episode in latents.online
+            buffer.add_episode(latents.obs[rows], latents.action[rows], goal, online=online)
     if buffer.num_transitions == 0:
         raise CcrigError("the dataset has no transitions (every episode has a single frame)")
     return buffer
@@ -64,16 +64,14 @@ def _env_action_bounds(env_name: str, action_dim: int) -> tuple[np.ndarray, np.n
     """The eval env's action box, after checking that it fits the dataset's actions."""
     from ccrig_data.envs import make_env
 
-    env = make_env(env_name)
-    try:
-        if env.action_space.shape != (action_dim,):
-            raise CcrigError(
-                f"the dataset's actions are {action_dim}-D but {env_name} takes "
-                f"{env.action_space.shape[0]}-D actions; --eval-env must be the data's env"
-            )
-        return env.action_space.low.astype(np.float32), env.action_space.high.astype(np.float32)
-    finally:
-        env.close()
+    with closing(make_env(env_name)) as env:
+        space = env.action_space
+    if space.shape != (action_dim,):
+        raise CcrigError(
+            f"the dataset's actions are {action_dim}-D but {env_name} takes "
+            f"{space.shape[0]}-D actions; --eval-env must be the data's env"
+        )
+    return space.low.astype(np.float32), space.high.astype(np.float32)
 
 
 def train_offline(
@@ -96,19 +94,14 @@ def train_offline(
         torch.set_num_threads(config.threads)
     encoder = load_encoder(config.vae, str(device)) if config.vae is not None else None
     check_method(config.method, encoder)
-    inputs = (ds.root, *([Path(config.vae)] if config.vae else []))
+    vae_dir = Path(config.vae) if config.vae else None
+    inputs = (ds.root, *([vae_dir] if vae_dir else []))
     out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
     seed_everything(config.seed)
 
-    latents = dataset_latents(
-        ds,
-        config.method,
-        encoder,
-        Path(config.vae) if config.vae else None,
-        Path(config.cache_dir) if config.cache_dir else None,
-        progress,
-    )
-    action_dim = latents.action.shape[1]
+    cache_dir = Path(config.cache_dir) if config.cache_dir else None
+    latents = dataset_latents(ds, config.method, encoder, vae_dir, cache_dir, progress)
+    obs_dim, action_dim = latents.obs.shape[1], latents.action.shape[1]
     if config.eval_env is not None:  # the env's box, else the dataset's stats
         low, high = _env_action_bounds(config.eval_env, action_dim)
     else:
@@ -123,15 +116,7 @@ def train_offline(
         agent, state = TD3.load(out, device, rng=buffer.rng)
         start = state["step"]
     else:
-        agent = TD3(
-            latents.obs.shape[1],
-            latents.obs.shape[1],
-            low,
-            high,
-            config.td3,
-            device,
-            seed=config.seed,
-        )
+        agent = TD3(obs_dim, obs_dim, low, high, config.td3, device, seed=config.seed)
         start = 0
     save_config(config, out)
     write_json(
@@ -142,22 +127,14 @@ def train_offline(
             "heldout_episodes": heldout_eps.tolist(),
         },
     )
-    observer = Observer(config.method, encoder)
-    policy = GoalReachingPolicy(agent, observer, config.vae, ds.image_size)
+    policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae, ds.image_size)
     policy.save_spec(out)
     evaluate = PeriodicEval(
         policy, config.eval_env, config.eval_episodes, config.seed, out / "eval.csv", start
     )
-    loop = TrainingLoop(
-        out,
-        config,
-        config.steps,
-        start,
-        Cadence(config.log_every, config.save_every, config.eval_every),
-        unit="update",
-        desc=f"offline-rl {config.method}",
-        progress=progress,
-    )
+    cadence = Cadence(config.log_every, config.save_every, config.eval_every)
+    desc = f"offline-rl {config.method}"
+    loop = TrainingLoop(out, config, config.steps, start, cadence, "update", desc, progress)
     loop.fit(
         step=lambda _: agent.update(buffer.sample(config.td3.batch_size)),
         save=lambda step: agent.save(out, step, rng=buffer.rng),

@@ -1,15 +1,14 @@
 """Goal-conditioned TD3 (Fujimoto et al. 2018), the one agent used by `offline-rl` and `finetune`.
 
-The update is written out in full in `TD3.update`, CleanRL style, so it reads top to bottom. It
-is the same algorithm as CleanRL's `td3_continuous_action.py`; three things make it faster
-without changing the maths (bench/td3.py measures them against a plain CleanRL update):
+`TD3.update` is CleanRL's `td3_continuous_action.py` written out top to bottom; three things make
+it faster without changing the maths (bench/td3.py measures them against a plain CleanRL update):
 
-- the twin critics are one stacked network (weights `(2, in, out)`, batched matmuls), so both
-  critics cost one call per layer and one optimizer parameter per layer;
+- the twin critics are one stacked network (weights `(2, in, out)`, batched matmuls): one call
+  and one optimizer parameter per layer for both;
 - Adam runs fused (CPU and CUDA) and the target networks move with one foreach lerp;
-- the actor loss backpropagates through critic 1 with the critic's weights frozen, so no weight
-  gradients are computed there that would only be thrown away; `update` returns detached
-  tensors, never `.item()`, so the caller decides when to pay for a device sync.
+- the actor loss backpropagates through critic 1 with its weights frozen, so no weight gradients
+  are computed only to be thrown away; `update` returns detached tensors, never `.item()`, so
+  the caller decides when to pay for a device sync.
 
 Inputs are `concat(observation latent, goal latent)`; the critics see that plus the action.
 There are no terminal states (goal reaching is truncated at the horizon), so no done mask.
@@ -58,10 +57,8 @@ class Actor(nn.Module):
 
 
 class EnsembleCritic(nn.Module):
-    """`n` independent Q MLPs stored as stacked weights: each layer is one batched matmul.
-
-    Initialised like `nn.Linear` (uniform +-1/sqrt(fan_in)), each member independently.
-    """
+    """`n` independent Q MLPs as stacked weights (each layer one batched matmul), every member
+    initialised like `nn.Linear` (uniform +-1/sqrt(fan_in))."""
 
     def __init__(self, in_dim: int, hidden: list[int], n: int = 2) -> None:
         super().__init__()
@@ -99,11 +96,8 @@ def _adam(params: Any, lr: float) -> torch.optim.Adam:
 
 
 class TD3:
-    """Actor, twin critics, their targets and optimizers, and the update rule.
-
-    Build it fresh (`TD3(...)`) for `offline-rl`, or from a run directory (`TD3.load`) to
-    evaluate or finetune; `save` writes the checkpoint that `load` reads.
-    """
+    """Actor, twin critics, their targets and optimizers, and the update rule: fresh for
+    `offline-rl`, or `TD3.load`ed from the checkpoint `save` wrote to evaluate or finetune."""
 
     def __init__(
         self,
@@ -139,7 +133,6 @@ class TD3:
         self._online = [*self.actor.parameters(), *self.critic.parameters()]
         self._targets = [*self.actor_target.parameters(), *self.critic_target.parameters()]
 
-    # --- the update --------------------------------------------------------------------------
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One TD3 gradient step; returns detached scalar tensors (no device sync here)."""
         cfg = self.config
@@ -174,7 +167,6 @@ class TD3:
             metrics["actor_loss"] = actor_loss.detach()
         return metrics
 
-    # --- acting and evaluating ---------------------------------------------------------------
     @torch.no_grad()
     def act(self, obs: torch.Tensor | np.ndarray, goal: torch.Tensor | np.ndarray) -> np.ndarray:
         """Deterministic actions for (N, obs_dim) observations and (N, goal_dim) goals."""
@@ -186,7 +178,6 @@ class TD3:
         """Both critics' Q(obs, action, goal), shape (2, N)."""
         return self.critic(torch.cat([obs, goal], dim=1), action)
 
-    # --- persistence -------------------------------------------------------------------------
     def modules(self) -> dict[str, nn.Module]:
         names = ("actor", "critic", "actor_target", "critic_target")
         return {name: getattr(self, name) for name in names}
@@ -213,11 +204,8 @@ class TD3:
     ) -> Path:
         """Checkpoint networks, targets, optimizers, update count and RNG states at `step`."""
         write_json(Path(run_dir) / AGENT_FILE, self.spec())
-        state = {
-            "num_updates": self.num_updates,
-            "td3_rng": self.generator.get_state().tolist(),
-            **(extra or {}),
-        }
+        rng_state = self.generator.get_state().tolist()
+        state = {"num_updates": self.num_updates, "td3_rng": rng_state, **(extra or {})}
         return save_checkpoint(
             run_dir, step, self.modules(), self.optimizers(), extra=state, rng=rng
         )
@@ -229,31 +217,19 @@ class TD3:
         device: torch.device | str = "cpu",
         step: int | None = None,
         rng: np.random.Generator | None = None,
-        config: TD3Config | None = None,
     ) -> tuple[TD3, dict[str, Any]]:
-        """Rebuild the agent from a run directory's checkpoint (`step`, default the newest).
-
-        Returns the agent and the checkpoint's `{"step", **extra}`; `rng` (a buffer's
-        generator) is restored too when given. `config` overrides the saved hyperparameters
-        that do not change the networks' shapes (e.g. a finetune learning rate); optimizer
-        states are restored, then the new learning rates applied.
-        """
+        """Rebuild the agent from a run directory's checkpoint (`step`, default the newest); returns
+        it and the checkpoint's `{"step", **extra}`, restoring `rng` (a buffer's generator) too."""
         run_dir = Path(run_dir)
         if not (run_dir / AGENT_FILE).is_file() or (step is None and latest_step(run_dir) is None):
             raise CcrigError(f"{run_dir} holds no TD3 checkpoint (no {AGENT_FILE} / checkpoints)")
         spec = read_json(run_dir / AGENT_FILE)
-        saved = TD3Config(**spec["td3"])
-        if config is not None and list(config.hidden) != list(saved.hidden):
-            raise CcrigError(f"hidden sizes {config.hidden} differ from the run's {saved.hidden}")
         low, high = (np.asarray(spec[k], np.float32) for k in ("action_low", "action_high"))
-        agent = cls(spec["obs_dim"], spec["goal_dim"], low, high, config or saved, device)
+        config = TD3Config(**spec["td3"])
+        agent = cls(spec["obs_dim"], spec["goal_dim"], low, high, config, device)
         info = load_checkpoint(
             run_dir, agent.modules(), agent.optimizers(), rng=rng, step=step, device=agent.device
         )
         agent.num_updates = int(info.pop("num_updates"))
         agent.generator.set_state(torch.tensor(info.pop("td3_rng"), dtype=torch.uint8))
-        for group in agent.actor_opt.param_groups:
-            group["lr"] = agent.config.actor_lr
-        for group in agent.critic_opt.param_groups:
-            group["lr"] = agent.config.critic_lr
         return agent, info
