@@ -1,11 +1,10 @@
 """Checkpoints without pickle: tensors in safetensors, everything else in JSON.
 
 Layout: `RUN_DIR/checkpoints/<step>/model.safetensors` (module weights, keys `<name>.<param>`),
-`training_state.safetensors` (optimizer tensors and torch RNG state), `state.json` (step,
-optimizer hyperparameters, numpy/python RNG states, whatever the caller adds), and
-`RUN_DIR/checkpoints/last` (a text file naming the newest complete step). A checkpoint is
-written into a temporary directory and renamed into place, and `last` is replaced atomically,
-so a kill at any moment leaves the previous checkpoint loadable.
+`training_state.safetensors` (optimizer tensors, torch RNG state), `state.json` (step, optimizer
+hyperparameters, numpy/python RNG states, the caller's extra) and `RUN_DIR/checkpoints/last`
+(naming the newest complete step). A checkpoint is written to a temporary directory renamed into
+place, and `last` is replaced atomically: a kill at any moment leaves the previous one loadable.
 """
 
 from __future__ import annotations
@@ -22,6 +21,8 @@ from safetensors.torch import load_file, save_file
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, write_atomic, write_json
+
+KEEP = 3  # checkpoints kept per run, newest first
 
 
 def checkpoint_dir(run_dir: Path) -> Path:
@@ -51,10 +52,9 @@ def _flatten_optimizer(name: str, opt: torch.optim.Optimizer, tensors: dict) -> 
 
 def _unflatten_optimizer(name: str, tensors: dict, plain: dict) -> dict:
     state: dict[int, dict] = {int(pid): dict(entries) for pid, entries in plain["state"].items()}
-    prefix = f"{name}."
     for key, value in tensors.items():
-        if key.startswith(prefix):
-            pid, entry = key[len(prefix) :].split(".", 1)
+        if key.startswith(f"{name}."):
+            pid, entry = key.removeprefix(f"{name}.").split(".", 1)
             state.setdefault(int(pid), {})[entry] = value
     return {"state": state, "param_groups": plain["param_groups"]}
 
@@ -63,12 +63,11 @@ def save_checkpoint(
     run_dir: Path,
     step: int,
     modules: dict[str, torch.nn.Module],
-    optimizers: dict[str, torch.optim.Optimizer] | None = None,
-    extra: dict[str, Any] | None = None,
+    optimizers: dict[str, torch.optim.Optimizer],
+    extra: dict[str, Any],
     rng: np.random.Generator | None = None,
-    keep: int = 3,
 ) -> Path:
-    """Write checkpoint `step` atomically, point `last` at it, keep the newest `keep`."""
+    """Write checkpoint `step` atomically, point `last` at it, keep the newest `KEEP`."""
     root = checkpoint_dir(run_dir)
     final = root / f"{step:08d}"
     tmp = root / f".tmp-{step:08d}"
@@ -81,23 +80,21 @@ def save_checkpoint(
     }
     save_file(weights, str(tmp / "model.safetensors"))
     opt_tensors: dict[str, torch.Tensor] = {"torch_rng": torch.get_rng_state()}
-    opt_plain = {
-        name: _flatten_optimizer(name, opt, opt_tensors) for name, opt in (optimizers or {}).items()
-    }
+    plain = {name: _flatten_optimizer(name, opt, opt_tensors) for name, opt in optimizers.items()}
     save_file(opt_tensors, str(tmp / "training_state.safetensors"))
     state = {
         "step": step,
-        "optimizers": opt_plain,
+        "optimizers": plain,
         "python_rng": [random.getstate()[0], list(random.getstate()[1]), random.getstate()[2]],
         "numpy_rng": rng.bit_generator.state if rng is not None else None,
-        "extra": extra or {},
+        "extra": extra,
     }
     write_json(tmp / "state.json", state)
     shutil.rmtree(final, ignore_errors=True)
     os.replace(tmp, final)
     write_atomic(root / "last", f"{step}\n".encode())
     steps = sorted(int(p.name) for p in root.iterdir() if p.is_dir() and p.name.isdigit())
-    for old in steps[:-keep] if keep > 0 else []:
+    for old in steps[:-KEEP]:
         shutil.rmtree(root / f"{old:08d}", ignore_errors=True)
     return final
 
@@ -115,22 +112,21 @@ def load_weights(
 def load_checkpoint(
     run_dir: Path,
     modules: dict[str, torch.nn.Module],
-    optimizers: dict[str, torch.optim.Optimizer] | None = None,
+    optimizers: dict[str, torch.optim.Optimizer],
     rng: np.random.Generator | None = None,
     step: int | None = None,
     device: torch.device | str = "cpu",
 ) -> dict[str, Any]:
     """Restore modules, optimizers and RNG states; returns `{"step": ..., **extra}`."""
+    root = checkpoint_dir(run_dir)
     step = latest_step(run_dir) if step is None else step
     if step is None:
-        raise CcrigError(
-            f"no checkpoint in {checkpoint_dir(run_dir)}; train first or drop --resume"
-        )
-    ckpt = checkpoint_dir(run_dir) / f"{step:08d}"
+        raise CcrigError(f"no checkpoint in {root}; train first or drop --resume")
+    ckpt = root / f"{step:08d}"
     load_weights(ckpt / "model.safetensors", modules, device)
     state = read_json(ckpt / "state.json")
     tensors = load_file(str(ckpt / "training_state.safetensors"))
-    for name, opt in (optimizers or {}).items():
+    for name, opt in optimizers.items():
         opt.load_state_dict(_unflatten_optimizer(name, tensors, state["optimizers"][name]))
     torch.set_rng_state(tensors["torch_rng"])
     version, internal, gauss = state["python_rng"]

@@ -1,9 +1,7 @@
 """Every training stage's config, in one light module (no torch): the single source of each setting.
 
-The CLI's options are generated from these fields (`cli/options.py`: flag, default, help, the
-fixed choices of a `Literal`), and each run saves its config as RUN_DIR/config.json, which
-`--config RUN/config.json` loads back to rerun the stage exactly. The stages import them from
-here (`vae_train`, `offline`, `finetune`, `evaluate` re-export theirs).
+`cli/options.py` makes the CLI's options from these fields; each run saves its config as
+RUN_DIR/config.json, which `--config RUN/config.json` loads back to rerun the stage exactly.
 """
 
 from __future__ import annotations

@@ -1,12 +1,11 @@
 """Training in several processes through Hugging Face Accelerate (LeRobot's own multi-GPU choice).
 
-Started by a launcher (`accelerate launch --multi_gpu ...` on GPUs, `torchrun` for CPU
-processes), every process runs the same stage: all draw the same batch rows from the same seeded
-generator and each trains on its own slice of them; DDP all-reduces the gradients, so an update
-equals the one-process update on the whole batch (up to batch norm, whose statistics stay per
-process). Logged scalars are averaged over the processes, so every process makes the same
-decisions (a non-finite loss stops all of them). Only rank 0 writes: config, checkpoints,
-TensorBoard, figures. Without a launcher this is one process and nothing changes.
+Under a launcher (`accelerate launch --multi_gpu ...` on GPUs, `torchrun` for CPU processes)
+every process runs the same stage, draws the same batch rows from the same seeded generator and
+trains on its own slice of them; DDP all-reduces the gradients, so an update equals the
+one-process update on the whole batch (up to batch norm, whose statistics stay per process).
+Logged scalars are averaged over the processes, so all make the same decisions (a non-finite loss
+stops every one). Only rank 0 writes. Without a launcher this is one process and nothing changes.
 """
 
 from __future__ import annotations

@@ -20,6 +20,7 @@ from ccrig_train.device import resolve_device
 from ccrig_train.vae_train import VAETrainConfig, make_model, to_tensor, to_uint8
 
 BATCH = 1024
+Images = np.ndarray | torch.Tensor
 
 
 class Encoder:
@@ -37,7 +38,7 @@ class Encoder:
         self.image_size: int = config.image_size
         self.device, self.fingerprint = device, fingerprint
 
-    def _prepare(self, images: np.ndarray | torch.Tensor) -> np.ndarray:
+    def _prepare(self, images: Images) -> np.ndarray:
         images = images.cpu().numpy() if torch.is_tensor(images) else np.asarray(images)
         if images.ndim == 3:
             images = images[None]
@@ -48,15 +49,9 @@ class Encoder:
         return resize_images(images, self.image_size)
 
     @torch.no_grad()
-    def encode(
-        self,
-        images: np.ndarray | torch.Tensor,
-        context_images: np.ndarray | torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device.
-
-        CC-VAE needs `context_images` (each row's s0; one image is broadcast to all rows).
-        """
+    def encode(self, images: Images, context_images: Images | None = None) -> torch.Tensor:
+        """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device; a CC-VAE needs
+        `context_images` (each row's s0; one image is broadcast to all rows)."""
         images = self._prepare(images)
         if self.kind == "ccvae" and context_images is None:
             raise CcrigError("a CC-VAE encoder needs context_images (the episode's first frame)")
@@ -80,7 +75,7 @@ class Encoder:
         return torch.cat(out) if out else torch.zeros(0, self.latent_dim, device=self.device)
 
     @torch.no_grad()
-    def decode(self, zbar: torch.Tensor | np.ndarray) -> np.ndarray:
+    def decode(self, zbar: Images) -> np.ndarray:
         """(N, latent_dim) -> uint8 (N, S, S, 3) images (goal pictures, sample figures)."""
         zbar = torch.as_tensor(zbar, dtype=torch.float32, device=self.device)
         zbar = zbar.reshape(-1, self.latent_dim)

@@ -64,10 +64,11 @@ def command(*args: Any, **kwargs: Any) -> Callable:
     def decorate(fn: Callable) -> Callable:
         @functools.wraps(fn)
         def wrapper(*a: Any, **k: Any) -> Any:
+            code = 2
             try:
                 return fn(*a, **k)
             except CcrigError as exc:
-                message, code = f"error: {exc}", 2
+                message = f"error: {exc}"
             except OSError as exc:
                 if exc.errno not in (errno.ENOSPC, errno.EDQUOT):
                     raise
@@ -76,7 +77,6 @@ def command(*args: Any, **kwargs: Any) -> Callable:
                     f"error: the disk is full{where}; results committed before it are kept: free "
                     "space, then rerun with --resume"
                 )
-                code = 2
             except KeyboardInterrupt:
                 message = "interrupted: results written so far are kept; rerun with --resume"
                 code = 130

@@ -6,7 +6,7 @@ import json
 
 import typer
 
-from ccrig_data.collect import CollectConfig
+from ccrig_data.config import CollectConfig
 from cli.app import command
 from cli.options import config_command
 

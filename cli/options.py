@@ -1,12 +1,10 @@
 """CLI options generated from the config dataclasses: each setting is written once, in its config.
 
-`config_command(name, Config)` turns every field of `Config` (nested config dataclasses too,
-flattened, with the field's `prefix`) into a typer option: its flag is the field name with dashes
-(or its `flag` metadata), its default the field's, its help the field's `help` metadata, and a
-`Literal` becomes a fixed choice. Lists and tuples are written comma-separated (`--hidden
-400,300`). `--config RUN/config.json` starts from a saved config (what a run wrote beside its
-outputs) and the flags given on the command line replace single fields of it, so a saved config
-reruns its stage exactly. The decorated function receives the config and its own parameters.
+`config_command(name, Config)` makes every field of `Config` a typer option (nested configs
+flattened behind their `prefix`): the flag is the field name with dashes (or its `flag` metadata),
+default and help come from the field, a `Literal` is a fixed choice, and lists and tuples are
+written comma-separated (`--hidden 400,300`). `--config RUN/config.json` starts from a saved
+config and the flags given replace single fields of it, so a saved config reruns its stage exactly.
 """
 
 from __future__ import annotations
@@ -14,7 +12,6 @@ from __future__ import annotations
 import dataclasses
 import functools
 import inspect
-import types
 import typing
 from collections.abc import Callable
 from dataclasses import MISSING
@@ -55,19 +52,17 @@ def _options(cls: type, prefix: str = "", path: tuple[str, ...] = ()) -> list[_O
             found += _options(kind, prefix + f.metadata.get("prefix", ""), (*path, f.name))
             continue
         args = typing.get_args(kind)
-        if typing.get_origin(kind) in (typing.Union, types.UnionType) and type(None) in args:
+        if type(None) in args:  # `X | None` is an option of type X
             kind = next(a for a in args if a is not type(None))
         sequence = typing.get_args(kind)[0] if typing.get_origin(kind) in (list, tuple) else None
-        missing = f.default is MISSING and f.default_factory is MISSING
-        default = None if missing else f.default
-        if f.default_factory is not MISSING:
-            default = f.default_factory()
+        default = f.default if f.default_factory is MISSING else f.default_factory()
+        required = f.metadata.get("required", False) or default is MISSING
+        default = None if default is MISSING else default
         if sequence is not None:  # written comma-separated
             annotation: Any = str | None
             default = ",".join(str(v) for v in default) if default is not None else None
         else:
             annotation = kind | None if default is None and kind is not bool else kind
-        required = f.metadata.get("required", False) or missing
         name = (prefix + f.metadata.get("flag", f.name)).replace("-", "_")
         help_text = f.metadata.get("help", "") + (" (required)" if required else "")
         option = typer.Option(default, help=help_text, show_default=default is not None)
@@ -78,7 +73,7 @@ def _options(cls: type, prefix: str = "", path: tuple[str, ...] = ()) -> list[_O
 
 
 def _parse(opt: _Option, value: Any) -> Any:
-    if opt.sequence is None or value is None or not isinstance(value, str):
+    if opt.sequence is None or not isinstance(value, str):
         return value
     try:
         return [opt.sequence(part) for part in value.split(",") if part.strip()]
@@ -130,7 +125,7 @@ def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
     return _flatten(cls, raw)
 
 
-def config_command(name: str, cls: type, **command_kwargs: Any) -> Callable:
+def config_command(name: str, cls: type) -> Callable:
     """Register `fn(config, **own)` as a command whose options are `cls`'s fields plus `fn`'s own
     parameters (arguments, `--resume`, ...) and `--config`."""
     options = _options(cls)
@@ -166,6 +161,6 @@ def config_command(name: str, cls: type, **command_kwargs: Any) -> Callable:
                 Parameter(CONFIG_OPTION, KEYWORD_ONLY, default=from_file, annotation=Path | None),
             ]
         )
-        return command(name, **command_kwargs)(wrapper)
+        return command(name)(wrapper)
 
     return decorate
