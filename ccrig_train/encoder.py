@@ -20,7 +20,7 @@ from ccrig_train.device import resolve_device
 from ccrig_train.vae_train import VAETrainConfig, make_model, to_tensor, to_uint8
 
 BATCH = 1024
-Images = np.ndarray | torch.Tensor
+Array = np.ndarray | torch.Tensor
 
 
 class Encoder:
@@ -38,7 +38,7 @@ class Encoder:
         self.image_size: int = config.image_size
         self.device, self.fingerprint = device, fingerprint
 
-    def _prepare(self, images: Images) -> np.ndarray:
+    def _prepare(self, images: Array) -> np.ndarray:
         images = images.cpu().numpy() if torch.is_tensor(images) else np.asarray(images)
         if images.ndim == 3:
             images = images[None]
@@ -49,7 +49,7 @@ class Encoder:
         return resize_images(images, self.image_size)
 
     @torch.no_grad()
-    def encode(self, images: Images, context_images: Images | None = None) -> torch.Tensor:
+    def encode(self, images: Array, context_images: Array | None = None) -> torch.Tensor:
         """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device; a CC-VAE needs
         `context_images` (each row's s0; one image is broadcast to all rows)."""
         images = self._prepare(images)
@@ -75,7 +75,7 @@ class Encoder:
         return torch.cat(out) if out else torch.zeros(0, self.latent_dim, device=self.device)
 
     @torch.no_grad()
-    def decode(self, zbar: Images) -> np.ndarray:
+    def decode(self, zbar: Array) -> np.ndarray:
         """(N, latent_dim) -> uint8 (N, S, S, 3) images (goal pictures, sample figures)."""
         zbar = torch.as_tensor(zbar, dtype=torch.float32, device=self.device)
         zbar = zbar.reshape(-1, self.latent_dim)

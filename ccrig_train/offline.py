@@ -134,7 +134,9 @@ def train_offline(
     )
     cadence = Cadence(config.log_every, config.save_every, config.eval_every)
     desc = f"offline-rl {config.method}"
-    loop = TrainingLoop(out, config, config.steps, start, cadence, "update", desc, progress)
+    loop = TrainingLoop(
+        out, config, config.steps, start, cadence, unit="update", desc=desc, progress=progress
+    )
     loop.fit(
         step=lambda _: agent.update(buffer.sample(config.td3.batch_size)),
         save=lambda step: agent.save(out, step, rng=buffer.rng),

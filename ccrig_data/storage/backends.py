@@ -25,7 +25,6 @@ from urllib.parse import unquote, urlparse
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import safe_join, write_atomic
-from ccrig_data.storage.manifest import hash_file
 
 # Fail fast on a dead endpoint: a short connect timeout and few retries, instead of botocore's
 # and s3fs's defaults that add up to tens of seconds before the user hears anything.
@@ -124,8 +123,13 @@ class LocalStore:
         source = safe_join(self.root, key)
         if not source.is_file():
             raise CcrigError(f"object {key} is missing from {self.url}; push the revision again")
-        shutil.copyfile(source, local)
-        return hash_file(local)
+        digest, size = hashlib.sha256(), 0  # hashed as copied: one read of each file
+        with open(source, "rb") as src, open(local, "wb") as dst:
+            while chunk := src.read(CHUNK_BYTES):
+                digest.update(chunk)
+                dst.write(chunk)
+                size += len(chunk)
+        return size, digest.hexdigest()
 
 
 class S3Store:
