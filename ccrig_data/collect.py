@@ -65,7 +65,8 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
     rng = np.random.default_rng(policy_seed)
     low, high = env.action_space.low, env.action_space.high
     noise = np.zeros_like(low)
-    obs, info = env.reset(seed=int(env_seed), options={"random_start": True})
+    start = "agent" if config.task_start(index) else True
+    obs, info = env.reset(seed=int(env_seed), options={"random_start": start})
     observations, actions = [obs], []
     for _ in range(env.unwrapped.horizon):
         # a uniform random action plus Ornstein-Uhlenbeck noise, clipped to the box (rlkit's OU)

@@ -42,6 +42,11 @@ class CollectConfig:
     image_size: int = option(48, "rendered image size in pixels (square)")
     ou_theta: float = option(0.15, "Ornstein-Uhlenbeck noise: mean reversion (authors: 0.15)")
     ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
+    task_start_fraction: float = option(
+        0.0,
+        "share of episodes whose objects start where tasks start (pusher: puck at (0, 0.6), "
+        "hand random); the rest start anywhere",
+    )
     flush_episodes: int = option(50, "commit the dataset every N episodes")
     flush_seconds: float = option(30.0, "... or every N seconds, whichever comes first")
     shard: str | None = option(
@@ -54,6 +59,9 @@ class CollectConfig:
         check_range("--image-size", self.image_size, 8, 1024)
         check_range("--seed", self.seed, 0, 2**32 - 1)
         check_range("flush_episodes", self.flush_episodes, 1, 1_000_000)
+        check_range("--task-start-fraction", self.task_start_fraction, 0.0, 1.0)
+        for flag in ("ou_theta", "ou_sigma"):
+            check_range(f"--{flag.replace('_', '-')}", getattr(self, flag), 0.0, 100.0)
         if self.horizon is not None:  # 2: one transition
             check_range("--horizon", self.horizon, 2, 100_000)
         if self.workers < 0:
@@ -64,7 +72,14 @@ class CollectConfig:
         block depends on --episodes too; a whole collection may grow)."""
         keys = ("env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma", "shard")
         keys += ("episodes",) if self.shard else ()
+        keys += ("task_start_fraction",) if self.task_start_fraction else ()  # older datasets
         return {k: getattr(self, k) for k in keys}
+
+    def task_start(self, index: int) -> bool:
+        """Whether episode `index` starts its objects at the task start: every 1/f-th episode,
+        spread evenly (no random draw, so the other episodes' data stay as they were)."""
+        f = self.task_start_fraction
+        return int((index + 1) * f) > int(index * f)
 
     def episode_range(self) -> range:
         """The global episode indices this dataset holds: shard I of N is the I-th of N contiguous

@@ -10,7 +10,9 @@ class CcrigError(Exception):
 
 
 def check_range(flag: str, value: float, low: float, high: float) -> None:
-    """Refuse a numeric option outside [low, high], naming the flag and the range."""
+    """Refuse a numeric option outside [low, high] (or NaN), naming the flag and the range."""
+    if value != value:  # NaN compares false with every bound
+        raise CcrigError(f"{flag} must be a number in [{low:g}, {high:g}], got nan")
     if value < low:
         bound = "positive" if low == 1 else f"at least {low:g}"
         raise CcrigError(f"{flag} must be {bound}, got {value:g}")

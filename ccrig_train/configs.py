@@ -71,6 +71,14 @@ class TD3Config:
     policy_delay: int = option(2, "critic updates per actor update")
     batch_size: int = option(128, "transitions per update")
     reward_scale: float = option(1.0, "reward multiplier")
+    bc_alpha: float = option(
+        0.0,
+        "TD3+BC's alpha: actor loss -alpha*Q/mean|Q| + (pi(s) - a)^2, larger leaves Q more in "
+        "charge (Fujimoto & Gu: 2.5); 0: plain TD3, no BC term",
+    )
+    critic_layer_norm: bool = option(
+        False, "LayerNorm after every hidden layer of the critics (ExORL-style offline critics)"
+    )
 
     def validate(self) -> None:
         if not self.hidden or min(self.hidden) <= 0:
@@ -79,6 +87,7 @@ class TD3Config:
             raise CcrigError("--batch-size and the policy delay must be positive")
         if not 0.0 <= self.gamma < 1.0 or not 0.0 < self.tau <= 1.0:
             raise CcrigError(f"need 0 <= gamma < 1 and 0 < tau <= 1, got {self.gamma}, {self.tau}")
+        check_range("--bc-alpha", self.bc_alpha, 0.0, 1e6)
 
 
 @dataclass

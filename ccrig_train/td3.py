@@ -58,10 +58,15 @@ class Actor(nn.Module):
 
 class EnsembleCritic(nn.Module):
     """`n` independent Q MLPs as stacked weights (each layer one batched matmul), every member
-    initialised like `nn.Linear` (uniform +-1/sqrt(fan_in))."""
+    initialised like `nn.Linear` (uniform +-1/sqrt(fan_in)). `layer_norm` normalises every hidden
+    layer (no affine parameters) before its ReLU, which keeps offline Q-values from running away
+    on actions the data never took (ExORL, Yarats et al. 2022)."""
 
-    def __init__(self, in_dim: int, hidden: list[int], n: int = 2) -> None:
+    def __init__(
+        self, in_dim: int, hidden: list[int], n: int = 2, layer_norm: bool = False
+    ) -> None:
         super().__init__()
+        self.layer_norm = layer_norm
         sizes = [in_dim, *hidden, 1]
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
@@ -83,6 +88,8 @@ class EnsembleCritic(nn.Module):
                 w, b = w[:members], b[:members]
             h = torch.baddbmm(b, h, w)
             if i < last:
+                if self.layer_norm:
+                    h = nn.functional.layer_norm(h, h.shape[-1:])
                 h = h.relu_()  # in place: baddbmm's backward needs its inputs, not its output
         return h.squeeze(-1)
 
@@ -109,8 +116,8 @@ class TD3:
         device: torch.device | str = "cpu",
         seed: int = 0,
     ) -> None:
-        self.config = config or TD3Config()
-        self.config.validate()
+        self.config = cfg = config or TD3Config()
+        cfg.validate()
         self.device = torch.device(device)
         self.obs_dim, self.goal_dim = obs_dim, goal_dim
         self.action_low = np.asarray(action_low, np.float32)
@@ -119,7 +126,8 @@ class TD3:
         hidden = list(self.config.hidden)
         in_dim = obs_dim + goal_dim
         self.actor = Actor(in_dim, hidden, self.action_low, self.action_high).to(self.device)
-        self.critic = EnsembleCritic(in_dim + self.action_dim, hidden).to(self.device)
+        critic = EnsembleCritic(in_dim + self.action_dim, hidden, layer_norm=cfg.critic_layer_norm)
+        self.critic = critic.to(self.device)
         self.actor_target = copy.deepcopy(self.actor).requires_grad_(False)
         self.critic_target = copy.deepcopy(self.critic).requires_grad_(False)
         self.actor_opt = _adam(self.actor.parameters(), self.config.actor_lr)
@@ -157,7 +165,14 @@ class TD3:
 
         if self.num_updates % cfg.policy_delay == 0:
             self.critic.requires_grad_(False)  # gradients flow to the action, not to Q's weights
-            actor_loss = -self.critic(obs, self.actor(obs), members=1).mean()
+            action = self.actor(obs)
+            q_pi = self.critic(obs, action, members=1)
+            if cfg.bc_alpha:  # TD3+BC: Q at the scale of its batch, and stay near the data
+                bc = ((action - batch.action) / self.actor.action_scale).pow(2).mean()
+                actor_loss = -cfg.bc_alpha * q_pi.mean() / q_pi.abs().mean().detach() + bc
+                metrics["bc_loss"] = bc.detach()
+            else:
+                actor_loss = -q_pi.mean()
             self.critic.requires_grad_(True)
             self.actor_opt.zero_grad(set_to_none=True)
             actor_loss.backward()

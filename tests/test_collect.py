@@ -430,3 +430,26 @@ def test_lerobots_image_writer_threads_write_the_same_dataset(tmp_path):
     with pytest.raises(CcrigError, match="at least one thread"):
         DatasetAppender(tmp_path / "none", features, robot, image_writer=(0, 1))
     assert not (tmp_path / "none").exists()
+
+
+def test_task_start_fraction_keeps_the_puck_at_the_task_start(tmp_path):
+    """--task-start-fraction f: every 1/f-th episode starts the puck where tasks do (hand random),
+    the others anywhere; the other episodes' data are those of f = 0 (no extra random draw)."""
+    from conftest import collect_small
+
+    from ccrig_data.envs.pusher import PUCK_START
+
+    half = collect_small(tmp_path / "half", "pusher", 4, 3, task_start_fraction=0.5)
+    none = collect_small(tmp_path / "none", "pusher", 4, 3)
+    keys = ["episode_index", "frame_index", "observation.state"]
+    cols_half, cols_none = read_columns(half, keys), read_columns(none, keys)
+    first = cols_half["frame_index"] == 1  # frame 0 is the context frame (the task start)
+    puck = cols_half["observation.state"][first][:, 2:]
+    at_start = np.linalg.norm(puck - PUCK_START, axis=1) < 1e-3
+    assert at_start.tolist() == [False, True, False, True]
+    hand = cols_half["observation.state"][first][:, :2]
+    assert np.ptp(hand[at_start], axis=0).min() > 0  # the hand still starts at random
+    odd = np.isin(cols_half["episode_index"], [0, 2])
+    np.testing.assert_array_equal(
+        cols_half["observation.state"][odd], cols_none["observation.state"][odd]
+    )

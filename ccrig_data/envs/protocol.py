@@ -6,7 +6,10 @@ A goal-reaching env is a gymnasium env whose
   `achieved_goal` and `desired_goal` (float32, in goal space, a slice of the state);
 - `reset(seed=...)` draws a new context (object colour, walls, ...) deterministically per seed;
   `reset(options={"random_start": True})` may start anywhere (random-interaction collection asks
-  for it; a plain reset starts a task, as evaluation and finetuning do). An env that moves the
+  for it; a plain reset starts a task, as evaluation and finetuning do), and
+  `{"random_start": "agent"}` moves only what the policy controls (the pusher's hand), leaving
+  the objects where a task starts them (`collect --task-start-fraction`; an env without objects
+  may treat it as True). An env that moves the
   scene away from where it set it up may return the observation it moved from as
   `info["reset_observation"]` (the pusher on a random start, nav2d on every reset): the episode's
   s0, stored as the context frame by collection and finetuning and encoded as s0 by evaluation,

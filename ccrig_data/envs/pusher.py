@@ -77,7 +77,8 @@ class MultiColorPusherEnv(ImageGoalEnv):
 
     `reset()` starts a task from the authors' fixed start; `reset(options={"random_start":
     True})` then moves hand and puck anywhere (random-interaction collection: the data then
-    covers every puck position a goal can ask for) and returns the task start it moved from as
+    covers every puck position a goal can ask for), `"agent"` the hand only (the puck stays at
+    the task start, as in the authors' random data), and returns the task start it moved from as
     `info["reset_observation"]`, the episode's context s0 (the authors' s0 at reset).
     """
 
@@ -115,11 +116,15 @@ class MultiColorPusherEnv(ImageGoalEnv):
         self._steps = 0
         obs = self._observe()
         info = self._info(obs["state"])
-        if (options or {}).get("random_start"):
+        start = (options or {}).get("random_start")
+        if start:
             hand = rng.uniform(HAND_LOW, HAND_HIGH)
-            puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
+            puck = PUCK_START if start == "agent" else rng.uniform(PUCK_LOW, PUCK_HIGH)
             while np.linalg.norm(puck - hand) < PUCK_RADIUS + HAND_RADIUS + 0.01:
-                puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
+                if start == "agent":
+                    hand = rng.uniform(HAND_LOW, HAND_HIGH)
+                else:
+                    puck = rng.uniform(PUCK_LOW, PUCK_HIGH)
             self._place(hand, puck)
             mujoco.mj_step(self.model, self.data, nstep=SETTLE_SUBSTEPS)
             reset_obs, obs = obs, self._observe()
