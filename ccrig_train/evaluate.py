@@ -213,7 +213,12 @@ def evaluate_env(
             )
         steps = env.horizon
         results: dict[str, Any] = {}
-        for name, actor in [("policy", policy), *((b, b) for b in BASELINES if baseline)]:
+        cache = _baseline_cache(env, policy, episodes, seed, goal_image) if baseline else None
+        cached = read_json(cache) if cache is not None and cache.is_file() else None
+        if cached is not None:
+            results.update(cached)
+        todo = [] if not baseline or cached is not None else list(BASELINES)
+        for name, actor in [("policy", policy), *((b, b) for b in todo)]:
             rng = np.random.default_rng(seed)
             per_episode = []
             for i in range(episodes):
@@ -223,9 +228,48 @@ def evaluate_env(
                 if record:
                     write_video(Path(video_dir) / f"episode_{i:03d}.mp4", out["frames"], env.fps)
             results[name] = _summarise(per_episode)
-        return {"env": env_name, "episodes": episodes, "horizon": steps, "seed": seed, **results}
+        if todo and cache is not None:
+            write_json(cache, {b: results[b] for b in BASELINES})
+        summary = {"env": env_name, "episodes": episodes, "horizon": steps, "seed": seed}
+        if baseline:
+            summary["baselines_cached"] = cached is not None
+        return {**summary, **results}
     finally:
         env.close()
+
+
+def _baseline_cache(
+    env: Any, policy: GoalReachingPolicy, episodes: int, seed: int, goal_image: np.ndarray | None
+) -> Path | None:
+    """Where the baselines of one task set are cached: they depend on the env (its code, image
+    size, horizon), the episodes' seeds and goal, and the observer (latent_distance), never on
+    the policy, so every policy evaluated on the same tasks reuses them. None for an env whose
+    code cannot be read (nothing to key a cache on)."""
+    import hashlib
+    import inspect
+
+    from ccrig_data.io import cache_dir
+
+    key = hashlib.sha256()
+    for cls in type(env.unwrapped).__mro__[:-1]:  # the env's code, its base classes' too
+        try:
+            key.update(Path(inspect.getfile(cls)).read_bytes())
+        except (OSError, TypeError):
+            return None
+    encoder = policy.observer.encoder
+    for part in (
+        type(env.unwrapped).__qualname__,
+        env.unwrapped.image_size if hasattr(env.unwrapped, "image_size") else None,
+        env.horizon,
+        episodes,
+        seed,
+        policy.method,
+        encoder.fingerprint if encoder is not None else None,
+    ):
+        key.update(repr(part).encode())
+    if goal_image is not None:
+        key.update(np.ascontiguousarray(goal_image).tobytes())
+    return cache_dir("baselines") / f"{key.hexdigest()[:24]}.json"
 
 
 class EvalLog:

@@ -353,3 +353,65 @@ def test_eval_renders_at_the_image_size_the_policy_learned_from(tmp_path, monkey
     monkeypatch.setattr("ccrig_data.envs.make_env", recording_make_env)
     evaluate_mod.evaluate_env(policy, "nav2d", 1, baseline=False)
     assert sizes == [32]
+
+
+def _constant_action_batch(n: int = 64, action: float = 0.7):
+    from ccrig_train.buffer import Batch
+
+    gen = torch.Generator().manual_seed(0)
+    obs, goal = torch.randn(n, 2, generator=gen), torch.randn(n, 2, generator=gen)
+    return Batch(obs, torch.full((n, 2), action), torch.zeros(n), obs.clone(), goal)
+
+
+def test_td3_bc_term_keeps_the_actor_on_the_data_actions():
+    """TD3+BC (bc_alpha > 0): with Q flat (zero rewards) the BC term is what the actor learns,
+    so it reproduces the data's action; plain TD3 has no such pull and logs no bc_loss."""
+    from ccrig_train.td3 import TD3
+
+    batch = _constant_action_batch()
+    low, high = -np.ones(2), np.ones(2)
+    bc = TD3(2, 2, low, high, dataclasses.replace(SMALL, bc_alpha=0.01), "cpu", seed=0)
+    plain = TD3(2, 2, low, high, SMALL, "cpu", seed=0)
+    for _ in range(800):
+        bc_metrics, plain_metrics = bc.update(batch), plain.update(batch)
+    assert "bc_loss" in bc_metrics and "bc_loss" not in plain_metrics
+    np.testing.assert_allclose(bc.act(batch.obs, batch.goal), 0.7, atol=0.06)
+    assert np.abs(plain.act(batch.obs, batch.goal) - 0.7).mean() > 0.1
+
+
+def test_layer_norm_critics_train_save_and_load(tmp_path):
+    from ccrig_train.td3 import TD3
+
+    config = dataclasses.replace(SMALL, critic_layer_norm=True, bc_alpha=2.5)
+    agent = TD3(2, 2, -np.ones(2), np.ones(2), config, "cpu", seed=0)
+    batch = _constant_action_batch()
+    for _ in range(4):
+        agent.update(batch)
+    agent.save(tmp_path, step=4)
+    loaded, state = TD3.load(tmp_path)
+    assert state["step"] == 4 and loaded.config == config and loaded.critic.layer_norm
+    q = agent.q_values(batch.obs, batch.action, batch.goal)
+    torch.testing.assert_close(loaded.q_values(batch.obs, batch.action, batch.goal), q)
+    plain = TD3(2, 2, -np.ones(2), np.ones(2), SMALL, "cpu", seed=0)
+    plain.critic.load_state_dict(agent.critic.state_dict())  # same weights, no LayerNorm
+    assert not torch.allclose(plain.q_values(batch.obs, batch.action, batch.goal), q)
+
+
+def test_eval_baselines_are_computed_once_per_task_set(nav, tmp_path, monkeypatch):
+    """The random and still baselines depend on the task set and the observer, not the policy:
+    a second evaluation on the same tasks reads them back, another seed computes them anew."""
+    monkeypatch.setenv("CCRIG_CACHE", str(tmp_path / "cache"))
+    config = OfflineRLConfig(
+        dataset=str(nav), out=str(tmp_path / "rl"), method="oracle", steps=2, td3=SMALL,
+        device="cpu", holdout=0.0,
+    )  # fmt: skip
+    policy = GoalReachingPolicy.load(train_offline(config, progress=False), "cpu")
+    first = evaluate_env(policy, "nav2d", episodes=3, seed=5)
+    again = evaluate_env(policy, "nav2d", episodes=3, seed=5)
+    other = evaluate_env(policy, "nav2d", episodes=3, seed=6)
+    assert (first["baselines_cached"], again["baselines_cached"]) == (False, True)
+    assert other["baselines_cached"] is False
+    for b in ("random", "still"):
+        assert again[b] == first[b] and other[b] != first[b]
+    assert again["policy"] == first["policy"]
+    assert "baselines_cached" not in evaluate_env(policy, "nav2d", 3, seed=5, baseline=False)
