@@ -8,7 +8,8 @@ episode boundary. Goals and rewards are made per batch at sample time, one numpy
 - prior goal: `gaussian` draws z_g ~ N(0, I) for the z_t part and keeps the transition's *own*
   z_c (the last `context_dim` entries; `rig` has none); `states` draws a stored observation
   uniformly (oracle: the state space has no N(0, I) prior, and dataset states are reachable);
-- future goal: a later observation t' in (t, episode end] of the same episode (hindsight).
+- future goal: a later observation t' in (t, episode end] of the same episode (hindsight),
+  uniform, or t' - t - 1 geometric with `future_geometric` p (capped at the episode's end).
 
 Fractions default to the authors' 0.2 / 0.5 / 0.3 (rollout / prior / future). A transition whose
 episode has no rollout goal (all random data) gets a prior goal instead: in the original the
@@ -172,8 +173,12 @@ class ReplayBuffer:
                 prior[:, -self.context_dim :] = obs[:, -self.context_dim :]  # own z_c
         else:
             prior = self._obs[self.rng.integers(self._size, size=batch_size)]
-        future_row = row + 1 + (offset * (self._end[row] - row)).astype(np.int64)
         f = self.relabel
+        if f.future_geometric:  # the same uniform draw, through the geometric inverse CDF
+            steps = np.floor(np.log1p(-offset) / np.log1p(-f.future_geometric)).astype(np.int64)
+            future_row = np.minimum(row + 1 + steps, self._end[row])
+        else:
+            future_row = row + 1 + (offset * (self._end[row] - row)).astype(np.int64)
         source = np.where(
             u < f.future, 2, np.where((u < f.future + f.rollout) & self._has_goal[episode], 0, 1)
         )

@@ -97,11 +97,17 @@ class RelabelConfig:
     rollout: float = option(0.2, "share of goals from the episode's own rollout goal")
     prior: float = option(0.5, "share from the prior (N(0, I) with the own z_c; oracle: states)")
     future: float = option(0.3, "share from a later frame of the same episode (hindsight)")
+    future_geometric: float = option(
+        0.0,
+        "p of a geometric offset to the future frame, nearer frames likelier (OGBench: "
+        "1 - gamma); 0: uniform over the rest of the episode",
+    )
 
     def validate(self) -> None:
         parts = (self.rollout, self.prior, self.future)
         if min(parts) < 0 or abs(sum(parts) - 1.0) > 1e-6:
             raise CcrigError(f"goal fractions must be >= 0 and sum to 1, got {parts}")
+        check_range("--relabel-future-geometric", self.future_geometric, 0.0, 0.999)
 
 
 @dataclass

@@ -52,6 +52,9 @@ class Scale:
     hidden: tuple[int, ...] = (400, 300)
     vae_batch: int = 128
     relabel: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout / prior / future goals
+    task_start_fraction: float = 0.0  # random episodes whose objects start at the task start
+    bc_alpha: float = 0.0  # TD3+BC's alpha (0: plain TD3)
+    critic_layer_norm: bool = False
 
 
 # The cpu profile's settings for both envs (why: the comment at "cpu" below).
@@ -145,7 +148,13 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
     from ccrig_data.collect import COLLECT_CONFIG, CollectConfig, collect
 
     root = work / f"{env}-random"
-    config = CollectConfig(env=env, episodes=scale.episodes, horizon=scale.horizon, out=str(root))
+    config = CollectConfig(
+        env=env,
+        episodes=scale.episodes,
+        horizon=scale.horizon,
+        out=str(root),
+        task_start_fraction=scale.task_start_fraction,
+    )
     done = (root / COLLECT_CONFIG).is_file()
     if done and read_json(root / "meta" / "info.json")["total_episodes"] >= scale.episodes:
         return root
@@ -205,7 +214,11 @@ def _offline(
         steps=scale.rl_steps,
         seed=seed,
         device=cfg.device,
-        td3=TD3Config(hidden=list(scale.hidden)),
+        td3=TD3Config(
+            hidden=list(scale.hidden),
+            bc_alpha=scale.bc_alpha,
+            critic_layer_norm=scale.critic_layer_norm,
+        ),
         relabel=RelabelConfig(*scale.relabel),
         save_every=max(scale.rl_steps // scale.curve_points, 1),
         eval_env=env,

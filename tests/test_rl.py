@@ -116,6 +116,22 @@ def test_rollout_goals_online_fraction_and_capacity(nav):
     assert small.sample_arrays(1000)["obs"][:, 0].min() >= lat.obs[rows, 0].min() + 3
 
 
+def test_geometric_future_offsets(nav):
+    """future_geometric p: the hindsight goal is t+1+k with k ~ Geometric(p), capped at the end;
+    the generator advances as much as with uniform offsets (same batches otherwise)."""
+    relabel = RelabelConfig(rollout=0.0, prior=0.0, future=1.0, future_geometric=0.5)
+    geometric, lat = _oracle_buffer(nav, relabel=relabel, seed=1)
+    uniform, _ = _oracle_buffer(nav, relabel=RelabelConfig(0.0, 0.0, 1.0), seed=1)
+    a, b = geometric.sample_arrays(20_000), uniform.sample_arrays(20_000)
+    np.testing.assert_array_equal(a["row"], b["row"])
+    row = a["row"]
+    offset = np.array([np.flatnonzero((lat.obs[r + 1 :] == g).all(1))[0] for r, g in
+                       zip(row[:2000], a["goal"][:2000], strict=True)])  # fmt: skip
+    assert abs((offset == 0).mean() - 0.5) < 0.04  # P(k = 0) = p
+    assert (lat.episode_index[row[:2000] + 1 + offset] == lat.episode_index[row[:2000]]).all()
+    assert offset.mean() < 1.2  # uniform offsets over 19-frame episodes average ~5
+
+
 def test_reward_shapes_and_values(nav):
     buffer, _ = _oracle_buffer(nav)
     b = buffer.sample(128)
