@@ -179,12 +179,15 @@ _held_locks: dict[Path, int] = {}  # writer locks this process holds (re-entrant
 def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
     """Hold the one-writer lock of a dataset or pull destination (collect, finetune, pull).
 
-    An `fcntl.flock` on `.<name>.ccrig-lock` beside `root` (inside it, push would carry it): the
-    kernel drops it when the process ends, kill -9 included; the holder deletes the file when
-    done. Re-entrant within a process. A second writer gets a one-line error naming the holder's
-    pid; with `wait=True` nothing is raised and the context yields whether it got the lock.
+    An `fcntl.flock` on `.<name>.ccrig-lock` beside the real directory of `root` (inside it,
+    push would carry it; the real path, so a dataset reached through a link has the same lock):
+    the kernel drops it when the process ends, kill -9 included; the holder deletes the file when
+    done. The file is opened without following a link and must be a plain file of its own (never
+    someone else's file truncated); anything else there is a one-line refusal. Re-entrant within
+    a process. A second writer gets a one-line error naming the holder's pid; with `wait=True`
+    nothing is raised and the context yields whether it got the lock.
     """
-    where = Path(root).absolute()
+    where = Path(root).resolve()
     path = where.parent / f".{where.name}.ccrig-lock"
     if path in _held_locks:
         _held_locks[path] += 1
@@ -195,7 +198,7 @@ def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
         return
     path.parent.mkdir(parents=True, exist_ok=True)
     while True:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o644)
+        fd = _open_lock_file(path)
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
@@ -209,9 +212,8 @@ def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
                 "wait for it to finish, or write to another dataset"
             ) from None
         # the file we locked must still be the one at `path` (its holder deletes it)
-        with contextlib.suppress(FileNotFoundError):
-            if os.stat(path).st_ino == os.fstat(fd).st_ino:
-                break
+        if _is_file_at(fd, path):
+            break
         os.close(fd)
     try:
         os.ftruncate(fd, 0)
@@ -221,6 +223,41 @@ def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
             yield True
         finally:
             del _held_locks[path]
-            path.unlink(missing_ok=True)  # still holding it: no one else can have it now
+            if _is_file_at(fd, path):  # only our own lock file, never what replaced it
+                path.unlink(missing_ok=True)  # still holding it: no one else can have it now
     finally:
         os.close(fd)  # releases the flock
+
+
+def _open_lock_file(path: Path) -> int:
+    """Open (or create) the lock file at `path` without following a link; refuse anything but a
+    plain file with one name (a link, a directory, a hard link to another file, no permission)."""
+    import stat
+
+    def refuse(why: str) -> CcrigError:
+        return CcrigError(
+            f"cannot use the lock file {path} ({why}); ccrig never writes through it: "
+            "remove it (it holds only a pid) and run the command again"
+        )
+
+    try:
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+    except OSError as exc:
+        if os.path.islink(path):
+            raise refuse("it is a symbolic link") from None
+        raise refuse(exc.strerror or type(exc).__name__) from None
+    st = os.fstat(fd)
+    if not stat.S_ISREG(st.st_mode) or st.st_nlink != 1:
+        os.close(fd)
+        raise refuse("not a plain file" if not stat.S_ISREG(st.st_mode) else "it has other names")
+    return fd
+
+
+def _is_file_at(fd: int, path: Path) -> bool:
+    """Whether the file open at `fd` is the one named `path` (not a link or another file)."""
+    try:
+        st = os.stat(path, follow_symlinks=False)
+    except FileNotFoundError:
+        return False
+    mine = os.fstat(fd)
+    return (st.st_dev, st.st_ino) == (mine.st_dev, mine.st_ino)

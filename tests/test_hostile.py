@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 from pathlib import Path
 
@@ -411,3 +412,94 @@ def test_a_full_disk_while_caching_frames_is_one_line(nav2d_dataset, tiny_disk, 
         "then rerun with --resume"
     ]
     assert not list((tiny_disk / "cache").rglob("*.npy"))  # no half-written cache left to trust
+
+
+def _collect_args(out: Path, *extra: str) -> list[str]:
+    return ["collect", "--env", "nav2d", "--episodes", "2", "--horizon", "3", "--out", str(out),
+            "--quiet", *extra]  # fmt: skip
+
+
+@pytest.mark.parametrize("planted", ["symlink", "hard link", "directory", "immutable file"])
+def test_the_lock_never_writes_through_what_is_planted_at_its_path(tmp_path, planted):
+    """Whatever sits at `.NAME.ccrig-lock` is refused in one line: nothing outside the dataset is
+    truncated or deleted, and the planted thing is left as it was."""
+    import subprocess
+
+    victim = tmp_path / "victim.txt"
+    victim.write_text("precious")
+    lock = tmp_path / ".d.ccrig-lock"
+    if planted == "symlink":
+        lock.symlink_to(victim)
+    elif planted == "hard link":
+        os.link(victim, lock)
+    elif planted == "directory":
+        lock.mkdir()
+    else:
+        lock.write_text("precious")
+        if subprocess.run(["chattr", "+i", str(lock)], capture_output=True).returncode != 0:
+            pytest.skip("chattr +i is not available here")
+    try:
+        result = cli(*_collect_args(tmp_path / "d", "--workers", "1"))
+        assert result.exit_code == 2, result.output
+        assert f"cannot use the lock file {lock}" in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+    finally:
+        if planted == "immutable file":
+            subprocess.run(["chattr", "-i", str(lock)], check=True)
+    assert victim.read_text() == "precious"
+    assert lock.is_symlink() if planted == "symlink" else lock.exists()
+    assert planted == "directory" or lock.read_text() == "precious"
+    assert not (tmp_path / "d").exists()
+
+
+def test_the_lock_never_deletes_a_file_that_replaced_it(tmp_path):
+    from ccrig_data.io import writer_lock
+
+    lock = tmp_path / ".d.ccrig-lock"
+    with writer_lock(tmp_path / "d"):
+        assert lock.read_text() == f"{os.getpid()}\n"
+        lock.unlink()
+        lock.write_text("someone else's")  # not the file this process locked
+    assert lock.read_text() == "someone else's"
+    with writer_lock(tmp_path / "e"):
+        pass
+    assert not (tmp_path / ".e.ccrig-lock").exists()  # our own lock file is still cleaned up
+
+
+def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path):
+    """A writer of `real` shuts out a writer that reaches the same dataset through a link."""
+    import subprocess
+    import sys
+
+    from ccrig_data.io import writer_lock
+
+    real = tmp_path / "real"
+    shutil.copytree(nav2d_dataset, real)
+    link = tmp_path / "link"
+    link.symlink_to(real)
+    before = tree(real)
+    hold = (
+        "import sys; from pathlib import Path; from ccrig_data.io import writer_lock\n"
+        "with writer_lock(Path(sys.argv[1])):\n"
+        "    print('held', flush=True); sys.stdin.read()\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(real)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline() == "held\n"
+        with pytest.raises(CcrigError, match=rf"pid {holder.pid}"), writer_lock(link):
+            pass
+        grow = ["collect", "--env", "nav2d", "--episodes", "30", "--horizon", "10", "--out",
+                str(link), "--workers", "1", "--resume", "--quiet"]  # fmt: skip
+        result = cli(*grow)
+        assert result.exit_code == 2, result.output
+        assert f"is being written by another ccrig process (pid {holder.pid})" in result.stderr
+        assert tree(real) == before
+    finally:
+        holder.communicate("", timeout=60)
+    assert holder.returncode == 0
+    assert not list(tmp_path.glob(".*.ccrig-lock"))
