@@ -122,16 +122,19 @@ def _parts_dir(root: Path) -> Path:
 
 
 def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite: bool) -> int:
-    """Check the output path and return the number of episodes already collected."""
+    """Check the output path and return the number of episodes already collected. Nothing is
+    deleted before every check has passed, and the parts of an interrupted parallel collection
+    only go once their merge has committed (`merged`) or with --overwrite."""
     from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
-    from ccrig_data.io import check_out_dir, read_json
+    from ccrig_data.io import check_out_dir, read_json, remove_dir
 
     root = Path(config.out)
     check_out_dir(root)
     parts = _parts_dir(root)
+    merged = parts / "merged"  # written by `_collect_in_parts` once its merge has committed
     if parts.exists() and not root.exists():  # a parallel collection stopped before its merge
         if overwrite:
-            shutil.rmtree(parts)
+            remove_dir(parts, last="merged")
         elif not resume:
             raise CcrigError(
                 f"{root} has the parts of an interrupted collection ({parts}); pass --resume to"
@@ -139,8 +142,13 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
             )
     if not root.exists():
         return 0
-    if parts.exists():  # leftovers of a merge that completed: the output holds them
-        shutil.rmtree(parts)
+    spent = merged.exists()  # a completed merge's leftovers
+    if parts.exists() and not spent and (resume or not overwrite):  # --resume continues root
+        raise CcrigError(
+            f"{root} already exists beside the unmerged parts of an interrupted collection"
+            f" ({parts}); move {root} away and pass --resume to finish the parts, or pass"
+            " --overwrite to start over"
+        )
     if resume:
         if not (root / COLLECT_CONFIG).is_file():
             raise CcrigError(f"{root} was not written by `ccrig collect`; cannot --resume it")
@@ -157,6 +165,8 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
         if diff:
             detail = ", ".join(f"{k}: stored {a!r} vs given {b!r}" for k, (a, b) in diff.items())
             raise CcrigError(f"--resume with different settings ({detail}); use the stored ones")
+        if spent:
+            remove_dir(parts, last="merged")
         return read_json(root / "meta/info.json")["total_episodes"]
     empty = not any(root.iterdir())  # a directory: check_out_dir refused a file
     if not (overwrite or empty):
@@ -165,6 +175,8 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
         )
     if not (empty or is_lerobot_dataset(root)):
         raise CcrigError(f"refusing to --overwrite {root}: it is not a LeRobot dataset")
+    if parts.exists():  # spent, or --overwrite: the user asked to start over
+        remove_dir(parts, last="merged")
     shutil.rmtree(root)
     return 0
 
@@ -234,7 +246,7 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     each part stopped; the parts' K is the one they were started with (`parts/workers`)."""
     import time
 
-    from ccrig_data.io import read_json, write_json
+    from ccrig_data.io import read_json, remove_dir, write_json
     from ccrig_data.merge import merge_into
 
     root = Path(config.out)
@@ -267,9 +279,10 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     bar.close()
     start = time.perf_counter()
     merge_into(root, outs, collection=config)
+    (parts / "merged").touch()  # committed: from now on the parts are leftovers
     if progress:
         print(f"merged {workers} parts in {time.perf_counter() - start:.1f} s")
-    shutil.rmtree(parts)
+    remove_dir(parts, last="merged")
 
 
 def _append_episodes(

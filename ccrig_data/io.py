@@ -139,6 +139,23 @@ def check_out_dir(out: Path) -> None:
         raise CcrigError(f"--out {out} is a file, not a directory; choose a directory path")
 
 
+def remove_dir(path: Path, last: str | None = None) -> None:
+    """Delete the directory `path` (never through a link), its entry named `last` after all the
+    others: a marker that says the rest may go survives a crash midway through."""
+    path = Path(path)
+    if path.is_symlink() or not path.is_dir():
+        raise CcrigError(
+            f"{path} is not a directory (a link?); ccrig will not delete it: remove it"
+        )
+    for child in path.iterdir():
+        if child.name != last:
+            if child.is_dir() and not child.is_symlink():
+                shutil.rmtree(child)
+            else:
+                child.unlink()
+    shutil.rmtree(path)  # only `last` is left
+
+
 def prepare_run_dir(
     out: Path,
     config: Any,

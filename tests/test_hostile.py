@@ -503,3 +503,55 @@ def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path)
         holder.communicate("", timeout=60)
     assert holder.returncode == 0
     assert not list(tmp_path.glob(".*.ccrig-lock"))
+
+
+def test_a_refused_collect_keeps_the_parts_of_an_interrupted_parallel_one(nav2d_dataset, tmp_path):
+    """The parts of a killed `collect --workers 2` are kept until the merge that consumes them
+    has committed: a dataset at --out is a one-line refusal that deletes nothing."""
+    from conftest import collect_small
+
+    out = tmp_path / "X"
+    parts = tmp_path / ".X.ccrig-parts"  # as `_collect_in_parts` left it: part 0 done, 1 not
+    collect_small(parts / "shard-0-of-2", "nav2d", 2, 3, shard="0/2")
+    (parts / "workers").write_text("2\n")
+    shutil.copytree(nav2d_dataset, out)  # any dataset at --out
+    kept, dataset = tree(parts), tree(out)
+    for extra in ([], ["--resume"], ["--resume", "--overwrite"]):
+        result = cli(*_collect_args(out, "--workers", "2", *extra))
+        assert result.exit_code == 2, result.output
+        assert "unmerged parts of an interrupted collection" in result.stderr
+        assert "--resume to finish the parts" in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+        assert tree(parts) == kept and tree(out) == dataset
+
+    shutil.move(out, tmp_path / "moved")  # what the refusal says to do
+    result = cli(*_collect_args(out, "--workers", "2", "--resume"))
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
+    assert not parts.exists()
+
+    (parts / "shard-0-of-2").mkdir(parents=True)  # a completed merge's leftovers (its marker)
+    (parts / "merged").touch()
+    result = cli(*_collect_args(out, "--workers", "2", "--resume"))
+    assert result.exit_code == 0, result.output
+    assert not parts.exists()
+
+
+def test_overwrite_starts_over_from_the_parts_of_an_interrupted_collection(nav2d_dataset, tmp_path):
+    """--overwrite deletes the old parts too, but only once the dataset-kind checks passed."""
+    out = tmp_path / "X"
+    parts = tmp_path / ".X.ccrig-parts"
+    (parts / "shard-0-of-2").mkdir(parents=True)
+    (parts / "workers").write_text("2\n")
+    out.mkdir()
+    (out / "notes.txt").write_text("keep me")
+    kept = tree(parts)
+    result = cli(*_collect_args(out, "--workers", "1", "--overwrite"))
+    assert result.exit_code == 2 and "not a LeRobot dataset" in result.stderr
+    assert tree(parts) == kept and (out / "notes.txt").read_text() == "keep me"
+    shutil.rmtree(out)
+    shutil.copytree(nav2d_dataset, out)
+    result = cli(*_collect_args(out, "--workers", "1", "--overwrite"))
+    assert result.exit_code == 0, result.output
+    assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
+    assert not parts.exists()
