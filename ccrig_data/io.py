@@ -258,7 +258,8 @@ def _open_lock_file(path: Path) -> int:
         )
 
     try:
-        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC, 0o644)
+        flags = os.O_RDWR | os.O_CREAT | os.O_NOFOLLOW | os.O_CLOEXEC | os.O_NONBLOCK  # a FIFO
+        fd = os.open(path, flags, 0o644)
     except OSError as exc:
         if os.path.islink(path):
             raise refuse("it is a symbolic link") from None
