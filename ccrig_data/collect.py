@@ -75,7 +75,8 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
         action = np.clip(rng.uniform(low, high) + noise, low, high).astype(np.float32)
         actions.append(action)
         observations.append(env.step(action)[0])
-    return episode_frames(observations, actions, info["context"], info.get("reset_observation"))
+    context = info.get("context") or {}  # an env without context may leave it out
+    return episode_frames(observations, actions, context, info.get("reset_observation"))
 
 
 _worker: dict = {}  # an env worker process's env and config, set by _init_worker
@@ -199,12 +200,20 @@ def _collect(
 ) -> Path:
     config.validate()  # before importing lerobot (seconds): bad input fails fast
     from ccrig_data.dataset import dataset_features
+    from ccrig_data.envs import env_fps, goal_dim
     from ccrig_data.io import writer_lock
 
     with contextlib.closing(_make_env(config)) as probe:
         features = dataset_features(probe)
-        robot_type = probe.robot_type
-        config = dataclasses.replace(config, horizon=probe.horizon)
+        robot_type, fps = probe.robot_type, int(env_fps(probe))
+        space = probe.action_space
+        config = dataclasses.replace(
+            config,
+            horizon=probe.horizon,
+            goal_dim=goal_dim(probe),
+            action_low=np.asarray(space.low, np.float64).reshape(-1).tolist(),
+            action_high=np.asarray(space.high, np.float64).reshape(-1).tolist(),
+        )
     root = Path(config.out)
     with writer_lock(root):  # before anything is checked or replaced: one writer at a time
         todo = config.episode_range()[_prepare_out(config, features, resume, overwrite) :]
@@ -213,7 +222,7 @@ def _collect(
         if _parts_dir(root).exists() or (workers > 1 and whole):
             _collect_in_parts(config, workers, progress)
         elif todo:
-            _append_episodes(config, todo, features, robot_type, workers, progress)
+            _append_episodes(config, todo, features, robot_type, fps, workers, progress)
     return root
 
 
@@ -290,6 +299,7 @@ def _append_episodes(
     todo: range,
     features: dict,
     robot_type: str,
+    fps: int,
     workers: int,
     progress: bool,
 ) -> None:
@@ -302,6 +312,7 @@ def _append_episodes(
         flush_episodes=config.flush_episodes,
         flush_seconds=config.flush_seconds,
         metadata={COLLECT_CONFIG: dataclasses.asdict(config)},
+        fps=fps,
     )
     with _progress_bar(config, len(config.episode_range()) - len(todo), progress) as bar, appender:
         for episode in _episodes(config, todo, workers):

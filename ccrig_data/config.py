@@ -52,6 +52,12 @@ class CollectConfig:
     shard: str | None = option(
         None, "I/N: write only shard I (0-based) of N, a contiguous block of the episodes"
     )
+    # what the env is, recorded by collect beside the settings (not options): the goal's size
+    # (--method oracle needs goals that are the whole state) and the action box (offline-rl's
+    # actor bounds when no --eval-env gives them)
+    goal_dim: int | None = option(None, "the env's goal size (desired_goal)", cli=False)
+    action_low: list[float] | None = option(None, "the env's action box, low", cli=False)
+    action_high: list[float] | None = option(None, "the env's action box, high", cli=False)
 
     def validate(self) -> None:
         check_range("--episodes", self.episodes, 1, 10_000_000)

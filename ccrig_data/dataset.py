@@ -48,7 +48,7 @@ import datasets  # noqa: E402
 
 datasets.disable_progress_bars()
 
-FPS = 10
+FPS = 10  # a new dataset's fps when its writer is given none (an env's own: `env_fps`)
 IMAGE_KEY = "observation.image"
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
@@ -200,7 +200,10 @@ def _feature(dtype: str, shape: tuple, names: list[str] | None = None) -> dict:
 
 
 def dataset_features(env: Any) -> dict[str, dict]:
-    """The LeRobot feature schema of a ccrig goal env's random-interaction data."""
+    """The LeRobot feature schema of a ccrig goal env's random-interaction data, after checking
+    what the schema rests on: `info["context"]` holds exactly `context_names` (no context: no
+    `info["context"]`, or an empty one) and `info` has every metric of `metric_names`, each a
+    number or a bool."""
     h, w, c = env.observation_space["image"].shape
     actions = env.action_space.shape
     features = {
@@ -210,8 +213,25 @@ def dataset_features(env: Any) -> dict[str, dict]:
         CONTEXT_FRAME_KEY: _feature("bool", (1,)),
     }
     _, info = env.reset(seed=0)
+    context = info.get("context") or {}
+    if sorted(context) != sorted(env.context_names):
+        raise CcrigError(
+            f"the env's info['context'] holds {sorted(context)} but its context_names are "
+            f"{sorted(env.context_names)}; they must name the same descriptors "
+            "(ccrig_data/envs/protocol.py)"
+        )
+    bad = [
+        m
+        for m in env.metric_names
+        if not isinstance(info.get(m), int | float | bool | np.number | np.bool_)
+    ]
+    if bad:
+        raise CcrigError(
+            f"the env's info lacks the metrics {bad} of its metric_names (each a float or a "
+            "bool, from reset and step); see ccrig_data/envs/protocol.py"
+        )
     for name in env.context_names:
-        value = np.asarray(info["context"][name], dtype=np.float32)
+        value = np.asarray(context[name], dtype=np.float32)
         features[CONTEXT_PREFIX + name] = _feature("float32", value.shape)
     return features
 
@@ -376,6 +396,31 @@ class Dataset:
         return self.info["features"]
 
     @property
+    def fps(self) -> int:
+        return int(self.info["fps"])
+
+    @cached_property
+    def collection(self) -> dict | None:
+        """What `ccrig collect` recorded (meta/ccrig_collect.json), None for other datasets."""
+        from ccrig_data.config import COLLECT_CONFIG
+
+        path = self.root / COLLECT_CONFIG
+        return read_json(path) if path.is_file() else None
+
+    @property
+    def horizon(self) -> int | None:
+        """The steps per episode of the collection (collect records it; the merge of shards of
+        one collection too, and a merge of collections that share one), else None."""
+        if self.collection is not None:
+            return self.collection.get("horizon")
+        from ccrig_data.merge import MERGED_FROM
+
+        path = self.root / MERGED_FROM
+        sources = read_json(path) if path.is_file() else []
+        horizons = {(s.get("collect") or {}).get("horizon") for s in sources}
+        return horizons.pop() if len(horizons) == 1 else None
+
+    @property
     def image_size(self) -> int | None:
         """The (square) observation image size, which envs render at for its policies."""
         shape = self.features.get(IMAGE_KEY, {}).get("shape")
@@ -520,7 +565,8 @@ class DatasetAppender:
     for both: only on `flush()`, e.g. beside a training checkpoint). `metadata` maps a relative
     path to a JSON object written into a newly created dataset (e.g. the collection config).
     `image_writer` is lerobot's (threads, processes) writing PNGs in the background ((0, 0): in
-    `add_frame`; bench/collect.py measures both).
+    `add_frame`; bench/collect.py measures both). `fps` is a new dataset's (the env's own; lerobot
+    writes timestamps frame_index / fps); an existing dataset keeps its own.
     """
 
     def __init__(
@@ -532,6 +578,7 @@ class DatasetAppender:
         flush_seconds: float = 30.0,
         metadata: dict[str, Any] | None = None,
         image_writer: tuple[int, int] = (0, 0),
+        fps: int = FPS,
     ) -> None:
         if image_writer[1] and not image_writer[0]:  # its processes would start no thread
             raise CcrigError("lerobot's image-writer processes need at least one thread each")
@@ -539,7 +586,7 @@ class DatasetAppender:
         self.staging = _staging_dir(self.root)
         self.features, self.robot_type = features, robot_type
         self.flush_episodes, self.flush_seconds = flush_episodes, flush_seconds
-        self.metadata = metadata or {}
+        self.metadata, self.fps = metadata or {}, int(fps)
         self._writer: LeRobotDataset | None = None
         self._pending, self._last_flush = 0, time.monotonic()
         self._lock = writer_lock(self.root)  # held until the appender closes
@@ -571,7 +618,7 @@ class DatasetAppender:
         if not self.root.exists():
             writer = LeRobotDataset.create(
                 repo_id_for(self.root),
-                FPS,
+                self.fps,
                 self.features,
                 root=self.staging,
                 robot_type=self.robot_type,

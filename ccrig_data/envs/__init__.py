@@ -13,6 +13,7 @@ import os
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import gymnasium as gym  # noqa: E402
+import numpy as np  # noqa: E402
 
 from ccrig_data.envs.protocol import GoalEnv  # noqa: E402
 from ccrig_data.errors import CcrigError  # noqa: E402
@@ -25,6 +26,13 @@ for _name, _env_id in ENV_IDS.items():
         gym.register(_env_id, f"ccrig_data.envs.{_name}:{_CLASSES[_name]}", max_episode_steps=None)
 
 
+# The keywords ccrig passes to an env's constructor, each only when it has a value and only when
+# the constructor names it (or takes **kwargs): the image size (collect's --image-size; eval and
+# finetune: the dataset's) and the episode length (collect's --horizon; eval and finetune: the
+# horizon the dataset was collected with). ccrig never passes render_mode= (protocol.py).
+CONSTRUCTOR_KEYWORDS = ("image_size", "horizon")
+
+
 def _accepted(env_id: str, given: dict) -> dict:
     """The given (not None) arguments that the env's constructor takes: ours take image_size and
     horizon; a user's env gets them only if its signature names them."""
@@ -35,14 +43,55 @@ def _accepted(env_id: str, given: dict) -> dict:
     return {k: v for k, v in given.items() if v is not None and (anything or k in params)}
 
 
-GOAL_API = ("sample_goal", "set_goal", "render_goal", *GoalEnv.__annotations__)
+# `fps` is checked apart: an attribute, or gymnasium's `metadata["render_fps"]` (`env_fps`)
+GOAL_API = (
+    "sample_goal",
+    "set_goal",
+    "render_goal",
+    *(a for a in GoalEnv.__annotations__ if a != "fps"),
+)
+
+
+def env_fps(env: gym.Env) -> int | None:
+    """The env's control rate in Hz, the dataset's fps: its `fps` attribute, else gymnasium's
+    `metadata["render_fps"]`; None when it has neither."""
+    fps = getattr(env, "fps", None)
+    if fps is None:
+        fps = (getattr(env, "metadata", None) or {}).get("render_fps")
+    return fps
+
+
+def _check_fps(name: str, fps) -> None:
+    whole = isinstance(fps, int | float) and not isinstance(fps, bool) and float(fps).is_integer()
+    if not whole or not 1 <= fps <= 100_000:
+        raise CcrigError(
+            f"env {name!r} has fps {fps!r}: an env needs `fps` (or metadata['render_fps']), a "
+            "whole number of steps per second (LeRobot datasets store an integer fps); see "
+            "ccrig_data/envs/protocol.py"
+        )
+
+
+def goal_dim(env: gym.Env) -> int | None:
+    """The size of the env's goal space (`desired_goal`), None when its observation space does
+    not say."""
+    spaces = getattr(env.observation_space, "spaces", None) or {}
+    space = spaces.get("desired_goal")
+    return int(np.prod(space.shape)) if space is not None and space.shape is not None else None
+
+
+def state_dim(env: gym.Env) -> int | None:
+    spaces = getattr(env.observation_space, "spaces", None) or {}
+    space = spaces.get("state")
+    return int(np.prod(space.shape)) if space is not None and space.shape is not None else None
 
 
 def make_env(
     name: str, image_size: int | None = None, horizon: int | None = None, **kwargs
 ) -> gym.Env:
     """The one env factory: a short name ("pusher", "nav2d") or any gymnasium id, checked
-    against the goal API of `protocol.py`; `image_size` / `horizon` are passed only when given.
+    against the goal API of `protocol.py`; `image_size` / `horizon` are passed only when given
+    (and only to a constructor that takes them: `CONSTRUCTOR_KEYWORDS`). An env whose `horizon`
+    then differs from the one asked for, or whose fps is not a whole number, is refused.
 
     A user's own goal env plugs in by id, registered or importable (`"my_pkg:MyRobot-v0"`
     imports my_pkg first, gymnasium's convention). Returns the bare env (`.unwrapped`):
@@ -63,10 +112,23 @@ def make_env(
     except TypeError as exc:
         raise CcrigError(f"env {name!r} does not take {sorted(kwargs)} ({exc})") from None
     missing = [attr for attr in GOAL_API if not hasattr(env, attr)]
+    if env_fps(env) is None:
+        missing.append("fps (or metadata['render_fps'])")
     if missing:
         env.close()
         raise CcrigError(
             f"env {name!r} lacks part of the goal API: {', '.join(missing)}; "
             "see ccrig_data/envs/protocol.py"
         )
+    try:
+        _check_fps(name, env_fps(env))
+        if horizon is not None and env.horizon != horizon:
+            raise CcrigError(
+                f"env {name!r} runs {env.horizon}-step episodes, not the {horizon} asked for "
+                "(its constructor takes no horizon=); pass its own horizon or give it a horizon= "
+                "keyword (ccrig_data/envs/protocol.py)"
+            )
+    except CcrigError:
+        env.close()
+        raise
     return env
