@@ -158,7 +158,9 @@ class FinetuneConfig:
     """Everything a finetune run depends on; saved as FT_DIR/config.json."""
 
     run: str = option(help="the offline-rl run to start from")
-    dataset: str = option(help="the dataset the rollouts are appended to")
+    dataset: str = option(
+        help="the dataset the rollouts are appended to: it grows (copy it first to keep it as it is)"
+    )
     env: str = option(help="pusher, nav2d or a gymnasium id with the goal API (envs/protocol.py)")
     out: str = option(help="finetune run directory to write")
     episodes: int = option(50, "on-policy episodes in total")
@@ -176,6 +178,14 @@ class FinetuneConfig:
     eval_episodes: int = option(10, "episodes per evaluation")
     save_every: int = option(5, "episodes between dataset commits and checkpoints")
     threads: int = option(0, "torch CPU threads (0: torch's default)")
+    horizon: int | None = option(
+        None,
+        "steps per episode (default: the horizon the dataset was collected with, else the "
+        "env's); another than the data's needs --allow-other-horizon",
+    )
+    allow_other_horizon: bool = option(
+        False, "let --horizon differ from the data's (the dataset then mixes episode lengths)"
+    )
 
     def validate(self) -> None:
         if self.episodes <= 0 or self.eval_episodes <= 0 or self.save_every <= 0:
@@ -190,6 +200,8 @@ class FinetuneConfig:
         check_range("--seed", self.seed, 0, 2**32 - 1)
         if self.updates_per_episode is not None:
             check_range("--updates-per-episode", self.updates_per_episode, 0, 1_000_000)
+        if self.horizon is not None:
+            check_range("--horizon", self.horizon, 2, 100_000)
 
 
 # Every evaluation reports these beside the policy, on the same episodes: uniform-random actions,
@@ -202,14 +214,20 @@ class EvalConfig:
     """`ccrig eval` settings; saved beside the metrics they produced."""
 
     run: str = option(help="an offline-rl (or finetune) run directory")
-    env: str | None = option(None, "goal-image rollouts in this env (pusher or nav2d)")
+    env: str | None = option(
+        None,
+        "goal-image rollouts in this env: pusher, nav2d or a gymnasium id with the goal API "
+        "(my_pkg.module:MyEnv-v0, ccrig_data/envs/protocol.py)",
+    )
     dataset: str | None = option(None, "held-out diagnostics on a dataset instead")
     episodes: int = option(10, "rollouts (each its own env seed)")
     seed: int = option(0, "first env seed")
     video: bool = option(False, "write MP4s of the first rollouts beside the goal")
     videos: int = option(3, "rollouts recorded with --video")
     goal_image: str | None = option(None, "a goal image (PNG) instead of env-sampled goals")
-    horizon: int | None = option(None, "steps per episode (default: the env's)")
+    horizon: int | None = option(
+        None, "steps per episode (default: the horizon of the policy's data, else the env's)"
+    )
     device: Device = option("auto", "where to run: auto, cpu or cuda")
 
     def validate(self) -> None:
@@ -217,3 +235,5 @@ class EvalConfig:
             raise CcrigError("pass exactly one of --env (rollouts) or --dataset (diagnostics)")
         if self.episodes <= 0:
             raise CcrigError(f"--episodes must be positive, got {self.episodes}")
+        if self.horizon is not None:
+            check_range("--horizon", self.horizon, 1, 100_000)

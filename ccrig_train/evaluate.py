@@ -39,6 +39,7 @@ class GoalReachingPolicy:
     observer: Observer
     vae_dir: str | None = None  # where the VAE run (and its latent cache) lives
     image_size: int | None = None  # of the data it learned from; None: the env's default
+    horizon: int | None = None  # steps per episode of the data it learned from; None: the env's
 
     @property
     def method(self) -> str:
@@ -46,9 +47,11 @@ class GoalReachingPolicy:
 
     def save_spec(self, run_dir: Path) -> None:
         """Record how the policy encodes observations (policy.json), so `load` rebuilds it: the
-        method, the VAE, and the image size of the data it learned from (envs render at it)."""
+        method, the VAE, and the image size and horizon of the data it learned from (envs render
+        at that size and evaluation runs that many steps)."""
         vae = str(Path(self.vae_dir).resolve()) if self.vae_dir else None
         spec = {"method": self.method, "vae": vae, "image_size": self.image_size}
+        spec["horizon"] = self.horizon
         write_json(Path(run_dir) / POLICY_FILE, spec)
 
     @classmethod
@@ -68,7 +71,15 @@ class GoalReachingPolicy:
         dev = resolve_device(device)
         encoder = load_encoder(spec["vae"], str(dev)) if spec["vae"] is not None else None
         agent, _ = TD3.load(run_dir, dev, step=step)
-        return cls(agent, Observer(spec["method"], encoder), spec["vae"], spec.get("image_size"))
+        observer = Observer(spec["method"], encoder)
+        return cls(agent, observer, spec["vae"], spec.get("image_size"), spec.get("horizon"))
+
+    @staticmethod
+    def resumed_horizon(run_dir: str | Path, default: int | None) -> int | None:
+        """The horizon a run being resumed keeps: its policy.json's (None for a run saved before
+        policies recorded one: the env's, as it ran), else `default`."""
+        path = Path(run_dir) / POLICY_FILE
+        return read_json(path).get("horizon") if path.is_file() else default
 
     def act_latent(self, obs: np.ndarray, goal: np.ndarray) -> np.ndarray:
         """Action for one observation and goal already in the method's space."""
@@ -194,10 +205,13 @@ def evaluate_env(
 ) -> dict[str, Any]:
     """Policy and random-baseline metrics over `episodes` env episodes (seeds seed..seed+N-1).
 
+    `horizon` defaults to the policy's (the horizon its data was collected with), else the env's.
     `baseline=False` skips the baselines (periodic evaluation computes them once).
     """
-    from ccrig_data.envs import make_env
+    from ccrig_data.envs import env_fps, goal_dim, make_env
+    from ccrig_train.latents import check_oracle_goal
 
+    horizon = policy.horizon if horizon is None else horizon
     env = make_env(env_name, image_size=policy.image_size, horizon=horizon)
     try:
         if env.action_space.shape[0] != policy.agent.action_dim:
@@ -206,6 +220,8 @@ def evaluate_env(
                 f"{env.action_space.shape[0]}-D; evaluate in the env the data came from"
             )
         state_dim = env.observation_space["state"].shape[0]
+        if policy.method == "oracle":
+            check_oracle_goal(f"env {env_name}", goal_dim(env), state_dim)
         if policy.method == "oracle" and state_dim != policy.agent.obs_dim:
             raise CcrigError(
                 f"the oracle policy was trained on {policy.agent.obs_dim}-D states but "
@@ -226,7 +242,8 @@ def evaluate_env(
                 out = rollout(actor, env, seed + i, steps, rng, policy.observer, goal_image, record)
                 per_episode.append(out["metrics"])
                 if record:
-                    write_video(Path(video_dir) / f"episode_{i:03d}.mp4", out["frames"], env.fps)
+                    path = Path(video_dir) / f"episode_{i:03d}.mp4"
+                    write_video(path, out["frames"], env_fps(env))
             results[name] = _summarise(per_episode)
         if todo and cache is not None:
             write_json(cache, {b: results[b] for b in BASELINES})
@@ -338,8 +355,8 @@ def plot_curves(
 
 
 class PeriodicEval:
-    """`evaluate_env` during training: the baselines once (they never change), every row kept in
-    a CSV (`EvalLog`); returns the row's policy and baseline means for TensorBoard."""
+    """`evaluate_env` during training (at the policy's horizon): the baselines once (they never
+    change), every row kept in a CSV (`EvalLog`); returns the row's policy and baseline means."""
 
     def __init__(
         self, policy: GoalReachingPolicy, env: str, episodes: int, seed: int, csv: Path, start: int
@@ -422,8 +439,17 @@ def dataset_diagnostics(
     }
 
 
+def file_name_part(env: str) -> str:
+    """An env name as part of a file name: `my_pkg.module:MyEnv-v0` -> `my_pkg.module_MyEnv-v0`
+    (no `:`, which some file systems and tools refuse, and no `/`, which would be a folder)."""
+    import re
+
+    return re.sub(r"[^A-Za-z0-9._-]", "_", env)
+
+
 def evaluate(config: EvalConfig) -> Path:
-    """Run `ccrig eval`; returns the metrics JSON path (RL_DIR/eval_<env>.json / eval_dataset.json)."""
+    """Run `ccrig eval`; returns the metrics JSON path (RL_DIR/eval_<env>.json /
+    eval_dataset.json; the env name with `:` and `/` as `_`: `file_name_part`)."""
     config.validate()
     run_dir = Path(config.run)
     policy = GoalReachingPolicy.load(run_dir, config.device)
@@ -437,7 +463,8 @@ def evaluate(config: EvalConfig) -> Path:
                 raise CcrigError("an oracle policy takes goal states, not --goal-image")
             goal = _load_goal_image(config.goal_image, policy.observer.encoder.image_size)
         suffix = "_goal_image" if goal is not None else ""
-        video_dir = run_dir / f"videos_{config.env}{suffix}" if config.video else None
+        name = file_name_part(config.env)
+        video_dir = run_dir / f"videos_{name}{suffix}" if config.video else None
         result = evaluate_env(
             policy,
             config.env,
@@ -448,7 +475,7 @@ def evaluate(config: EvalConfig) -> Path:
             videos=config.videos,
             goal_image=goal,
         )
-        path = run_dir / f"eval_{config.env}{suffix}.json"
+        path = run_dir / f"eval_{name}{suffix}.json"
         if goal is not None:
             result["note"] = (
                 "every episode pursued the given goal image; the state metrics are measured "

@@ -34,27 +34,72 @@ from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
 DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # docs/original-settings.md (TD3)
-RESUMABLE = frozenset(
+RESUMABLE = frozenset(  # allow_other_horizon: a run saved before it existed resumes too
     {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
+    | {"allow_other_horizon"}
 )
 # lerobot's own columns, which no env produces
 _INDEX_FEATURES = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
 
 def _check_features(env: Any, info: dict) -> None:
-    """The env must produce exactly the dataset's features, or lerobot would refuse the frames."""
+    """The env must produce exactly the dataset's features, or lerobot would refuse the frames:
+    one line naming each key that differs (its shape in the env and in the dataset), and the
+    ones only one side has."""
     from ccrig_data.dataset import CONTEXT_FRAME_KEY, dataset_features
 
     mine = {k: list(v["shape"]) for k, v in dataset_features(env).items()}
     if CONTEXT_FRAME_KEY not in info["features"]:  # optional: datasets from before it, yours
         del mine[CONTEXT_FRAME_KEY]
-    theirs = {k: list(info["features"][k]["shape"]) for k in info["features"] if k in mine}
-    missing = sorted(set(info["features"]) - set(mine) - _INDEX_FEATURES)
-    if mine != theirs or missing:
+    theirs = {k: list(v["shape"]) for k, v in info["features"].items() if k not in _INDEX_FEATURES}
+    differ = [
+        f"{k} {mine[k]} vs {theirs[k]}"
+        for k in sorted(mine)
+        if k in theirs and mine[k] != theirs[k]
+    ]
+    only_env = sorted(set(mine) - set(theirs))
+    only_data = sorted(set(theirs) - set(mine))
+    if differ or only_env or only_data:
+        parts = [f"shapes differ (env vs dataset): {', '.join(differ)}"] if differ else []
+        parts += [f"only the env has {', '.join(only_env)}"] if only_env else []
+        parts += [f"only the dataset has {', '.join(only_data)}"] if only_data else []
         raise CcrigError(
-            f"the env's frames {mine} do not match the dataset's features "
-            f"(missing {missing}, dataset {theirs}); finetune in the env the data came from"
+            f"the env's frames do not match the dataset's features ({'; '.join(parts)}); "
+            "finetune in the env the data came from"
         )
+
+
+def _horizon(config: FinetuneConfig, ds: Any, resume: bool) -> int | None:
+    """The episode length: --horizon, else the dataset's (collect recorded it), else the env's
+    (None); a resumed run keeps its own. Another than the data's is refused unless
+    --allow-other-horizon: the rollouts join the dataset, which would then mix episode lengths."""
+    from ccrig_train.evaluate import GoalReachingPolicy
+
+    data = ds.horizon
+    if config.horizon is None:
+        return GoalReachingPolicy.resumed_horizon(config.out, data) if resume else data
+    if data is not None and config.horizon != data and not config.allow_other_horizon:
+        raise CcrigError(
+            f"--horizon {config.horizon} differs from the {data} steps per episode {ds.root} was "
+            "collected with; drop --horizon, or pass --allow-other-horizon to append episodes "
+            "of another length"
+        )
+    return config.horizon
+
+
+def _check_env(env: Any, name: str, ds: Any, method: str) -> None:
+    """The env's frames, rate and (oracle) goals against the dataset's, before anything is written."""
+    from ccrig_data.envs import env_fps, goal_dim, state_dim
+    from ccrig_train.latents import check_oracle_goal
+
+    _check_features(env, ds.info)
+    if int(env_fps(env)) != ds.fps:
+        raise CcrigError(
+            f"env {name!r} runs at {env_fps(env)} fps but {ds.root} was recorded at {ds.fps} fps;"
+            " finetune in the env the data came from"
+        )
+    if method == "oracle":
+        check_oracle_goal(f"env {name}", goal_dim(env), state_dim(env))
 
 
 def explore_episode(
@@ -95,8 +140,9 @@ def explore_episode(
         observations.append(obs)
         latents.append(latent)
     n = len(actions)  # the final observation has no action: it is not a dataset frame
+    context = info.get("context") or {}  # an env without context may leave it out
     return {
-        "frames": episode_frames(observations, actions, info["context"], reset_obs),
+        "frames": episode_frames(observations, actions, context, reset_obs),
         "obs": np.stack(latents[:n]),
         "action": np.stack(actions),
         "goal": goal,
@@ -131,8 +177,10 @@ def finetune(
         # one writer: a concurrent collect or finetune is refused
         stack.enter_context(writer_lock(root))
         ds = Dataset.open(root)
-        env = stack.enter_context(closing(make_env(config.env, image_size=ds.image_size)))
-        _check_features(env, ds.info)
+        horizon = _horizon(config, ds, resume)
+        env = make_env(config.env, image_size=ds.image_size, horizon=horizon)
+        env = stack.enter_context(closing(env))
+        _check_env(env, config.env, ds, method)
         device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
@@ -156,7 +204,7 @@ def finetune(
             env_steps = 0
         save_config(config, out)
         observer = Observer(method, encoder)
-        policy = GoalReachingPolicy(agent, observer, offline.vae, ds.image_size)
+        policy = GoalReachingPolicy(agent, observer, offline.vae, ds.image_size, env.horizon)
         policy.save_spec(out)
         epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
         updates = env.horizon if config.updates_per_episode is None else config.updates_per_episode

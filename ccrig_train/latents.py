@@ -3,7 +3,9 @@
 - `ccrig`: zbar = [mu(s_t, s0), z_c(s0)] from a CC-VAE run (the last `context_dim` entries are z_c);
 - `rig`:   mu(s_t) from a plain VAE run (no context);
 - `oracle`: the true state `observation.state` (goals in state space; for the pusher the state
-  [hand xy, puck xy] is exactly the env's goal space).
+  [hand xy, puck xy] is exactly the env's goal space). The oracle needs goals that are the whole
+  state (`check_oracle_goal`): an env whose goal is a slice of its state (FetchPush's object
+  position) is refused before any work; its images still serve `ccrig` and `rig`.
 
 `dataset_latents` encodes every frame in big batches and caches the result as .npy keyed by the
 encoder's and the dataset's fingerprints (a retrained VAE or appended episodes miss the cache).
@@ -69,8 +71,35 @@ def check_method(method: str, encoder: Any | None) -> None:
         )
 
 
+ORACLE_GOAL_RULE = (
+    "the oracle needs goals that are the whole state (desired_goal the same size as state, "
+    "achieved_goal == state); use --method ccrig or rig, whose goals are images "
+    "(ccrig_data/envs/protocol.py)"
+)
+
+
+def check_oracle_goal(where: str, goal_dim: int | None, state_dim: int | None) -> None:
+    """Refuse an oracle whose goals are not states (the policy's goal input is a state), in one
+    line, before any work; unknown sizes (a dataset collected elsewhere) pass."""
+    if goal_dim is not None and state_dim is not None and goal_dim != state_dim:
+        raise CcrigError(
+            f"--method oracle: {where} has {goal_dim}-D goals but {state_dim}-D states; "
+            + ORACLE_GOAL_RULE
+        )
+
+
 def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """The action box from the dataset's stats (min/max); [-1, 1] when stats are missing."""
+    """The action box: the env's, as collect recorded it; else from the dataset's stats
+    (min/max); [-1, 1] when stats are missing."""
+    from ccrig_data.config import COLLECT_CONFIG
+
+    collect_path = Path(root) / COLLECT_CONFIG
+    collected = read_json(collect_path) if collect_path.is_file() else {}
+    low, high = collected.get("action_low"), collected.get("action_high")
+    if low is not None and high is not None and len(low) == len(high) == action_dim:
+        low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+        if np.isfinite(low).all() and np.isfinite(high).all():
+            return low, high
     stats_path = Path(root) / "meta" / "stats.json"
     stats = read_json(stats_path).get(ACTION_KEY, {}) if stats_path.is_file() else {}
     if "min" not in stats or "max" not in stats:

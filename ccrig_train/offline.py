@@ -21,7 +21,7 @@ from ccrig_data.errors import CcrigError
 from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import ReplayBuffer
 from ccrig_train.configs import OfflineRLConfig, RelabelConfig
-from ccrig_train.latents import DatasetLatents, check_method
+from ccrig_train.latents import DatasetLatents, check_method, check_oracle_goal
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.td3 import TD3
 
@@ -60,18 +60,40 @@ def build_buffer(
     return buffer
 
 
-def _env_action_bounds(env_name: str, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
-    """The eval env's action box, after checking that it fits the dataset's actions."""
-    from ccrig_data.envs import make_env
+def _env_action_bounds(
+    env_name: str, action_dim: int, method: str, image_size: int | None, horizon: int | None
+) -> tuple[np.ndarray, np.ndarray]:
+    """The eval env's action box, after checking that it fits the dataset's actions (and, for the
+    oracle, that its goals are states)."""
+    from ccrig_data.envs import goal_dim, make_env, state_dim
 
-    with closing(make_env(env_name)) as env:
+    with closing(make_env(env_name, image_size=image_size, horizon=horizon)) as env:
         space = env.action_space
+        if method == "oracle":
+            check_oracle_goal(f"--eval-env {env_name}", goal_dim(env), state_dim(env))
     if space.shape != (action_dim,):
         raise CcrigError(
             f"the dataset's actions are {action_dim}-D but {env_name} takes "
             f"{space.shape[0]}-D actions; --eval-env must be the data's env"
         )
     return space.low.astype(np.float32), space.high.astype(np.float32)
+
+
+def _check_inputs(config: OfflineRLConfig, ds) -> tuple[np.ndarray, np.ndarray] | None:
+    """What can be refused from the dataset's metadata and the eval env alone, before the run
+    directory exists: the oracle's goal rule, and the eval env's action box (returned)."""
+    from ccrig_data.dataset import ACTION_KEY, STATE_KEY
+
+    state = ds.features.get(STATE_KEY, {}).get("shape")
+    if config.method == "oracle":
+        collected = ds.collection or {}
+        state_size = int(np.prod(state)) if state else None
+        check_oracle_goal(f"the dataset {ds}", collected.get("goal_dim"), state_size)
+    if config.eval_env is None:
+        return None
+    action = ds.features.get(ACTION_KEY, {}).get("shape") or [0]
+    dim = int(np.prod(action))
+    return _env_action_bounds(config.eval_env, dim, config.method, ds.image_size, ds.horizon)
 
 
 def train_offline(
@@ -89,6 +111,7 @@ def train_offline(
     if config.vae is not None:  # absolute, so finetune and eval find it from any directory
         config = dataclasses.replace(config, vae=str(Path(config.vae).resolve()))
     ds = Dataset.open(config.dataset)  # before the run dir: a bad dataset writes nothing
+    eval_bounds = _check_inputs(config, ds)
     device = resolve_device(config.device)
     if config.threads:
         torch.set_num_threads(config.threads)
@@ -102,8 +125,8 @@ def train_offline(
     cache_dir = Path(config.cache_dir) if config.cache_dir else None
     latents = dataset_latents(ds, config.method, encoder, vae_dir, cache_dir, progress)
     obs_dim, action_dim = latents.obs.shape[1], latents.action.shape[1]
-    if config.eval_env is not None:  # the env's box, else the dataset's stats
-        low, high = _env_action_bounds(config.eval_env, action_dim)
+    if eval_bounds is not None:  # the env's box, else the dataset's record or stats
+        low, high = eval_bounds
     else:
         low, high = action_bounds(ds.root, action_dim)
     train_eps, heldout_eps = split_episodes(latents.episode_index, config.holdout, config.seed)
@@ -127,7 +150,9 @@ def train_offline(
             "heldout_episodes": heldout_eps.tolist(),
         },
     )
-    policy = GoalReachingPolicy(agent, Observer(config.method, encoder), config.vae, ds.image_size)
+    observer = Observer(config.method, encoder)
+    horizon = GoalReachingPolicy.resumed_horizon(out, ds.horizon) if resume else ds.horizon
+    policy = GoalReachingPolicy(agent, observer, config.vae, ds.image_size, horizon)
     policy.save_spec(out)
     evaluate = PeriodicEval(
         policy, config.eval_env, config.eval_episodes, config.seed, out / "eval.csv", start

@@ -34,6 +34,7 @@ def eval_(
     path = evaluate(config)
     result = json.loads(path.read_text())
     if config.env is not None:
+        typer.echo(f"{result['episodes']} episodes of {result['horizon']} steps in {config.env}")
         for who in ("policy", "random", "still"):
             line = ", ".join(f"{k} {v['mean']:.3f}±{v['std']:.3f}" for k, v in result[who].items())
             typer.echo(f"{who:>6}: {line}")

@@ -98,7 +98,8 @@ def test_rollouts_are_appended_and_earlier_episodes_never_change(offline_run, tm
         progress=False,
     )
     ds = open_dataset(data)  # lerobot opens the grown dataset
-    assert ds.num_episodes == 34 and ds.num_frames == 30 * 11 + 4 * 21  # s0, then horizon 20
+    # s0, then the data's horizon 10 (collect recorded it; nav2d's own is 20)
+    assert ds.num_episodes == 34 and ds.num_frames == 30 * 11 + 4 * 11
     assert frame_rows(data)[: len(before)] == before
     cols = read_columns(
         data, ["episode_index", "frame_index", "context_frame", "observation.state"]
