@@ -1,9 +1,30 @@
 """The goal API every ccrig environment offers (and that a user's own env must offer to plug in).
 
+Every command names an env the same way: `pusher`, `nav2d`, or a gymnasium id, registered or
+importable in the `module:Id` form (`ccrig collect --env my_pkg.module:MyRobot-v0`, and the same
+`--env` for `eval`, `finetune` and `offline-rl --eval-env`): gymnasium imports `my_pkg.module`
+first, whose import registers `MyRobot-v0`. `make_env` (envs/__init__.py) builds it.
+
+**Constructor.** ccrig passes at most two keywords, each only when it has a value and only when
+the constructor names it (or takes `**kwargs`); both are optional:
+
+- `image_size=` (int): the square image size, from collect's `--image-size` and, for eval and
+  finetune, the dataset's. An env without it must render at the dataset's size (finetune checks);
+- `horizon=` (int): steps per episode, from collect's `--horizon` and, for eval and finetune,
+  the horizon the dataset was collected with. An env without it keeps its own `horizon`, and a
+  different one asked for is refused in one line.
+
+ccrig never passes `render_mode=` (observations carry the image; gymnasium passes it only when
+asked), so the env must render without it.
+
 A goal-reaching env is a gymnasium env whose
 
 - observation is a dict with `image` (H x W x 3 uint8), `state` (float32 true state),
-  `achieved_goal` and `desired_goal` (float32, in goal space, a slice of the state);
+  `achieved_goal` and `desired_goal` (float32, in goal space: the whole state or a slice of it);
+  the image must not show the goal (goal images come from `render_goal`, hindsight goals from
+  the frames themselves: a goal marker drawn in every frame would make the two disagree);
+- `action_space` is a Box of any size and bounds (recorded in the dataset; offline-rl's actor
+  acts inside it);
 - `reset(seed=...)` draws a new context (object colour, walls, ...) deterministically per seed;
   `reset(options={"random_start": True})` may start anywhere (random-interaction collection asks
   for it; a plain reset starts a task, as evaluation and finetuning do), and
@@ -16,13 +37,31 @@ A goal-reaching env is a gymnasium env whose
   so s0 shows the context (colour, walls), not where the objects happened to start (the authors'
   s0 at reset);
 - `info` (from reset and step) carries `context` (a dict of float32 arrays, the per-episode
-  descriptors stored in the dataset as `context.<name>`) and the true-state metrics named by
-  `metric_names` (distances, `success`), measured against the current desired goal;
-- `sample_goal()` draws a goal state (np.float32, goal space), `set_goal(goal)` makes it the
-  desired goal, and `render_goal(goal)` renders the scene at that goal with the episode's
-  context without changing the current state;
-- attributes `horizon` (steps per episode; the env truncates there), `fps`, `state_names` (one
-  per entry of `state`), `metric_names`, `context_names` and `robot_type` (stored in the dataset).
+  descriptors stored in the dataset as `context.<name>`, exactly the names of `context_names`;
+  an env without context has `context_names = ()` and may leave `context` out) and the true-state
+  metrics named by `metric_names` (floats or bools, e.g. distances and `success`), measured
+  against the current desired goal;
+- `sample_goal()` draws a goal (np.float32, goal space), `set_goal(goal)` makes it the desired
+  goal, and `render_goal(goal)` renders the scene at that goal with the episode's context
+  without changing the current state: it must leave the state unchanged (simulator included), as
+  evaluation and finetuning call it mid-episode and go on stepping;
+- attributes `horizon` (steps per episode; the env truncates there), `fps` (steps per second, a
+  whole number: the dataset's fps, its timestamps are frame_index / fps; gymnasium's
+  `metadata["render_fps"]` serves when there is no `fps` attribute), `state_names` (one per
+  entry of `state`), `metric_names`, `context_names` and `robot_type` (stored in the dataset).
+
+**Goals that are a slice of the state** (FetchPush's object position) work for `--method ccrig`
+and `rig`, whose goals are images. The oracle needs goals that are the whole state
+(`desired_goal` the size of `state`, `achieved_goal` == `state`): its policy takes the goal where
+it takes the state, and its relabelled rewards compare states; an oracle with a smaller goal is
+refused in one line before any work (offline-rl from the dataset's record, eval and finetune
+from the env).
+
+**What ccrig writes.** `collect` records in `meta/ccrig_collect.json` the horizon, the goal size
+and the action box beside its settings; eval and finetune default to that horizon, and finetune
+refuses another unless `--allow-other-horizon`. `finetune` appends its rollouts to `--dataset`
+(the dataset grows: the same offline-rl command then trains on more data), so to keep the
+original, copy it first (`cp -r data/mine data/mine-ft`) and finetune into the copy.
 
 Evaluation and finetuning use only this protocol, so a real-robot env that implements it works.
 """
