@@ -126,9 +126,14 @@ class OfflineRLConfig:
     holdout: float = option(0.1, "fraction of episodes held out for `ccrig eval --dataset`")
     save_every: int = option(5000, "checkpoint every N updates")
     log_every: int = option(250, "TensorBoard scalars every N updates")
-    eval_env: str | None = option(None, "evaluate periodically in this env (pusher or nav2d)")
+    eval_env: str | None = option(
+        None, "evaluate periodically in this env (pusher, nav2d or a gymnasium id)"
+    )
     eval_every: int = option(0, "updates between evaluations (0: none)")
     eval_episodes: int = option(10, "episodes per evaluation")
+    eval_horizon: int | None = option(
+        None, "steps per evaluation episode (default: the data's horizon)"
+    )
     cache_dir: str | None = option(
         None, "latent cache (default: $CCRIG_CACHE/latents, else VAE_RUN/latents)"
     )
@@ -148,7 +153,9 @@ class OfflineRLConfig:
         if self.eval_every < 0 or self.eval_episodes <= 0:
             raise CcrigError("--eval-every must be >= 0 and --eval-episodes positive")
         if self.eval_every and self.eval_env is None:
-            raise CcrigError("--eval-every needs --eval-env (pusher or nav2d)")
+            raise CcrigError("--eval-every needs --eval-env (pusher, nav2d or a gymnasium id)")
+        if self.eval_horizon is not None:
+            check_range("--eval-horizon", self.eval_horizon, 1, 100_000)
         if self.vae is None:  # the method name, and the VAE that ccrig / rig need
             check_method(self.method, None)
 

@@ -359,15 +359,25 @@ class PeriodicEval:
     change), every row kept in a CSV (`EvalLog`); returns the row's policy and baseline means."""
 
     def __init__(
-        self, policy: GoalReachingPolicy, env: str, episodes: int, seed: int, csv: Path, start: int
+        self,
+        policy: GoalReachingPolicy,
+        env: str,
+        episodes: int,
+        seed: int,
+        csv: Path,
+        start: int,
+        horizon: int | None = None,
     ) -> None:
         self.policy, self.env, self.episodes, self.seed = policy, env, episodes, seed
+        self.horizon = horizon  # None: the policy's
         self.log = EvalLog(csv, start)
         self.baselines: dict[str, Any] | None = None
 
     def __call__(self, step: int, extra: dict[str, Any] | None = None) -> dict[str, float]:
         first = self.baselines is None
-        result = evaluate_env(self.policy, self.env, self.episodes, self.seed, baseline=first)
+        result = evaluate_env(
+            self.policy, self.env, self.episodes, self.seed, self.horizon, baseline=first
+        )
         if self.baselines is None:
             self.baselines = {b: result[b] for b in BASELINES}
         row = self.log.write(step, {**result, **self.baselines}, extra)

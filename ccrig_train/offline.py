@@ -27,7 +27,8 @@ from ccrig_train.td3 import TD3
 
 # Settings that may differ between a run and its --resume (everything else must match).
 RESUMABLE = frozenset(
-    {"steps", "save_every", "log_every", "eval_every", "eval_episodes", "device", "threads"}
+    {"steps", "save_every", "log_every", "eval_every", "eval_episodes", "eval_horizon"}
+    | {"device", "threads"}
 )
 
 
@@ -155,7 +156,13 @@ def train_offline(
     policy = GoalReachingPolicy(agent, observer, config.vae, ds.image_size, horizon)
     policy.save_spec(out)
     evaluate = PeriodicEval(
-        policy, config.eval_env, config.eval_episodes, config.seed, out / "eval.csv", start
+        policy,
+        config.eval_env,
+        config.eval_episodes,
+        config.seed,
+        out / "eval.csv",
+        start,
+        horizon=config.eval_horizon,
     )
     cadence = Cadence(config.log_every, config.save_every, config.eval_every)
     desc = f"offline-rl {config.method}"

@@ -55,6 +55,9 @@ class Scale:
     task_start_fraction: float = 0.0  # random episodes whose objects start at the task start
     bc_alpha: float = 0.0  # TD3+BC's alpha (0: plain TD3)
     critic_layer_norm: bool = False
+    # steps of an evaluation / finetune episode, when tasks are longer than the random episodes
+    # (pusher: 100-step tasks, 50-step random data); None: the data's horizon
+    task_horizon: int | None = None
 
 
 # The cpu profile's settings for both envs (why: the comment at "cpu" below).
@@ -65,17 +68,19 @@ SCALES: dict[str, dict[str, Scale]] = {
         "nav2d": Scale(
             1000, 20, 2000, 4000, 20, (0,), curve_points=2, hidden=(256, 256), vae_batch=64
         ),
-        "pusher": Scale(60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256)),
+        "pusher": Scale(
+            60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256), task_horizon=100
+        ),
     },
     "small": {
         "nav2d": Scale(1000, 20, 2500, 6000, 30, (0, 1), finetune_episodes=20),
-        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10),
+        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10, task_horizon=100),
     },
     # small's data and RL with 3x the VAE training: does a better representation separate the
     # methods? (copying small's work dir in first resumes its VAE runs instead of starting over)
     "medium": {
         "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
-        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1)),
+        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1), task_horizon=100),
     },
     # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
     # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
@@ -84,11 +89,15 @@ SCALES: dict[str, dict[str, Scale]] = {
     # same. Curves evaluate 25 episodes (as run: eval / 2 when it evaluated 50).
     "cpu": {
         "nav2d": Scale(1000, 20, finetune_episodes=1000, finetune_evals=10, **CPU),
-        "pusher": Scale(1000, 50, finetune_episodes=600, finetune_evals=12, **CPU),
+        "pusher": Scale(
+            1000, 50, finetune_episodes=600, finetune_evals=12, task_horizon=100, **CPU
+        ),
     },
     "paper": {
         "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),
-        "pusher": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000),
+        "pusher": Scale(
+            1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000, task_horizon=100
+        ),
     },
 }
 
@@ -224,6 +233,7 @@ def _offline(
         eval_env=env,
         eval_every=max(scale.rl_steps // scale.curve_points, 1),
         eval_episodes=scale.curve_episodes or max(scale.eval_episodes // 2, 5),
+        eval_horizon=scale.task_horizon,
         threads=cfg.threads,
     )
     with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}"):
@@ -235,7 +245,12 @@ def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig
 
     path = run / f"eval_{env}.json"
     config = EvalConfig(
-        run=str(run), env=env, episodes=scale.eval_episodes, seed=1000 + seed, device=cfg.device
+        run=str(run),
+        env=env,
+        episodes=scale.eval_episodes,
+        seed=1000 + seed,
+        horizon=scale.task_horizon,
+        device=cfg.device,
     )
     if not _same_eval(path, config):  # a missing file, or one a `ccrig eval` by hand overwrote
         evaluate(config)
@@ -247,7 +262,7 @@ def _same_eval(path: Path, config: Any) -> bool:
     if not path.is_file():
         return False
     stored = read_json(path).get("config", {})
-    return all(stored.get(k) == getattr(config, k) for k in ("env", "episodes", "seed"))
+    return all(stored.get(k) == getattr(config, k) for k in ("env", "episodes", "seed", "horizon"))
 
 
 def _finetune(
@@ -266,6 +281,8 @@ def _finetune(
         device=cfg.device,
         eval_every=max(scale.finetune_episodes // scale.finetune_evals, 1),
         eval_episodes=scale.curve_episodes or max(scale.eval_episodes // 2, 5),
+        horizon=scale.task_horizon,
+        allow_other_horizon=scale.task_horizon is not None,
         threads=cfg.threads,
     )
     done = (

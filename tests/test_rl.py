@@ -431,3 +431,25 @@ def test_eval_baselines_are_computed_once_per_task_set(nav, tmp_path, monkeypatc
         assert again[b] == first[b] and other[b] != first[b]
     assert again["policy"] == first["policy"]
     assert "baselines_cached" not in evaluate_env(policy, "nav2d", 3, seed=5, baseline=False)
+
+
+def test_periodic_evaluation_runs_at_eval_horizon(nav, tmp_path, monkeypatch):
+    """--eval-horizon: offline-rl's periodic evaluation runs tasks of that length (the pusher's
+    are 100 steps on 50-step random data), not the data's horizon."""
+    from ccrig_data.envs import make_env as real_make_env
+
+    horizons = []
+
+    def recording_make_env(name, **kw):
+        env = real_make_env(name, **kw)
+        horizons.append(env.horizon)
+        return env
+
+    monkeypatch.setattr("ccrig_data.envs.make_env", recording_make_env)
+    config = OfflineRLConfig(
+        dataset=str(nav), out=str(tmp_path / "rl"), method="oracle", steps=2, td3=SMALL,
+        device="cpu", holdout=0.0, eval_env="nav2d", eval_every=2, eval_episodes=1,
+        eval_horizon=7,
+    )  # fmt: skip
+    train_offline(config, progress=False)
+    assert horizons[-1] == 7 and (tmp_path / "rl" / "eval.csv").is_file()
