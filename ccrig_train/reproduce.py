@@ -87,10 +87,22 @@ SCALES: dict[str, dict[str, Scale]] = {
     # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
     # (per-episode std 0.033; section 5); nav2d evaluates cheaply (20 steps, OpenCV) and gets the
     # same. Curves evaluate 25 episodes (as run: eval / 2 when it evaluated 50).
+    # The pusher's offline stage pushes (reproduction.md, section 7): random episodes that start
+    # the puck where tasks do, TD3+BC (alpha 10) with LayerNorm critics, hindsight-heavy goals
+    # (offline: 80% future, 20% random dataset states / N(0, I)), 20k updates.
     "cpu": {
         "nav2d": Scale(1000, 20, finetune_episodes=1000, finetune_evals=10, **CPU),
         "pusher": Scale(
-            1000, 50, finetune_episodes=600, finetune_evals=12, task_horizon=100, **CPU
+            1000,
+            50,
+            finetune_episodes=600,
+            finetune_evals=12,
+            task_horizon=100,
+            task_start_fraction=1.0,
+            bc_alpha=10.0,
+            critic_layer_norm=True,
+            relabel=(0.2, 0.0, 0.8),
+            **(CPU | dict(rl_steps=20_000)),
         ),
     },
     "paper": {
