@@ -19,6 +19,7 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import os
 import signal
 import time
 from collections.abc import Iterator
@@ -156,13 +157,22 @@ def _log(message: str) -> None:
     print(f"[reproduce] {message}", flush=True)
 
 
+STAGES_LOG = "stages.jsonl"  # in the work dir: every stage that ran, its sitting and wall time
+SITTING_ENV = "CCRIG_REPRODUCE_SITTING"  # set by reproduce_env, inherited by its job processes
+
+
 @contextlib.contextmanager
-def _stage(name: str) -> Iterator[None]:
-    """Log a stage that runs (stages already complete are skipped silently) and its wall time."""
+def _stage(name: str, work: Path) -> Iterator[None]:
+    """Log a stage that runs (stages already complete are skipped silently) and its wall time,
+    also as a line of WORK/stages.jsonl (which sitting ran it: results.json counts them)."""
     _log(f"{name} ...")
     t0 = time.perf_counter()
     yield
-    _log(f"{name}: {time.perf_counter() - t0:.0f} s")
+    wall = time.perf_counter() - t0
+    _log(f"{name}: {wall:.0f} s")
+    line = {"stage": name, "wall_s": round(wall, 1), "sitting": os.environ.get(SITTING_ENV)}
+    with open(Path(work) / STAGES_LOG, "a") as f:  # one short line per write: appends stay whole
+        f.write(json.dumps(line) + "\n")
 
 
 def _collect(env: str, scale: Scale, work: Path) -> Path:
@@ -179,7 +189,7 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
     done = (root / COLLECT_CONFIG).is_file()
     if done and read_json(root / "meta" / "info.json")["total_episodes"] >= scale.episodes:
         return root
-    with _stage(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}"):
+    with _stage(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}", work):
         return collect(config, resume=True, progress=False)  # starts it, or its parts, afresh
 
 
@@ -201,7 +211,7 @@ def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceC
             save_every=max(scale.vae_steps // 4, 1),
             threads=cfg.threads,
         )
-        with _stage(f"train-vae {model}: {scale.vae_steps} steps -> {run}"):
+        with _stage(f"train-vae {model}: {scale.vae_steps} steps -> {run}", work):
             train_vae(config, resume=(run / "config.json").is_file(), progress=False)
     if not (run / "report.json").is_file():
         vae_report(run, data, cfg.device)
@@ -248,7 +258,7 @@ def _offline(
         eval_horizon=scale.task_horizon,
         threads=cfg.threads,
     )
-    with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}"):
+    with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}", work):
         return train_offline(config, resume=(run / "config.json").is_file(), progress=False)
 
 
@@ -265,7 +275,8 @@ def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig
         device=cfg.device,
     )
     if not _same_eval(path, config):  # a missing file, or one a `ccrig eval` by hand overwrote
-        evaluate(config)
+        with _stage(f"eval {run.name}: {scale.eval_episodes} episodes", run.parent):
+            evaluate(config)
     return read_json(path)
 
 
@@ -303,7 +314,7 @@ def _finetune(
         and ((out / "curve.csv").read_text().splitlines()[-1].split(",")[1] == str(config.episodes))
     )
     if not done:
-        with _stage(f"finetune {run.name}: {scale.finetune_episodes} episodes -> {out}"):
+        with _stage(f"finetune {run.name}: {scale.finetune_episodes} episodes -> {out}", work):
             finetune(config, resume=(out / "config.json").is_file(), progress=False)
     return out
 
@@ -432,6 +443,7 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     work = _work_dir(env, cfg)
     work.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
+    os.environ[SITTING_ENV] = f"{time.time():.0f}-{os.getpid()}"
     data = _collect(env, scale, work)
     models = [m for m, needs in (("ccvae", "ccrig"), ("vae", "rig")) if needs in cfg.methods]
     trained = _in_processes(cfg.jobs, [(_train_vae, m, data, scale, work, cfg) for m in models])
@@ -462,8 +474,16 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
-    write_json(out / "results.json", {"config": dataclasses.asdict(cfg), "results": results})
-    _log(f"{env}: wrote {out}/table.md and figures; {time.perf_counter() - t0:.0f} s this sitting")
+    log = work / STAGES_LOG
+    stages = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
+    sitting = {
+        "wall_s": round(time.perf_counter() - t0, 1),  # this sitting, skipped stages included
+        "sittings": len({s["sitting"] for s in stages}),  # the sittings that ran any stage
+        "stages": stages,
+    }
+    results_json = {"config": dataclasses.asdict(cfg), **sitting, "results": results}
+    write_json(out / "results.json", results_json)
+    _log(f"{env}: wrote {out}/table.md and figures; {sitting['wall_s']:.0f} s this sitting")
     return results
 
 

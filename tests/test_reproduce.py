@@ -48,11 +48,18 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
         assert (out / name).is_file(), name
     assert "| still | - |" in (out / "table.md").read_text()
     assert "offline-rl oracle seed 1" in first and " s\n" in first  # stages print wall times
+    timing = json.loads((out / "results.json").read_text())
+    assert timing["wall_s"] > 0 and timing["sittings"] == 1
+    stages = [s["stage"] for s in timing["stages"]]
+    assert any(s.startswith("offline-rl oracle seed 1") for s in stages)
+    assert any(s.startswith("eval rl-oracle-s1") for s in stages)
 
     reproduce(config)  # everything is complete: no stage runs again
     second = capfd.readouterr().out
     assert "..." not in second
-    assert json.loads((out / "results.json").read_text())["results"] == results
+    again = json.loads((out / "results.json").read_text())
+    assert again["results"] == results
+    assert again["sittings"] == 1 and again["stages"] == timing["stages"]  # nothing ran this time
 
 
 def test_killing_reproduce_stops_its_worker_processes():
