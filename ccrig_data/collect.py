@@ -20,7 +20,9 @@ import os
 import shutil
 from collections import deque
 from collections.abc import Iterator
+from concurrent.futures import FIRST_EXCEPTION, Executor, wait
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -89,6 +91,7 @@ def _make_env(config: CollectConfig):
 
 
 def _init_worker(config: CollectConfig) -> None:
+    _die_with_parent()
     _worker.update(env=_make_env(config), config=config)
 
 
@@ -106,15 +109,40 @@ def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict
         with contextlib.closing(_make_env(config)) as env:
             yield from (rollout_random_episode(env, i, config) for i in todo)
         return
-    ctx = mp.get_context("spawn")  # fresh processes: no inherited GL context or torch threads
-    with ctx.Pool(workers, initializer=_init_worker, initargs=(config,)) as pool:
+    with _worker_pool(workers, _init_worker, (config,)) as pool:
         ahead = deque()
         for i in todo:
-            ahead.append(pool.apply_async(_worker_rollout, (i,)))
+            ahead.append(pool.submit(_worker_rollout, i))
             if len(ahead) > IN_FLIGHT_PER_WORKER * workers:
-                yield ahead.popleft().get()
+                yield ahead.popleft().result()
         while ahead:
-            yield ahead.popleft().get()
+            yield ahead.popleft().result()
+
+
+@contextlib.contextmanager
+def _worker_pool(workers: int, initializer: Any, initargs: tuple = ()) -> Iterator[Executor]:
+    """`workers` fresh (spawned: no inherited GL context or torch threads) processes that die
+    with this one. A worker that dies (kill -9, out of memory) breaks the pool at once, and that
+    is a one-line error instead of waiting forever for its task; leaving the block early (an
+    error, Ctrl-C) stops the workers instead of waiting for their tasks."""
+    from concurrent.futures import ProcessPoolExecutor
+    from concurrent.futures.process import BrokenProcessPool
+
+    ctx = mp.get_context("spawn")
+    pool = ProcessPoolExecutor(workers, ctx, initializer=initializer, initargs=initargs)
+    try:
+        yield pool
+    except BrokenProcessPool:
+        raise CcrigError(
+            "a collection worker process died (killed, or out of memory); the episodes already "
+            "committed are kept: run the same command with --resume to continue"
+        ) from None
+    except BaseException:
+        for process in list(pool._processes.values()):  # no public way before Python 3.14
+            process.terminate()
+        raise
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
 
 
 def _parts_dir(root: Path) -> Path:
@@ -240,8 +268,8 @@ def _progress_bar(config: CollectConfig, done: int, progress: bool):
 
 
 def _die_with_parent() -> None:
-    """Pool initializer: a part worker dies with its parent (kill -9 included), so no orphan
-    goes on writing its part, and holding its lock, against the next `--resume` (Linux)."""
+    """Pool initializer: a worker dies with its parent (kill -9 included), so no orphan goes on
+    writing its part, and holding its lock, against the next `--resume` (Linux)."""
     import ctypes
     import signal
 
@@ -276,14 +304,14 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
         return sum(read_json(p)["total_episodes"] for p in infos if p.is_file())
 
     bar = _progress_bar(config, collected(), progress)
-    with mp.get_context("spawn").Pool(workers, _die_with_parent) as pool:
-        pending = pool.map_async(_collect_part, part_configs, chunksize=1)
-        while not pending.ready():
-            pending.wait(0.5)
+    with _worker_pool(workers, _die_with_parent) as pool:
+        pending = [pool.submit(_collect_part, c) for c in part_configs]
+        while not all(p.done() for p in pending):
+            wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
             bar.update(collected() - bar.n)
-        pending.get()
-        pool.close()
-        pool.join()
+            failed = [p for p in pending if p.done() and p.exception()]
+            if failed:
+                failed[0].result()  # the failure as its worker raised it; the others stop
     bar.update(collected() - bar.n)
     bar.close()
     start = time.perf_counter()

@@ -555,3 +555,63 @@ def test_overwrite_starts_over_from_the_parts_of_an_interrupted_collection(nav2d
     assert result.exit_code == 0, result.output
     assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 2
     assert not parts.exists()
+
+
+def _spawned_workers(pid: int, count: int, timeout: float = 120) -> list[int]:
+    """The pids of `count` spawned worker processes (multiprocessing's spawn_main) under `pid`."""
+    import time
+
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        found = []
+        for task in Path(f"/proc/{pid}/task").iterdir():
+            for child in (task / "children").read_text().split():
+                cmdline = Path(f"/proc/{child}/cmdline").read_bytes()
+                if b"spawn_main" in cmdline and b"resource_tracker" not in cmdline:
+                    found.append(int(child))
+        if len(found) >= count:
+            return found
+        time.sleep(0.1)
+    raise AssertionError(f"no {count} workers under {pid} within {timeout} s")
+
+
+@pytest.mark.parametrize("mode", ["parts", "env-worker"])
+def test_a_killed_worker_ends_the_collection_in_one_line_and_resume_continues(tmp_path, mode):
+    """kill -9 of one worker (a part writer of `--workers 2`, or the env worker of a growing
+    `--resume`): the parent ends within seconds, exit 2, one line; `--resume` then finishes."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    root = tmp_path / "d"
+    ccrig = [sys.executable, "-c", "from cli.main import main; main()"]
+    args = ["collect", "--env", "nav2d", "--horizon", "10", "--out", str(root), "--quiet"]
+    args += ["--flush-episodes", "5"]
+    if mode == "env-worker":  # a grown collection: one writer, its env stepped in a worker
+        subprocess.run([*ccrig, *args, "--episodes", "2", "--workers", "1"], check=True)
+        args += ["--resume", "--workers", "1"]
+    else:
+        args += ["--workers", "2"]
+    episodes = ["--episodes", "200"]
+    proc = subprocess.Popen([*ccrig, *args, *episodes], stderr=subprocess.PIPE, text=True)
+    try:
+        workers = _spawned_workers(proc.pid, 2 if mode == "parts" else 1)
+        os.kill(workers[0], signal.SIGKILL)
+        start = time.monotonic()
+        _, err = proc.communicate(timeout=60)
+        assert time.monotonic() - start < 30
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 2, err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "worker process died" in lines[0] and "--resume" in lines[0], err
+    resume = [] if mode == "env-worker" else ["--resume"]  # env-worker's args hold it already
+    resumed = subprocess.run(
+        [*ccrig, *args, *episodes, *resume], capture_output=True, text=True, timeout=300
+    )
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == 200
