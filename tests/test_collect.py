@@ -139,18 +139,18 @@ def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):
 
 
 def test_workers_run_at_most_a_few_episodes_ahead_of_the_writer(monkeypatch):
-    from multiprocessing.pool import Pool
+    from concurrent.futures import ProcessPoolExecutor
 
     from ccrig_data import collect as collect_mod
 
     submitted = []
-    real = Pool.apply_async
+    real = ProcessPoolExecutor.submit
 
-    def counting(self, func, args=(), *rest, **kw):
+    def counting(self, fn, /, *args, **kwargs):
         submitted.append(args[0])
-        return real(self, func, args, *rest, **kw)
+        return real(self, fn, *args, **kwargs)
 
-    monkeypatch.setattr(Pool, "apply_async", counting)
+    monkeypatch.setattr(ProcessPoolExecutor, "submit", counting)
     config = CollectConfig(env="nav2d", episodes=8, horizon=5, out="unused", workers=1)
     here = collect_mod._make_env(config)
     episodes = collect_mod._episodes(config, range(8), workers=1)
