@@ -48,28 +48,44 @@ class Encoder:
             )
         return resize_images(images, self.image_size)
 
-    @torch.no_grad()
-    def encode(self, images: Array, context_images: Array | None = None) -> torch.Tensor:
-        """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device; a CC-VAE needs
-        `context_images` (each row's s0; one image is broadcast to all rows)."""
+    @torch.inference_mode()
+    def context(self, context_images: Array) -> torch.Tensor:
+        """uint8 (N, H, W, 3) episode first frames -> z_c = e0(s0), float32 (N, context_dim):
+        what a rollout computes once per episode and passes to every `encode` after it."""
+        if self.kind != "ccvae":
+            raise CcrigError(f"a {self.kind} encoder has no context; only a CC-VAE does")
+        s0 = self._prepare(context_images)
+        out = [
+            self.model.encode_context(to_tensor(np.array(s0[i : i + BATCH]), self.device))
+            for i in range(0, len(s0), BATCH)
+        ]
+        return torch.cat(out) if out else torch.zeros(0, self.context_dim, device=self.device)
+
+    @torch.inference_mode()
+    def encode(
+        self,
+        images: Array,
+        context_images: Array | None = None,
+        z_c: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device; a CC-VAE needs each row's
+        s0 as `context_images` or its `context(s0)` as `z_c` (one row is broadcast to all)."""
         images = self._prepare(images)
-        if self.kind == "ccvae" and context_images is None:
-            raise CcrigError("a CC-VAE encoder needs context_images (the episode's first frame)")
         if self.kind == "ccvae":
-            context_images = self._prepare(context_images)
-            if len(context_images) == 1 and len(images) > 1:
-                context_images = np.broadcast_to(context_images, images.shape)
-            if len(context_images) != len(images):
-                raise CcrigError(f"{len(images)} images but {len(context_images)} context images")
+            if z_c is None and context_images is None:
+                raise CcrigError("a CC-VAE encoder needs context_images (the episode's first frame)")
+            z_c = self.context(context_images) if z_c is None else z_c.to(self.device)
+            if len(z_c) == 1 and len(images) > 1:
+                z_c = z_c.expand(len(images), -1)
+            if len(z_c) != len(images):
+                raise CcrigError(f"{len(images)} images but {len(z_c)} context images")
         out = []
         for i in range(0, len(images), BATCH):
             # np.array copies: memmaps are read-only
             s_t = to_tensor(np.array(images[i : i + BATCH]), self.device)
             if self.kind == "ccvae":
-                s0 = to_tensor(np.array(context_images[i : i + BATCH]), self.device)
-                z_c = self.model.encode_context(s0)
-                mu, _ = self.model.encode(s_t, z_c)
-                out.append(torch.cat([mu, z_c], dim=1))
+                mu, _ = self.model.encode(s_t, z_c[i : i + BATCH])
+                out.append(torch.cat([mu, z_c[i : i + BATCH]], dim=1))
             else:
                 out.append(self.model.encode(s_t)[0])
         return torch.cat(out) if out else torch.zeros(0, self.latent_dim, device=self.device)

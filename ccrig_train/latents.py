@@ -236,22 +236,22 @@ class Observer:
         check_method(method, encoder)
         self.method = method
         self.encoder = encoder
-        self._context: np.ndarray | None = None
+        self._z_c: Any | None = None  # the episode's z_c = e0(s0), encoded once at reset
 
     def reset(self, context_image: np.ndarray) -> None:
-        """Start an episode: remember s0 (the image at reset) for every encoding that follows."""
-        self._context = np.asarray(context_image, np.uint8)
+        """Start an episode: encode its s0 (the image at reset) once for every step that follows."""
+        if self.encoder is not None and self.encoder.context_dim:
+            self._z_c = self.encoder.context(np.asarray(context_image, np.uint8)[None])
 
     def _point(self, image: Any, state: np.ndarray | None, no_state: str) -> np.ndarray:
         if self.method == "oracle":
             if state is None:
                 raise CcrigError(no_state)
             return np.asarray(state, np.float32).reshape(-1)
-        if self.encoder.context_dim and self._context is None:
+        if self.encoder.context_dim and self._z_c is None:
             raise CcrigError("Observer.reset(s0) must be called before encoding with a CC-VAE")
-        context = self._context[None] if self.encoder.context_dim else None
         image = np.asarray(np.asarray(image)[None], np.uint8)
-        return self.encoder.encode(image, context).cpu().numpy()[0]
+        return self.encoder.encode(image, z_c=self._z_c).cpu().numpy()[0]
 
     def observe(self, image: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
         """One observation (H, W, 3) image / true state -> (D,) float32."""

@@ -182,7 +182,7 @@ class TD3:
             metrics["actor_loss"] = actor_loss.detach()
         return metrics
 
-    @torch.no_grad()
+    @torch.inference_mode()
     def act(self, obs: torch.Tensor | np.ndarray, goal: torch.Tensor | np.ndarray) -> np.ndarray:
         """Deterministic actions for (N, obs_dim) observations and (N, goal_dim) goals."""
         x = np.concatenate([np.asarray(obs, np.float32), np.asarray(goal, np.float32)], axis=1)
