@@ -73,7 +73,9 @@ class Encoder:
         images = self._prepare(images)
         if self.kind == "ccvae":
             if z_c is None and context_images is None:
-                raise CcrigError("a CC-VAE encoder needs context_images (the episode's first frame)")
+                raise CcrigError(
+                    "a CC-VAE encoder needs context_images (the episode's first frame)"
+                )
             z_c = self.context(context_images) if z_c is None else z_c.to(self.device)
             if len(z_c) == 1 and len(images) > 1:
                 z_c = z_c.expand(len(images), -1)
