@@ -20,6 +20,7 @@ import os
 import shutil
 import time
 from collections.abc import Iterable, Iterator
+from concurrent.futures import Future, ThreadPoolExecutor
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -566,7 +567,10 @@ class DatasetAppender:
     path to a JSON object written into a newly created dataset (e.g. the collection config).
     `image_writer` is lerobot's (threads, processes) writing PNGs in the background ((0, 0): in
     `add_frame`; bench/collect.py measures both). `fps` is a new dataset's (the env's own; lerobot
-    writes timestamps frame_index / fps); an existing dataset keeps its own.
+    writes timestamps frame_index / fps); an existing dataset keeps its own. `background=True`
+    writes each episode in one writer thread while the caller goes on (finetune: its TD3 updates
+    run meanwhile); `flush()` and closing wait for every queued episode first, and an episode's
+    failure is raised by the next call. The caller must not change `frames` once handed over.
     """
 
     def __init__(
@@ -579,6 +583,7 @@ class DatasetAppender:
         metadata: dict[str, Any] | None = None,
         image_writer: tuple[int, int] = (0, 0),
         fps: int = FPS,
+        background: bool = False,
     ) -> None:
         if image_writer[1] and not image_writer[0]:  # its processes would start no thread
             raise CcrigError("lerobot's image-writer processes need at least one thread each")
@@ -589,6 +594,8 @@ class DatasetAppender:
         self.metadata, self.fps = metadata or {}, int(fps)
         self._writer: LeRobotDataset | None = None
         self._pending, self._last_flush = 0, time.monotonic()
+        self._thread = ThreadPoolExecutor(1, "ccrig-writer") if background else None
+        self._queued: list[Future] = []
         self._lock = writer_lock(self.root)  # held until the appender closes
         self._lock.__enter__()
         try:
@@ -639,6 +646,19 @@ class DatasetAppender:
         `record` (JSON-able, e.g. the goal an on-policy rollout pursued) is appended with the
         episode's index to `meta/ccrig_episodes.jsonl` and committed together with the episode.
         """
+        if self._thread is None:
+            self._write_episode(frames, task, record)
+        else:
+            self._collect(wait=False)  # an earlier episode's failure surfaces here, not silently
+            self._queued.append(self._thread.submit(self._write_episode, frames, task, record))
+        self._pending += 1
+        elapsed = time.monotonic() - self._last_flush
+        if self._pending >= self.flush_episodes or elapsed >= self.flush_seconds:
+            self.flush()
+
+    def _write_episode(
+        self, frames: dict[str, np.ndarray], task: str, record: dict[str, Any] | None
+    ) -> None:
         if self._writer is None:
             self._writer = self._open_writer()
         if record is not None:
@@ -653,13 +673,18 @@ class DatasetAppender:
             for i in range(length):
                 self._writer.add_frame({k: v[i] for k, v in frames.items()} | {"task": task})
             self._writer.save_episode()
-        self._pending += 1
-        elapsed = time.monotonic() - self._last_flush
-        if self._pending >= self.flush_episodes or elapsed >= self.flush_seconds:
-            self.flush()
+
+    def _collect(self, wait: bool) -> None:
+        """Forget the written episodes (all of them, after waiting, if `wait`); raise the first
+        failure among them."""
+        done = [f for f in self._queued if wait or f.done()]
+        self._queued = [f for f in self._queued if f not in done]
+        for future in done:
+            future.result()
 
     def flush(self) -> None:
         """Finalize the staging copy and move its new files into the dataset."""
+        self._collect(wait=True)
         if self._writer is None or self._pending == 0:
             return
         with lerobot_speedups():
@@ -689,6 +714,8 @@ class DatasetAppender:
 
     def _close(self) -> None:
         try:
+            if self._thread is not None:
+                self._thread.shutdown(wait=True, cancel_futures=True)
             if self._writer is not None:
                 self._writer.finalize()
                 self._writer = None

@@ -12,6 +12,9 @@ and acts with Gaussian noise plus epsilon-random actions. The episode is written
 rollout goal, now and whenever the dataset is loaded again) and the latents its buffer used, so
 a resume rebuilds exactly that buffer.
 
+Speed: the episode is written to the dataset in a writer thread while the TD3 updates on it run
+(lerobot's writer costs about a third of an env step per frame); bench/finetune.py times the parts.
+
 Crash safety: every `save_every` episodes the dataset is committed, then the agent checkpointed.
 Progress is counted from the dataset's records tagged with this run, so a resume after kill -9
 never duplicates an episode; the agent restarts from its last checkpoint.
@@ -263,6 +266,9 @@ def finetune(
         )
         # commits only in save() (checkpoint order: dataset, then agent), so a kill -9 never leaves
         # the dataset with episodes the agent's checkpoint has not trained on: resume is exact
-        with DatasetAppender(ds.root, flush_episodes=math.inf, flush_seconds=math.inf) as appender:
+        # the writer thread writes an episode while the agent trains on it
+        with DatasetAppender(
+            ds.root, flush_episodes=math.inf, flush_seconds=math.inf, background=True
+        ) as appender:
             loop.fit(episode, save, evaluate)
         return out

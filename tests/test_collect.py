@@ -432,6 +432,33 @@ def test_lerobots_image_writer_threads_write_the_same_dataset(tmp_path):
     assert not (tmp_path / "none").exists()
 
 
+def test_a_background_writer_writes_the_same_dataset_and_raises_an_episodes_failure(tmp_path):
+    """finetune's writer thread: the same bytes as writing in the caller's thread; an episode
+    that fails there raises at the next call and commits nothing of itself."""
+    from ccrig_data.dataset import dataset_features
+
+    env = make_env("nav2d", horizon=10)
+    config = CollectConfig(env="nav2d", horizon=10)
+    episodes = [rollout_random_episode(env, i, config) for i in range(3)]
+    features, robot = dataset_features(env.unwrapped), env.unwrapped.robot_type
+    env.close()
+    written = []
+    for background in (False, True):
+        root = tmp_path / f"background-{background}"
+        with DatasetAppender(root, features, robot, background=background) as appender:
+            for episode in episodes[:2]:
+                appender.add_episode(episode, "random interaction", {"n": 1})
+        written.append((image_bytes(root), (root / "meta/ccrig_episodes.jsonl").read_text()))
+    assert written[0] == written[1] and len(written[0][0]) == 2 * 11
+    bad = {k: v for k, v in episodes[2].items() if k != "action"}
+    with pytest.raises(ValueError, match="action"):
+        with DatasetAppender(root, background=True) as appender:
+            appender.add_episode(bad, "random interaction")  # returns before it is written
+            appender.add_episode(episodes[2], "random interaction")
+    # raised at the second call or at the flush: either way nothing after the failure commits
+    assert image_bytes(root) == written[0][0] and open_dataset(root).num_episodes == 2
+
+
 def test_task_start_fraction_keeps_the_puck_at_the_task_start(tmp_path):
     """--task-start-fraction f: every 1/f-th episode starts the puck where tasks do (hand random),
     the others anywhere; the other episodes' data are those of f = 0 (no extra random draw)."""
