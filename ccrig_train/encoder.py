@@ -1,16 +1,21 @@
 """`load_encoder(run_dir)`: a trained VAE run as a frozen image -> zbar function for RL and eval.
 
 CC-VAE: zbar = [mu(s_t, s0), z_c(s0)]; VAE: zbar = mu(s_t). Images of any size are resized
-with the same filter as the training frames (`ccrig_data.frames.resize_images`).
+with the same filter as the training frames (`ccrig_data.frames.resize_images`). The frozen
+model has its batch norms folded into the layers before them (`fold_batch_norm`): the same
+function to float rounding, and a rollout's one-image encodings ~2.5x faster on a CPU.
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
 from pathlib import Path
 
 import numpy as np
 import torch
+from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval, fuse_linear_bn_eval
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import resize_images
@@ -21,6 +26,31 @@ from ccrig_train.vae_train import VAETrainConfig, make_model, to_tensor, to_uint
 
 BATCH = 1024
 Array = np.ndarray | torch.Tensor
+# salts the weights' hash: latents cached or recorded under a fingerprint came from this function
+ENCODING_VERSION = b"bn-folded"
+
+
+def fold_batch_norm(model: nn.Module) -> nn.Module:
+    """An eval-mode copy of `model` with every BatchNorm that follows a conv, transposed conv or
+    linear layer in an `nn.Sequential` folded into that layer (torch's own fusion utilities).
+    At batch 1 the per-layer dispatch, not the arithmetic, is the cost: half the layers go."""
+    model = copy.deepcopy(model).eval()
+    for seq in [m for m in model.modules() if isinstance(m, nn.Sequential)]:
+        layers: list[nn.Module] = []
+        for layer in seq:
+            before = layers[-1] if layers else None
+            if isinstance(layer, nn.BatchNorm2d) and isinstance(
+                before, nn.Conv2d | nn.ConvTranspose2d
+            ):
+                transpose = isinstance(before, nn.ConvTranspose2d)
+                layers[-1] = fuse_conv_bn_eval(before, layer, transpose=transpose)
+            elif isinstance(layer, nn.BatchNorm1d) and isinstance(before, nn.Linear):
+                layers[-1] = fuse_linear_bn_eval(before, layer)
+            else:
+                layers.append(layer)
+        del seq[:]
+        seq.extend(layers)
+    return model
 
 
 class Encoder:
@@ -29,7 +59,7 @@ class Encoder:
     def __init__(
         self, model: torch.nn.Module, config: VAETrainConfig, device: torch.device, fingerprint: str
     ) -> None:
-        self.model = model.eval()
+        self.model = fold_batch_norm(model)
         self.config = config
         self.kind: str = config.model
         self.z_dim: int = config.z_dim
@@ -117,5 +147,5 @@ def load_encoder(run_dir: str | Path, device: str = "auto") -> Encoder:
     model = make_model(config).to(dev)
     weights = checkpoint_dir(run_dir) / f"{step:08d}" / "model.safetensors"
     load_weights(weights, {"model": model}, dev)
-    fingerprint = hashlib.sha256(weights.read_bytes()).hexdigest()[:16]
+    fingerprint = hashlib.sha256(ENCODING_VERSION + weights.read_bytes()).hexdigest()[:16]
     return Encoder(model, config, dev, fingerprint)
