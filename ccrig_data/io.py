@@ -177,7 +177,11 @@ def prepare_run_dir(
         if not (out / "config.json").is_file():
             raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
         saved, mine = read_json(out / "config.json"), dataclasses.asdict(config)
-        diff = sorted(k for k in mine if k not in resumable and saved.get(k) != mine[k])
+        # a setting the run was saved without (an older ccrig) counts as its default
+        defaults = {f.name: f.default for f in dataclasses.fields(config)}
+        diff = sorted(
+            k for k in mine if k not in resumable and saved.get(k, defaults[k]) != mine[k]
+        )
         if diff:
             raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
         return out

@@ -193,6 +193,11 @@ class FinetuneConfig:
     allow_other_horizon: bool = option(
         False, "let --horizon differ from the data's (the dataset then mixes episode lengths)"
     )
+    from_scratch: bool = option(
+        False,
+        "start from an untrained policy of the run's networks (same data in the buffer, 0 "
+        "offline updates): the paper's off-policy comparison against the pretrained start",
+    )
 
     def validate(self) -> None:
         if self.episodes <= 0 or self.eval_episodes <= 0 or self.save_every <= 0:

@@ -204,6 +204,16 @@ def finetune(
             env_steps = int(state.get("env_steps", 0))
         else:
             agent, _ = TD3.load(Path(config.run), device)
+            if config.from_scratch:  # the run's networks and settings, initialised afresh
+                agent = TD3(
+                    agent.obs_dim,
+                    agent.goal_dim,
+                    agent.action_low,
+                    agent.action_high,
+                    agent.config,
+                    device,
+                    seed=config.seed,
+                )
             env_steps = 0
         save_config(config, out)
         observer = Observer(method, encoder)

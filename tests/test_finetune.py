@@ -275,3 +275,46 @@ def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, m
         )
     a, b = weights["straight"], weights["resumed"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_from_scratch_starts_from_fresh_networks_with_the_same_buffer(offline_run, tmp_path):
+    """--from-scratch (the paper's off-policy comparison): the run's architecture and settings,
+    initialised afresh with the finetune's seed, not the run's trained weights."""
+    import torch
+
+    from ccrig_train.td3 import TD3
+
+    data, rl = offline_run
+    runs = {}
+    for scratch in (False, True):
+        out = tmp_path / f"scratch-{scratch}"
+        config = FinetuneConfig(
+            run=str(rl),
+            dataset=str(fresh_copy(data, out)),
+            env="nav2d",
+            out=str(out / "ft"),
+            episodes=1,
+            updates_per_episode=0,
+            eval_episodes=1,
+            save_every=1,
+            seed=3,
+            from_scratch=scratch,
+        )
+        runs[scratch] = TD3.load(finetune(config, progress=False))[0]
+    trained, _ = TD3.load(rl)
+    fresh = TD3(
+        trained.obs_dim,
+        trained.goal_dim,
+        trained.action_low,
+        trained.action_high,
+        trained.config,
+        "cpu",
+        seed=3,
+    )
+
+    def same(a: TD3, b: TD3) -> bool:
+        pairs = zip(a.actor.state_dict().values(), b.actor.state_dict().values(), strict=True)
+        return all(torch.equal(x, y) for x, y in pairs)
+
+    assert same(runs[False], trained) and not same(runs[True], trained)
+    assert same(runs[True], fresh)
