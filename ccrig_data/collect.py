@@ -218,8 +218,17 @@ def collect(
     return _collect(config, resume, overwrite, progress, part_worker=False)
 
 
-def _collect_part(config: CollectConfig) -> None:
-    """A part worker of a parallel collection: its shard, stepped and written in this process."""
+def _init_part_worker(episodes_done: Any) -> None:
+    """Pool initializer of a parallel collection's part workers: `episodes_done` (shared memory,
+    one slot a part) is where each part tells the parent's progress bar how far it is."""
+    _die_with_parent()
+    _worker["episodes_done"] = episodes_done
+
+
+def _collect_part(config: CollectConfig, part: int) -> None:
+    """A part worker of a parallel collection: its shard, stepped and written in this process,
+    its episode count in `episodes_done[part]` after every episode (commits are far apart)."""
+    _worker["part"] = part
     _collect(config, resume=True, overwrite=False, progress=False, part_worker=True)
 
 
@@ -299,13 +308,16 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
         for i, out in enumerate(outs)
     ]
 
-    def collected() -> int:
+    episodes_done = mp.get_context("spawn").Array("q", workers, lock=False)  # the parts report
+
+    def collected() -> int:  # a part's committed episodes, or the ones it wrote since, if more
         infos = [out / "meta/info.json" for out in outs]
-        return sum(read_json(p)["total_episodes"] for p in infos if p.is_file())
+        committed = [read_json(p)["total_episodes"] if p.is_file() else 0 for p in infos]
+        return sum(max(c, n) for c, n in zip(committed, episodes_done, strict=True))
 
     bar = _progress_bar(config, collected(), progress)
-    with _worker_pool(workers, _die_with_parent) as pool:
-        pending = [pool.submit(_collect_part, c) for c in part_configs]
+    with _worker_pool(workers, _init_part_worker, (episodes_done,)) as pool:
+        pending = [pool.submit(_collect_part, c, i) for i, c in enumerate(part_configs)]
         while not all(p.done() for p in pending):
             wait(pending, timeout=0.5, return_when=FIRST_EXCEPTION)
             bar.update(collected() - bar.n)
@@ -342,7 +354,12 @@ def _append_episodes(
         metadata={COLLECT_CONFIG: dataclasses.asdict(config)},
         fps=fps,
     )
-    with _progress_bar(config, len(config.episode_range()) - len(todo), progress) as bar, appender:
+    done = len(config.episode_range()) - len(todo)
+    shared = _worker.get("episodes_done")  # set in a part worker: the parent shows its progress
+    with _progress_bar(config, done, progress) as bar, appender:
         for episode in _episodes(config, todo, workers):
             appender.add_episode(episode, RANDOM_TASK)
             bar.update(1)
+            done += 1
+            if shared is not None:
+                shared[_worker["part"]] = done

@@ -3,6 +3,9 @@ goal_envs:ccrig_test/Dot-v0` imports this module (gymnasium's `module:id` conven
 
 from __future__ import annotations
 
+import os
+import time
+
 import gymnasium as gym
 import numpy as np
 
@@ -80,7 +83,23 @@ class DotEnv(NoGoalsEnv):
         return self._draw(np.asarray(goal, np.float32))
 
 
-for _id, _cls in (("ccrig_test/Dot-v0", DotEnv), ("ccrig_test/NoGoals-v0", NoGoalsEnv)):
+class GatedDotEnv(DotEnv):
+    """DotEnv whose every episode after its first waits, at reset, until the file named by
+    `CCRIG_TEST_GATE` exists: a collection's progress can be looked at while its workers hold."""
+
+    def reset(self, *, seed=None, options=None):
+        self._resets = getattr(self, "_resets", 0) + 1
+        gate = os.environ.get("CCRIG_TEST_GATE")
+        while self._resets > 1 and gate and not os.path.exists(gate):
+            time.sleep(0.05)
+        return super().reset(seed=seed, options=options)
+
+
+for _id, _cls in (
+    ("ccrig_test/Dot-v0", DotEnv),
+    ("ccrig_test/NoGoals-v0", NoGoalsEnv),
+    ("ccrig_test/GatedDot-v0", GatedDotEnv),
+):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_cls)
 

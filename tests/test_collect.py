@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -136,6 +137,38 @@ def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):
         progress=False,
     )
     assert image_bytes(root) == image_bytes(nav2d_dataset)
+
+
+def test_the_progress_of_parallel_parts_shows_before_any_commit_and_the_merge(tmp_path):
+    """Each part writes its first episode, then its env holds at the next reset until the test
+    opens the gate: nothing is committed yet (a part commits every 50 episodes or, here, hour),
+    so a bar that counted commits would stay at 0/4 until the merge; it counts written episodes."""
+    gate, out = tmp_path / "gate", tmp_path / "gated"
+    env = {**os.environ, "CCRIG_TEST_GATE": str(gate)}
+    env["PYTHONPATH"] = os.pathsep.join([str(Path(__file__).parent), env.get("PYTHONPATH", "")])
+    args = ["collect", "--env", "goal_envs:ccrig_test/GatedDot-v0", "--episodes", "4",
+            "--horizon", "3", "--workers", "2", "--flush-seconds", "3600", "--out", str(out)]  # fmt: skip
+    proc = subprocess.Popen(
+        [*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env
+    )
+    seen = bytearray()
+    os.set_blocking(proc.stdout.fileno(), False)
+    deadline = time.monotonic() + 240
+    try:
+        while not re.search(rb"\b[1-4]/4\b", seen) and proc.poll() is None:
+            assert time.monotonic() < deadline, f"no progress shown: {seen.decode()!r}"
+            seen += proc.stdout.read() or b""
+            time.sleep(0.1)
+        assert proc.poll() is None, f"finished with its env held: {seen.decode()!r}"
+        assert not (tmp_path / ".gated.ccrig-parts/shard-0-of-2").exists()  # nothing committed
+        gate.touch()
+        os.set_blocking(proc.stdout.fileno(), True)
+        seen += proc.stdout.read()
+        assert proc.wait(timeout=240) == 0, seen.decode()
+    finally:
+        proc.kill()
+        proc.wait()
+    assert b"merged 2 parts" in seen and open_dataset(out).num_episodes == 4
 
 
 def test_workers_run_at_most_a_few_episodes_ahead_of_the_writer(monkeypatch):
