@@ -39,7 +39,7 @@ def one_worker_frames_per_second(config: CollectConfig) -> float:
     """One part worker in this process: what each of K workers does, on one core."""
     one = dataclasses.replace(config, shard="0/1", out=config.out + "-one")
     start = time.perf_counter()
-    _collect_part(one)
+    _collect_part(one, 0)
     return config.episodes * config.horizon / (time.perf_counter() - start)
 
 
