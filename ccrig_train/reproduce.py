@@ -6,6 +6,8 @@ with periodic evaluation (the learning curves), evaluate the final policy on goa
 optionally finetune online. Results land in OUT/<env>/: table.md (mean ± std over seeds of each
 seed's mean over eval episodes; offline and finetuned), curves.png (the online learning
 curves when the profile finetunes, beside offline_curves.png; else the offline ones),
+offpolicy.png with `--offpolicy` (the paper's off-policy figure: per method, finetunes from the
+offline policy against finetunes from untrained networks with the same data in the buffer),
 samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and results.json.
 Every stage is skipped when its output is already complete, so an interrupted reproduction
 continues where it stopped.
@@ -129,6 +131,11 @@ class ReproduceConfig:
     methods: tuple[str, ...] = option(METHODS, "comma-separated methods")
     seeds: tuple[int, ...] | None = option(None, "comma-separated seeds (default: the scale's)")
     finetune: bool = option(True, "also finetune online (the scale's episode count)")
+    offpolicy: bool = option(
+        False,
+        "also finetune each method and seed from untrained networks (same data, 0 offline "
+        "updates): the paper's off-policy figure, OUT/<env>/offpolicy.png (doubles the finetunes)",
+    )
     device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
     threads: int = option(0, "torch CPU threads per process (0: torch's default)")
     work: str | None = option(None, "where datasets and runs go (default OUT/<env>/work)")
@@ -289,14 +296,30 @@ def _same_eval(path: Path, config: Any) -> bool:
 
 
 def _finetune(
-    run: Path, env: str, data: Path, scale: Scale, seed: int, work: Path, cfg: ReproduceConfig
+    run: Path,
+    env: str,
+    data: Path,
+    scale: Scale,
+    seed: int,
+    work: Path,
+    cfg: ReproduceConfig,
+    from_scratch: bool = False,
 ) -> Path:
+    """Finetune `run` (or, `from_scratch`, fresh networks of its shape) on its own copy of the
+    data (finetuning appends to it)."""
+    import shutil
+
     from ccrig_train.finetune import FinetuneConfig, finetune
 
-    out = work / f"{run.name}-ft"
+    name = f"{run.name}-scratch" if from_scratch else run.name
+    copy = work / f"{env}-ft-{name.removeprefix('rl-')}"
+    if not copy.exists():
+        shutil.copytree(data, copy.with_name(copy.name + ".partial"), dirs_exist_ok=True)
+        copy.with_name(copy.name + ".partial").rename(copy)
+    out = work / f"{name}-ft"
     config = FinetuneConfig(
         run=str(run),
-        dataset=str(data),
+        dataset=str(copy),
         env=env,
         out=str(out),
         episodes=scale.finetune_episodes,
@@ -307,6 +330,7 @@ def _finetune(
         horizon=scale.task_horizon,
         allow_other_horizon=scale.task_horizon is not None,
         threads=cfg.threads,
+        from_scratch=from_scratch,
     )
     done = (
         (out / "config.json").is_file()
@@ -314,7 +338,7 @@ def _finetune(
         and ((out / "curve.csv").read_text().splitlines()[-1].split(",")[1] == str(config.episodes))
     )
     if not done:
-        with _stage(f"finetune {run.name}: {scale.finetune_episodes} episodes -> {out}", work):
+        with _stage(f"finetune {name}: {scale.finetune_episodes} episodes -> {out}", work):
             finetune(config, resume=(out / "config.json").is_file(), progress=False)
     return out
 
@@ -374,11 +398,9 @@ def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -
 def _method_seed(
     method: str, seed: int, env: str, data: Path, vaes: dict, cfg: ReproduceConfig
 ) -> dict[str, Any]:
-    """One method and seed, end to end: offline-rl, eval, then (a copy of the data) finetune, eval.
+    """One method and seed, end to end: offline-rl, eval, then finetune, eval (and from scratch).
 
     Runs in its own process when `--jobs` > 1; everything it writes is under its own names."""
-    import shutil
-
     scale = cfg.scale_for(env)
     work = _work_dir(env, cfg)
     run = _offline(method, seed, env, data, vaes, scale, work, cfg)
@@ -389,13 +411,13 @@ def _method_seed(
         "baselines": {b: metrics[b] for b in BASELINES},
     }
     if cfg.finetune and scale.finetune_episodes:
-        copy = work / f"{env}-ft-{method}-s{seed}"  # finetuning appends: each run its own copy
-        if not copy.exists():
-            shutil.copytree(data, copy.with_name(copy.name + ".partial"), dirs_exist_ok=True)
-            copy.with_name(copy.name + ".partial").rename(copy)
-        ft = _finetune(run, env, copy, scale, seed, work, cfg)
+        ft = _finetune(run, env, data, scale, seed, work, cfg)
         out["finetune_run"] = ft
         out["finetuned"] = _evaluate(ft, env, scale, seed, cfg)["policy"]
+    if cfg.finetune and cfg.offpolicy and scale.finetune_episodes:
+        scratch = _finetune(run, env, data, scale, seed, work, cfg, from_scratch=True)
+        out["scratch_run"] = scratch
+        out["finetuned from scratch"] = _evaluate(scratch, env, scale, seed, cfg)["policy"]
     return out
 
 
@@ -453,6 +475,7 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
     runs: dict[str, list[Path]] = {}
     ft_runs: dict[str, list[Path]] = {}
+    scratch_runs: dict[str, list[Path]] = {}
     for (method, _), unit in zip(units, done, strict=True):
         results.setdefault(method, {"offline": []})["offline"].append(unit["offline"])
         runs.setdefault(method, []).append(unit["run"])
@@ -462,6 +485,11 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
         if "finetuned" in unit:
             results[method].setdefault("finetuned", []).append(unit["finetuned"])
             ft_runs.setdefault(method, []).append(unit["finetune_run"])
+        if "scratch_run" in unit:
+            results[method].setdefault("finetuned from scratch", []).append(
+                unit["finetuned from scratch"]
+            )
+            scratch_runs.setdefault(method, []).append(unit["scratch_run"])
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
     # curves.png: the online learning curves (the paper's figure) when the profile finetunes
@@ -471,6 +499,13 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     if ft_runs:
         x = f"{env}: online env steps (after offline pretraining)"
         plot_curves(ft_runs, CURVE_CSV, out / "curves.png", x, names)
+    if scratch_runs:  # the paper's off-policy figure: the same online data, two starts
+        starts = {}
+        for method, scratch in scratch_runs.items():
+            starts[f"{method}: offline-pretrained"] = ft_runs[method]
+            starts[f"{method}: from scratch"] = scratch
+        x = f"{env}: online env steps (same offline data in the buffer)"
+        plot_curves(starts, CURVE_CSV, out / "offpolicy.png", x, names)
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from pathlib import Path
 
@@ -60,6 +61,18 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     again = json.loads((out / "results.json").read_text())
     assert again["results"] == results
     assert again["sittings"] == 1 and again["stages"] == timing["stages"]  # nothing ran this time
+
+    # --offpolicy adds only the finetunes from untrained networks (and their evaluations)
+    reproduce(dataclasses.replace(config, offpolicy=True))
+    third = capfd.readouterr().out
+    ran = [line for line in third.splitlines() if line.endswith("...")]
+    assert ran and all("scratch" in line for line in ran), ran
+    final = json.loads((out / "results.json").read_text())["results"]
+    for method in ("ccrig", "rig", "oracle"):
+        assert final[method]["finetuned"] == results[method]["finetuned"]
+        assert len(final[method]["finetuned from scratch"]) == 2
+    assert (out / "offpolicy.png").is_file()
+    assert "| ccrig | finetuned from scratch |" in (out / "table.md").read_text()
 
 
 def test_killing_reproduce_stops_its_worker_processes():

@@ -197,6 +197,11 @@ def test_resume_equals_uninterrupted(nav, tmp_path):
         train_offline(config(tmp_path / "part", 60), progress=False)
     with pytest.raises(CcrigError, match="different settings"):
         train_offline(dataclasses.replace(config(tmp_path / "part", 60), seed=6), resume=True)
+    saved = json.loads((part / "config.json").read_text())
+    del saved["holdout"]  # a run saved before the setting existed: it counts as its default
+    (part / "config.json").write_text(json.dumps(saved))
+    with pytest.raises(CcrigError, match=r"different settings \(holdout\)"):
+        train_offline(dataclasses.replace(config(tmp_path / "part", 60), holdout=0.2), resume=True)
     train_offline(config(tmp_path / "part", 60), resume=True, progress=False)
     a, b = _weights(full, 60), _weights(part, 60)
     assert a.keys() == b.keys() and len(a) > 8
