@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ccrig_data.config import COLLECT_CONFIG, CollectConfig
+from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir
 from ccrig_data.errors import CcrigError
 
 IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker process
@@ -145,11 +145,6 @@ def _worker_pool(workers: int, initializer: Any, initargs: tuple = ()) -> Iterat
         pool.shutdown(wait=True, cancel_futures=True)
 
 
-def _parts_dir(root: Path) -> Path:
-    """Where the workers of a parallel collection write their parts (hidden, beside `root`)."""
-    return root.parent / f".{root.name}.ccrig-parts"
-
-
 def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite: bool) -> int:
     """Check the output path and return the number of episodes already collected. Nothing is
     deleted before every check has passed, and the parts of an interrupted parallel collection
@@ -159,7 +154,7 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
 
     root = Path(config.out)
     check_out_dir(root)
-    parts = _parts_dir(root)
+    parts = parts_dir(root)
     merged = parts / "merged"  # written by `_collect_in_parts` once its merge has committed
     if parts.exists() and not root.exists():  # a parallel collection stopped before its merge
         if overwrite:
@@ -247,7 +242,7 @@ def _collect(
         todo = config.episode_range()[_prepare_out(config, features, resume, overwrite) :]
         workers = 0 if part_worker else min(config.workers or os.cpu_count() or 1, len(todo) or 1)
         whole = config.shard is None and len(todo) == config.episodes  # a new collection
-        if _parts_dir(root).exists() or (workers > 1 and whole):
+        if parts_dir(root).exists() or (workers > 1 and whole):
             _collect_in_parts(config, workers, progress)
         elif todo:
             _append_episodes(config, todo, features, robot_type, fps, workers, progress)
@@ -287,7 +282,7 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     from ccrig_data.merge import merge_into
 
     root = Path(config.out)
-    parts = _parts_dir(root)
+    parts = parts_dir(root)
     parts.mkdir(parents=True, exist_ok=True)
     manifest = parts / "workers"
     if not manifest.exists():

@@ -5,12 +5,19 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any, Literal
 
 from ccrig_data.errors import CcrigError, check_range
 
 COLLECT_CONFIG = "meta/ccrig_collect.json"
 Device = Literal["auto", "cpu", "cuda"]
+
+
+def parts_dir(root: Path) -> Path:
+    """Where the workers of a parallel collection write their parts (hidden, beside `root`);
+    it holds `merged` once their merge into `root` has committed."""
+    return root.parent / f".{root.name}.ccrig-parts"
 
 
 def option(default: Any = dataclasses.MISSING, help: str = "", **metadata: Any) -> Any:  # noqa: A002

@@ -97,18 +97,25 @@ def output_kind(path: Path) -> str | None:
     return None
 
 
-def replace_output(out: Path, kind: str, inputs: tuple[Path, ...] = ()) -> None:
-    """Delete `out` for `--overwrite`, only if it is an output of the same `kind` as the one about
-    to be written, and neither one of this command's inputs nor a folder holding one."""
+def check_not_input(out: Path, inputs: tuple[Path, ...] | list[Path]) -> None:
+    """Refuse an output that is one of this command's inputs, holds one, or lies inside one
+    (real paths): ccrig never writes, or deletes, inside its input."""
     out = Path(out)
     real = out.resolve()
     for given in inputs:
         given = Path(given).resolve()
         if given == real or real in given.parents or given in real.parents:
             raise CcrigError(
-                f"--out {out} is (or holds, or is inside) this command's input {given}; "
-                "--overwrite never deletes an input: choose another --out"
+                f"the output {out} is (or holds, or is inside) this command's input {given}; "
+                "ccrig never writes into or deletes an input: choose another output path"
             )
+
+
+def replace_output(out: Path, kind: str, inputs: tuple[Path, ...] = ()) -> None:
+    """Delete `out` for `--overwrite`, only if it is an output of the same `kind` as the one about
+    to be written, and neither one of this command's inputs nor a folder holding one."""
+    out = Path(out)
+    check_not_input(out, inputs)
     found = output_kind(out)
     if found != kind:
         what = f"a {found}" if found else "not a ccrig output"
@@ -144,9 +151,8 @@ def remove_dir(path: Path, last: str | None = None) -> None:
     others: a marker that says the rest may go survives a crash midway through."""
     path = Path(path)
     if path.is_symlink() or not path.is_dir():
-        raise CcrigError(
-            f"{path} is not a directory (a link?); ccrig will not delete it: remove it"
-        )
+        what = "a symbolic link" if path.is_symlink() else "not a directory"
+        raise CcrigError(f"{path} is {what}; ccrig never deletes through it: remove it yourself")
     for child in path.iterdir():
         if child.name != last:
             if child.is_dir() and not child.is_symlink():
@@ -226,7 +232,7 @@ def writer_lock(root: Path, wait: bool = False) -> Iterator[bool]:
                 return
             raise CcrigError(
                 f"{root} is being written by another ccrig process (pid {pid}); "
-                "wait for it to finish, or write to another dataset"
+                "wait for it to finish and run this command again (or use another dataset)"
             ) from None
         # the file we locked must still be the one at `path` (its holder deletes it)
         if _is_file_at(fd, path):

@@ -20,11 +20,13 @@ import io
 import itertools
 import json
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-from ccrig_data.config import COLLECT_CONFIG, CollectConfig
+from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir
 from ccrig_data.dataset import (
     EPISODE_RECORDS,
     Dataset,
@@ -32,9 +34,18 @@ from ccrig_data.dataset import (
     read_columns,
     read_episode_records,
     repo_id_for,
+    resolve_root,
 )
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import check_out_dir, read_json, replace_output, write_json, writer_lock
+from ccrig_data.io import (
+    check_not_input,
+    check_out_dir,
+    read_json,
+    remove_dir,
+    replace_output,
+    write_json,
+    writer_lock,
+)
 
 COMPARED = ("fps", "robot_type")  # besides the features, as lerobot's aggregation demands
 GLOBAL_INDEX_COLUMNS = ("episode_index", "index")  # renumbered by the merge
@@ -80,20 +91,12 @@ def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> No
             )
 
 
-def _shard_order(
-    roots: list[Path], infos: list[dict], configs: list
-) -> tuple[list[int], CollectConfig | None]:
+def _shard_order(roots: list[Path], configs: list) -> tuple[list[int], CollectConfig | None]:
     """Input order for the merge, and the unsharded config when the inputs are exactly the N
     shards of one collection."""
     blocks = [c.episode_range() if c is not None and c.shard else None for c in configs]
     if not all(blocks):
         return list(range(len(roots))), None
-    for root, info, config, block in zip(roots, infos, configs, blocks, strict=True):
-        if info["total_episodes"] != len(block):
-            raise CcrigError(
-                f"{root} (shard {config.shard}) holds {info['total_episodes']} of its "
-                f"{len(block)} episodes; finish it first (the same `ccrig collect` with --resume)"
-            )
     order = sorted(range(len(roots)), key=lambda i: blocks[i].start)
     for a, b in itertools.pairwise(order):
         if blocks[a].start == blocks[b].start:
@@ -107,28 +110,58 @@ def _shard_order(
     return order, dataclasses.replace(first, shard=None) if whole else None
 
 
-def _plan(inputs: list[str | Path]) -> tuple[list[Path], list[dict], list, CollectConfig | None]:
-    """The inputs checked and in `_shard_order`'s order, with its unsharded config or None."""
-    opened = [Dataset.open(p) for p in inputs]
-    roots, infos = [d.root for d in opened], [d.info for d in opened]
-    if len({r.resolve() for r in roots}) != len(roots):
-        raise CcrigError("cannot merge a dataset with itself: each input must be given once")
-    configs = [_collect_config(root) for root in roots]
-    _check_compatible(roots, infos, configs)
-    order, whole = _shard_order(roots, infos, configs)
-    pick = [roots[i] for i in order], [infos[i] for i in order], [configs[i] for i in order]
-    return (*pick, whole)
+def _check_finished(root: Path, info: dict, config: CollectConfig | None) -> None:
+    """Refuse an input that is still being collected: fewer episodes than its collection (or
+    shard) names, or parallel parts not yet merged into it."""
+    parts = parts_dir(root)
+    if parts.exists() and not (parts / "merged").exists():
+        raise CcrigError(
+            f"{root} is an unfinished parallel collection (its parts in {parts} are not merged "
+            "yet); finish it first (the same `ccrig collect` with --resume)"
+        )
+    if config is None:
+        return
+    expected = len(config.episode_range())
+    if info["total_episodes"] < expected:
+        shard = f" (shard {config.shard})" if config.shard else ""
+        raise CcrigError(
+            f"{root}{shard} holds {info['total_episodes']} of its {expected} episodes; "
+            "finish it first (the same `ccrig collect` with --resume)"
+        )
+
+
+@contextlib.contextmanager
+def _inputs(inputs: list[Path]) -> Iterator[tuple[list[Path], list[dict], list, Any]]:
+    """The inputs checked and in `_shard_order`'s order, with its unsharded config or None,
+    while holding every input's writer lock: none is being written now, and none starts until
+    the merge is done."""
+    roots = [resolve_root(p) for p in inputs]
+    with contextlib.ExitStack() as locks:
+        for root in roots:
+            locks.enter_context(writer_lock(root))
+        opened = [Dataset.open(root) for root in roots]
+        infos = [d.info for d in opened]
+        if len({r.resolve() for r in roots}) != len(roots):
+            raise CcrigError("cannot merge a dataset with itself: each input must be given once")
+        configs = [_collect_config(root) for root in roots]
+        for root, info, config in zip(roots, infos, configs, strict=True):
+            _check_finished(root, info, config)
+        _check_compatible(roots, infos, configs)
+        order, whole = _shard_order(roots, configs)
+        pick = [roots[i] for i in order], [infos[i] for i in order], [configs[i] for i in order]
+        yield (*pick, whole)
 
 
 def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) -> Path:
-    """Merge `inputs` into a new dataset at `out` (see the module docstring); returns its root."""
+    """Merge `inputs` into a new dataset at `out` (see the module docstring); returns its root.
+    `out` may be neither an input nor inside one."""
     if len(inputs) < 2:
         raise CcrigError("ccrig merge needs at least two datasets to merge")
     out = Path(out)
     check_out_dir(out)
-    roots, infos, configs, whole = _plan(inputs)
+    check_not_input(out, [resolve_root(p) for p in inputs])
     out.parent.mkdir(parents=True, exist_ok=True)
-    with writer_lock(out):
+    with writer_lock(out), _inputs(inputs) as (roots, infos, configs, whole):
         if out.exists():
             if not overwrite:
                 raise CcrigError(f"{out} already exists; pass --overwrite to replace it")
@@ -140,11 +173,13 @@ def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) ->
 def merge_into(out: Path, parts: list[Path], collection: CollectConfig) -> None:
     """`ccrig collect --workers K`: merge its K complete parts into `out` (absent; the caller
     holds its lock), recording the user's `collection` config."""
-    roots, infos, configs, whole = _plan(parts)
-    if whole is None or whole.identity() != {**collection.identity(), "shard": None}:
-        raise CcrigError(f"the parts of {out} are not one whole collection; rerun with --overwrite")
-    with contextlib.redirect_stderr(io.StringIO()):  # lerobot's progress bars: collect has its own
-        _build(out, roots, infos, configs, collection)
+    with _inputs(parts) as (roots, infos, configs, whole):
+        if whole is None or whole.identity() != {**collection.identity(), "shard": None}:
+            raise CcrigError(
+                f"the parts of {out} are not one whole collection; rerun with --overwrite"
+            )
+        with contextlib.redirect_stderr(io.StringIO()):  # lerobot's progress bars
+            _build(out, roots, infos, configs, collection)
 
 
 def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> None:
@@ -152,7 +187,8 @@ def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> N
     from lerobot.datasets.aggregate import aggregate_datasets
 
     staging = out.parent / f".{out.name}.ccrig-merge"
-    shutil.rmtree(staging, ignore_errors=True)  # a merge killed earlier
+    if staging.exists() or staging.is_symlink():  # a merge killed earlier (never a link)
+        remove_dir(staging)
     try:
         with lerobot_speedups():  # lerobot re-embeds every image row by row otherwise
             aggregate_datasets(

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -248,9 +250,9 @@ def test_overwrite_replaces_only_an_output_of_the_same_kind(nav2d_dataset, tmp_p
     vae = ["train-vae", "--dataset", str(data), "--steps", "1", "--batch-size", "4"]
 
     result = cli(*vae, "--out", str(data), "--overwrite")  # the command's own input
-    assert result.exit_code == 2 and "never deletes an input" in result.stderr
+    assert result.exit_code == 2 and "never writes into or deletes an input" in result.stderr
     result = cli(*vae, "--out", str(data / "meta"), "--overwrite")  # inside the input
-    assert result.exit_code == 2 and "never deletes an input" in result.stderr
+    assert result.exit_code == 2 and "never writes into or deletes an input" in result.stderr
     rl = ["offline-rl", "--dataset", str(nav2d_dataset), "--method", "oracle", "--steps", "2"]
     result = cli(*rl, "--out", str(data), "--overwrite")  # a dataset is no RL run
     assert result.exit_code == 2 and "it is a dataset, and this command writes a rl-run" in (
@@ -466,11 +468,33 @@ def test_the_lock_never_deletes_a_file_that_replaced_it(tmp_path):
     assert not (tmp_path / ".e.ccrig-lock").exists()  # our own lock file is still cleaned up
 
 
-def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path):
-    """A writer of `real` shuts out a writer that reaches the same dataset through a link."""
+@contextlib.contextmanager
+def held_lock(root: Path) -> Iterator[int]:
+    """Another process holding the writer lock of `root` (as a live writer does); its pid."""
     import subprocess
     import sys
 
+    hold = (
+        "import sys; from pathlib import Path; from ccrig_data.io import writer_lock\n"
+        "with writer_lock(Path(sys.argv[1])):\n"
+        "    print('held', flush=True); sys.stdin.read()\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(root)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline() == "held\n"
+        yield holder.pid
+    finally:
+        holder.communicate("", timeout=60)
+    assert holder.returncode == 0
+
+
+def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path):
+    """A writer of `real` shuts out a writer that reaches the same dataset through a link."""
     from ccrig_data.io import writer_lock
 
     real = tmp_path / "real"
@@ -478,31 +502,54 @@ def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path)
     link = tmp_path / "link"
     link.symlink_to(real)
     before = tree(real)
-    hold = (
-        "import sys; from pathlib import Path; from ccrig_data.io import writer_lock\n"
-        "with writer_lock(Path(sys.argv[1])):\n"
-        "    print('held', flush=True); sys.stdin.read()\n"
-    )
-    holder = subprocess.Popen(
-        [sys.executable, "-c", hold, str(real)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert holder.stdout.readline() == "held\n"
-        with pytest.raises(CcrigError, match=rf"pid {holder.pid}"), writer_lock(link):
+    with held_lock(real) as pid:
+        with pytest.raises(CcrigError, match=rf"pid {pid}"), writer_lock(link):
             pass
         grow = ["collect", "--env", "nav2d", "--episodes", "30", "--horizon", "10", "--out",
                 str(link), "--workers", "1", "--resume", "--quiet"]  # fmt: skip
         result = cli(*grow)
         assert result.exit_code == 2, result.output
-        assert f"is being written by another ccrig process (pid {holder.pid})" in result.stderr
+        assert f"is being written by another ccrig process (pid {pid})" in result.stderr
         assert tree(real) == before
-    finally:
-        holder.communicate("", timeout=60)
-    assert holder.returncode == 0
     assert not list(tmp_path.glob(".*.ccrig-lock"))
+
+
+def test_merge_never_writes_inside_an_input_nor_reads_one_still_being_written(
+    nav2d_dataset, tmp_path
+):
+    """An output inside an input, an input whose writer is live, one with unmerged parallel
+    parts, or a shard short of its episodes: one line, and nothing written anywhere, whatever
+    the other inputs are."""
+    from conftest import collect_small
+
+    shards = [collect_small(tmp_path / f"sh{i}", "nav2d", 4, 10, shard=f"{i}/2") for i in (0, 1)]
+    plain = Path(shutil.copytree(nav2d_dataset, tmp_path / "plain"))
+    before = tree(tmp_path)
+
+    def refused(*args: Path, message: str, planted: str | None = None) -> None:
+        result = cli("merge", *map(str, args))
+        assert result.exit_code == 2, result.output
+        assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+        assert {k: v for k, v in tree(tmp_path).items() if k != planted} == before
+        assert {p.name for p in tmp_path.rglob(".*ccrig-*")} == ({planted} - {None})
+        assert not (tmp_path / "out").exists()
+
+    refused(shards[0] / "merged", *shards, message="is (or holds, or is inside) this command's")
+    with held_lock(plain) as pid:
+        message = f"another ccrig process (pid {pid})"
+        refused(tmp_path / "out", shards[1], plain, message=message, planted=".plain.ccrig-lock")
+    parts = tmp_path / ".plain.ccrig-parts"
+    (parts / "shard-0-of-2").mkdir(parents=True)
+    message = "an unfinished parallel collection"
+    refused(tmp_path / "out", plain, *shards, message=message, planted=".plain.ccrig-parts")
+    shutil.rmtree(parts)
+
+    config_path = shards[0] / "meta/ccrig_collect.json"
+    config = json.loads(config_path.read_text())
+    config["episodes"] = 8  # its block is now episodes 0..3, and it holds 2 of them
+    config_path.write_text(json.dumps(config))
+    before = tree(tmp_path)
+    refused(tmp_path / "out", shards[0], plain, message="(shard 0/2) holds 2 of its 4 episodes")
 
 
 def test_a_refused_collect_keeps_the_parts_of_an_interrupted_parallel_one(nav2d_dataset, tmp_path):
