@@ -454,6 +454,46 @@ class Dataset:
     def fingerprint(self) -> str:
         return dataset_fingerprint(self.root)
 
+    @property
+    def identity(self) -> dict[str, Any]:
+        """Which dataset this is, and in what state: its real path, size and fingerprint."""
+        return {
+            "dataset": str(self.root.resolve()),
+            "episodes": self.info["total_episodes"],
+            "frames": self.info["total_frames"],
+            "fingerprint": self.fingerprint,
+        }
+
+
+RUN_DATASET = "dataset.json"  # in a run directory: the `Dataset.identity` it trains on
+
+
+def check_run_dataset(run_dir: Path, ds: Dataset, resume: bool) -> None:
+    """A run trains on one dataset, unchanged (`record_run_dataset`): --resume refuses another or
+    a changed one (a grown one would move episodes into the held-out split), naming both. A run
+    from before the record resumes unchecked, and is recorded from then on."""
+    path = Path(run_dir) / RUN_DATASET
+    if not (resume and path.is_file()):
+        return
+    started, mine = read_json(path), ds.identity
+    if started != mine:
+
+        def name(d: dict) -> str:
+            return (
+                f"{d.get('dataset')} ({d.get('episodes')} episodes, {d.get('frames')} frames, "
+                f"fingerprint {d.get('fingerprint')})"
+            )
+
+        raise CcrigError(
+            f"cannot --resume {run_dir} on {name(mine)}: it started on {name(started)}; "
+            "resume on that dataset as it was, or start a new run (another --out)"
+        )
+
+
+def record_run_dataset(run_dir: Path, ds: Dataset) -> None:
+    """Record beside a run's config.json which dataset it trains on (`check_run_dataset`)."""
+    write_json(Path(run_dir) / RUN_DATASET, ds.identity)
+
 
 def data_files(root: Path) -> list[Path]:
     """The dataset's data parquet files in frame order (lerobot's own order)."""

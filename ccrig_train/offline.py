@@ -101,7 +101,7 @@ def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Train (or resume) an offline-rl run; returns RL_DIR."""
-    from ccrig_data.dataset import Dataset
+    from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
@@ -121,6 +121,7 @@ def train_offline(
     vae_dir = Path(config.vae) if config.vae else None
     inputs = (ds.root, *([vae_dir] if vae_dir else []))
     out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
+    check_run_dataset(out, ds, resume)
     seed_everything(config.seed)
 
     cache_dir = Path(config.cache_dir) if config.cache_dir else None
@@ -143,6 +144,7 @@ def train_offline(
         agent = TD3(obs_dim, obs_dim, low, high, config.td3, device, seed=config.seed)
         start = 0
     save_config(config, out)
+    record_run_dataset(out, ds)
     write_json(
         out / "split.json",
         {

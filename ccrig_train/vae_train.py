@@ -185,17 +185,21 @@ def to_uint8(x: torch.Tensor) -> np.ndarray:
     return (x.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
-def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool, dataset: Path) -> bool:
-    """Return True when resuming an existing run; refuse to mix runs otherwise."""
+def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool, ds) -> bool:
+    """Return True when resuming an existing run (on the dataset it started on); refuse to mix
+    runs otherwise."""
+    from ccrig_data.dataset import check_run_dataset
+
     check_out_dir(run_dir)
     if run_dir.exists() and any(run_dir.iterdir()):
         if resume:
             if not (run_dir / "config.json").is_file():
                 raise CcrigError(f"{run_dir} has no config.json; it is not a VAE run to --resume")
+            check_run_dataset(run_dir, ds, resume)
             return True
         if not overwrite:
             raise CcrigError(f"{run_dir} is not empty; pass --resume to continue it or --overwrite")
-        replace_output(run_dir, "vae-run", (dataset,))
+        replace_output(run_dir, "vae-run", (ds.root,))
     run_dir.mkdir(parents=True, exist_ok=True)
     return False
 
@@ -294,7 +298,7 @@ def train_vae(
     config: VAETrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = False
 ) -> Path:
     """Train and return the run directory (config.json, checkpoints/, tb/, figures/)."""
-    from ccrig_data.dataset import Dataset
+    from ccrig_data.dataset import Dataset, record_run_dataset
     from ccrig_data.frames import load_frames
     from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
     from ccrig_train.device import seed_everything
@@ -303,9 +307,7 @@ def train_vae(
     group, device = process_group(config.device)  # one process, or one of a launcher's
     run_dir = Path(config.out)
     ds = Dataset.open(config.dataset)  # fail on a bad dataset before touching the run dir
-    resuming = group.share(
-        _prepare_run_dir(run_dir, resume, overwrite, ds.root) if group.main else None
-    )
+    resuming = group.share(_prepare_run_dir(run_dir, resume, overwrite, ds) if group.main else None)
     config = _run_config(config, ds, resuming, group.world)
     if not group.main:
         group.barrier()  # rank 0 decodes the frame cache first; the others then read it
@@ -322,6 +324,7 @@ def train_vae(
     train_rows, val_rows = _split_rows(frames, config, ds)
     if group.main:
         save_config(config, run_dir)
+        record_run_dataset(run_dir, ds)
     evaluator = (
         Evaluator(model, frames, val_rows, config, device, run_dir) if len(val_rows) else None
     )
@@ -331,20 +334,15 @@ def train_vae(
 
         jitter = v2.ColorJitter(*config.color_jitter)  # brightness, contrast, saturation, hue
 
-    fingerprint = ds.fingerprint
     start = 0
     if resuming and latest_step(run_dir) is not None:
         state = load_checkpoint(run_dir, {"model": model}, {"opt": opt}, rng, device=device)
         start = state["step"]
-        if state.get("dataset_fingerprint") != fingerprint:
-            warnings.warn(
-                "the dataset changed since this run started; resuming on the new data", stacklevel=2
-            )
         if device.type == "cuda" and state.get("cuda_rng"):
             torch.cuda.set_rng_state(torch.tensor(state["cuda_rng"], dtype=torch.uint8))
 
     def checkpoint(step: int) -> None:
-        extra = {"dataset_fingerprint": fingerprint}
+        extra = {}
         if device.type == "cuda":
             extra["cuda_rng"] = torch.cuda.get_rng_state().tolist()
         save_checkpoint(run_dir, step, {"model": model}, {"opt": opt}, extra=extra, rng=rng)

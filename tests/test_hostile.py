@@ -662,3 +662,36 @@ def test_a_killed_worker_ends_the_collection_in_one_line_and_resume_continues(tm
     )
     assert resumed.returncode == 0, resumed.stderr
     assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == 200
+
+
+@pytest.mark.parametrize("command", ["offline-rl", "train-vae"])
+def test_resume_refuses_another_or_a_changed_dataset_naming_both(nav2d_dataset, tmp_path, command):
+    """A run records the dataset it trains on; --resume on another one (its config pointed
+    elsewhere) or on the same one grown is one line naming both, and trains nothing."""
+    data, other = (Path(shutil.copytree(nav2d_dataset, tmp_path / n)) for n in ("data", "other"))
+    run = tmp_path / "run"
+    args = {
+        "offline-rl": ["offline-rl", "--method", "oracle", "--batch-size", "4"],
+        "train-vae": ["train-vae", "--batch-size", "4", "--cache-dir", str(tmp_path / "cache")],
+    }[command]
+    args = [*args, "--out", str(run), "--quiet", "--device", "cpu", "--save-every", "1"]
+    assert cli(*args, "--dataset", str(data), "--steps", "2").exit_code == 0
+
+    def refused(dataset: Path, started: str) -> None:
+        before = tree(run)
+        result = cli(*args, "--dataset", str(dataset), "--steps", "4", "--resume")
+        assert result.exit_code == 2, result.output
+        assert len(result.stderr.strip().splitlines()) == 1
+        assert f"cannot --resume {run} on {dataset} (" in result.stderr
+        assert f"it started on {data} (24 episodes, 264 frames" in result.stderr, result.stderr
+        assert started in result.stderr
+        assert tree(run) == before
+
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "dataset": str(other)}))
+    refused(other, "(24 episodes, 264 frames")
+    (run / "config.json").write_text(json.dumps(config))
+    grow = ["collect", "--env", "nav2d", "--episodes", "26", "--horizon", "10", "--out", str(data),
+            "--workers", "1", "--resume", "--quiet"]  # fmt: skip
+    assert cli(*grow).exit_code == 0
+    refused(data, f"on {data} (26 episodes, 286 frames")
