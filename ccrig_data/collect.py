@@ -17,7 +17,6 @@ import contextlib
 import dataclasses
 import multiprocessing as mp
 import os
-import shutil
 from collections import deque
 from collections.abc import Iterator
 from concurrent.futures import FIRST_EXCEPTION, Executor, wait
@@ -26,7 +25,7 @@ from typing import Any
 
 import numpy as np
 
-from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir
+from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
 from ccrig_data.errors import CcrigError
 
 IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker process
@@ -150,7 +149,7 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
     deleted before every check has passed, and the parts of an interrupted parallel collection
     only go once their merge has committed (`merged`) or with --overwrite."""
     from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
-    from ccrig_data.io import check_out_dir, read_json, remove_dir
+    from ccrig_data.io import check_deletable, check_out_dir, remove_dir
 
     root = Path(config.out)
     check_out_dir(root)
@@ -174,24 +173,26 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
             " --overwrite to start over"
         )
     if resume:
-        if not (root / COLLECT_CONFIG).is_file():
+        stored = read_collect_config(root)
+        if stored is None:
             raise CcrigError(f"{root} was not written by `ccrig collect`; cannot --resume it")
         recover(root)
-        stored_features = check_version(root)["features"]
+        info = check_version(root)
+        stored_features = info["features"]
         if any(stored_features.get(k, {}).get("dtype") != v["dtype"] for k, v in features.items()):
             raise CcrigError(
                 f"{root} was collected with other features ({', '.join(sorted(stored_features))});"
                 f" this ccrig writes {', '.join(sorted(features))}: collect a new dataset (or"
                 " --overwrite)"
             )
-        stored = read_json(root / COLLECT_CONFIG)
-        diff = {k: (stored.get(k), v) for k, v in config.identity().items() if stored.get(k) != v}
+        known = {k: getattr(stored, k) for k in config.identity()}
+        diff = {k: (known[k], v) for k, v in config.identity().items() if known[k] != v}
         if diff:
             detail = ", ".join(f"{k}: stored {a!r} vs given {b!r}" for k, (a, b) in diff.items())
             raise CcrigError(f"--resume with different settings ({detail}); use the stored ones")
         if spent:
             remove_dir(parts, last="merged")
-        return read_json(root / "meta/info.json")["total_episodes"]
+        return info["total_episodes"]
     empty = not any(root.iterdir())  # a directory: check_out_dir refused a file
     if not (overwrite or empty):
         raise CcrigError(
@@ -199,9 +200,10 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
         )
     if not (empty or is_lerobot_dataset(root)):
         raise CcrigError(f"refusing to --overwrite {root}: it is not a LeRobot dataset")
+    check_deletable(root)  # before the parts go: nothing is deleted, then refused
     if parts.exists():  # spent, or --overwrite: the user asked to start over
         remove_dir(parts, last="merged")
-    shutil.rmtree(root)
+    remove_dir(root)
     return 0
 
 

@@ -4,6 +4,7 @@ collection's config (light: merge and the CLI read it without importing the coll
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -99,10 +100,21 @@ class CollectConfig:
         blocks (sizes differ by at most one), so shards merged in order are the collection."""
         if self.shard is None:
             return range(self.episodes)
-        i, sep, n = self.shard.partition("/")
-        if not (sep and i.isdigit() and n.isdigit() and int(i) < int(n)):
+        plain = re.fullmatch(r"(0|[1-9][0-9]*)/([1-9][0-9]*)", self.shard)  # ASCII, no 00/2
+        if not (plain and int(plain[1]) < int(plain[2])):
             raise CcrigError(f"--shard must be I/N with 0 <= I < N (e.g. 0/4), got {self.shard!r}")
-        i, n = int(i), int(n)
+        i, n = int(plain[1]), int(plain[2])
         if n > self.episodes:
             raise CcrigError(f"--shard {self.shard}: more shards than the {self.episodes} episodes")
         return range(i * self.episodes // n, (i + 1) * self.episodes // n)
+
+
+def read_collect_config(root: Path) -> CollectConfig | None:
+    """What `ccrig collect` recorded in a dataset (COLLECT_CONFIG), checked; None for others."""
+    from ccrig_data.io import RESTORE_DATASET, read_json_file, typed
+
+    path = Path(root) / COLLECT_CONFIG
+    if not path.is_file():
+        return None
+    raw = read_json_file(path, RESTORE_DATASET)
+    return typed(CollectConfig, raw, str(path), RESTORE_DATASET, extra=True)

@@ -21,18 +21,31 @@ import shutil
 import time
 from collections.abc import Iterable, Iterator
 from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import read_json, safe_join, write_json, writer_lock
+from ccrig_data.io import (
+    RESTORE_DATASET,
+    read_json,
+    read_json_file,
+    safe_join,
+    typed,
+    write_json,
+    writer_lock,
+)
 from ccrig_data.storage.manifest import PENDING_JOURNAL
+
+if TYPE_CHECKING:
+    from ccrig_data.config import CollectConfig
 
 # lerobot logs a long torchcodec traceback at import when FFmpeg libs are absent; image
 # datasets never decode video, so keep that out of users' terminals.
@@ -241,13 +254,34 @@ def is_lerobot_dataset(root: Path) -> bool:
     return (Path(root) / "meta" / "info.json").is_file()
 
 
-_RESTORE = "restore it from a copy (`ccrig pull`) or recollect"
+_RESTORE = RESTORE_DATASET
+
+
+@dataclass
+class _Feature:
+    """A feature of info.json as ccrig reads it (lerobot's other keys pass unchecked)."""
+
+    dtype: str
+    shape: list[int]
+
+
+@dataclass
+class _Info:
+    """What ccrig reads of meta/info.json; the counts are checked against the files too."""
+
+    codebase_version: str
+    total_episodes: int = field(metadata={"min": 0})
+    total_frames: int = field(metadata={"min": 0})
+    fps: float = field(metadata={"min": 1})
+    features: dict[str, _Feature]
+    robot_type: str | None = None
 
 
 def check_version(root: Path) -> dict:
-    """Read `meta/info.json`, refusing anything but LeRobot v3.0 (saying how to convert) and
-    damaged metadata or parquet files."""
-    info_path = Path(root) / "meta" / "info.json"
+    """Read `meta/info.json`, refusing anything but LeRobot v3.0 (saying how to convert), damaged
+    metadata or parquet files, and metadata that disagrees with the files (`_check_counts`)."""
+    root = Path(root)
+    info_path = root / "meta" / "info.json"
     if not info_path.is_file():
         raise CcrigError(f"{root} is not a LeRobot dataset (no meta/info.json)")
     try:
@@ -260,16 +294,54 @@ def check_version(root: Path) -> dict:
             f"{root} is a LeRobot {version} dataset; ccrig reads {CODEBASE_VERSION}. Convert it with "
             "`python -m lerobot.datasets.v30.convert_dataset_v21_to_v30 --repo-id=<id>` (lerobot docs)"
         )
+    typed(_Info, info, str(info_path), _RESTORE, extra=True)
+    stats = root / "meta" / "stats.json"
+    if stats.is_file():
+        typed(dict[str, dict[str, Any]], read_json_file(stats, _RESTORE), str(stats), _RESTORE)
     # every parquet must have its footer: a truncated file would fail later, deep inside pyarrow
     # or lerobot, or worse, be read as fewer rows (footers only, cheap)
+    footers: dict[str, dict[Path, Any]] = {}
     for pattern in ("data/*/*.parquet", "meta/episodes/*/*.parquet", "meta/*.parquet"):
-        for path in sorted(Path(root).glob(pattern)):
+        footers[pattern] = {}
+        for path in sorted(root.glob(pattern)):
             try:
-                pq.read_metadata(path)
+                footers[pattern][path] = pq.read_metadata(path)
             except (OSError, ValueError) as exc:
                 why = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
                 raise CcrigError(f"{path} is damaged ({why}); {_RESTORE}") from None
+    if not (root / COMMIT_JOURNAL).exists():  # else a live writer is committing: files first
+        _check_counts(root, info, footers["data/*/*.parquet"], footers["meta/episodes/*/*.parquet"])
     return info
+
+
+def _check_counts(root: Path, info: dict, data: dict[Path, Any], episodes: dict[Path, Any]) -> None:
+    """The data files hold every column info.json lists (but videos) and as many frames as it
+    says, and meta/episodes as many episodes, whose lengths add up to those frames (`data` and
+    `episodes`: each file's parquet footer)."""
+    stored = [k for k, f in info["features"].items() if f["dtype"] != "video"]
+    for path, meta in data.items():
+        missing = [k for k in stored if k not in meta.schema.to_arrow_schema().names]
+        if missing:
+            raise CcrigError(
+                f"{path} lacks the column {missing[0]!r} that meta/info.json lists; {_RESTORE}"
+            )
+    lengths = 0
+    for path, meta in episodes.items():
+        if "length" not in meta.schema.to_arrow_schema().names:
+            raise CcrigError(f"{path} lacks the column 'length' of lerobot's format; {_RESTORE}")
+        lengths += int(pc.sum(pq.read_table(path, columns=["length"])["length"]).as_py() or 0)
+    frames = sum(m.num_rows for m in data.values())
+    listed = sum(m.num_rows for m in episodes.values())
+    for what, found, said in (
+        ("frames in its data files", frames, info["total_frames"]),
+        ("episodes in meta/episodes", listed, info["total_episodes"]),
+        ("frames in meta/episodes' lengths", lengths, info["total_frames"]),
+    ):
+        if found != said:
+            raise CcrigError(
+                f"{root} has {found} {what} but meta/info.json says {said}; the metadata "
+                f"disagrees with the data: {_RESTORE}"
+            )
 
 
 def recover(root: Path) -> None:
@@ -401,24 +473,24 @@ class Dataset:
         return int(self.info["fps"])
 
     @cached_property
-    def collection(self) -> dict | None:
+    def collection(self) -> CollectConfig | None:
         """What `ccrig collect` recorded (meta/ccrig_collect.json), None for other datasets."""
-        from ccrig_data.config import COLLECT_CONFIG
+        from ccrig_data.config import read_collect_config
 
-        path = self.root / COLLECT_CONFIG
-        return read_json(path) if path.is_file() else None
+        return read_collect_config(self.root)
 
     @property
     def horizon(self) -> int | None:
         """The steps per episode of the collection (collect records it; the merge of shards of
         one collection too, and a merge of collections that share one), else None."""
         if self.collection is not None:
-            return self.collection.get("horizon")
-        from ccrig_data.merge import MERGED_FROM
+            return self.collection.horizon
+        from ccrig_data.merge import MERGED_FROM, MergedFrom
 
         path = self.root / MERGED_FROM
-        sources = read_json(path) if path.is_file() else []
-        horizons = {(s.get("collect") or {}).get("horizon") for s in sources}
+        raw = read_json_file(path, _RESTORE) if path.is_file() else []
+        sources = typed(list[MergedFrom], raw, str(path), _RESTORE, extra=True)
+        horizons = {s.collect.horizon if s.collect else None for s in sources}
         return horizons.pop() if len(horizons) == 1 else None
 
     @property
@@ -544,13 +616,29 @@ def episode_spans(episode_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return starts, np.diff(np.r_[starts, len(episode_index)]).astype(np.int64)
 
 
+@dataclass
+class _EpisodeRecord:
+    """What every line of EPISODE_RECORDS holds, beside the stage's own keys."""
+
+    episode_index: int = field(metadata={"min": 0})
+
+
 def read_episode_records(root: Path) -> dict[int, dict]:
     """Per-episode records (e.g. rollout goals) by episode index; empty for random data."""
     path = Path(root) / EPISODE_RECORDS
     if not path.is_file():
         return {}
-    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
-    return {r["episode_index"]: r for r in records}
+    records = {}
+    for number, line in enumerate(path.read_text().splitlines(), 1):
+        if not line.strip():
+            continue
+        where = f"{path} line {number}"
+        try:
+            record = json.loads(line)
+        except ValueError as exc:
+            raise CcrigError(f"{where} is not valid JSON ({exc}); {_RESTORE}") from None
+        records[typed(_EpisodeRecord, record, where, _RESTORE, extra=True).episode_index] = record
+    return records
 
 
 def _staging_dir(root: Path) -> Path:

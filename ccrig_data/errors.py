@@ -15,6 +15,12 @@ def check_range(flag: str, value: float, low: float, high: float) -> None:
         raise CcrigError(f"{flag} must be a number in [{low:g}, {high:g}], got nan")
     if value < low:
         bound = "positive" if low == 1 else f"at least {low:g}"
-        raise CcrigError(f"{flag} must be {bound}, got {value:g}")
+        raise CcrigError(f"{flag} must be {bound}, got {_short(value)}")
     if value > high:
-        raise CcrigError(f"{flag} must be at most {high:g}, got {value:g}")
+        raise CcrigError(f"{flag} must be at most {high:g}, got {_short(value)}")
+
+
+def _short(value: float) -> str:
+    """A number for a message: a 400-digit integer is its first digits and its length."""
+    text = str(value) if isinstance(value, int) else f"{value:g}"
+    return text if len(text) <= 20 else f"{text[:8]}... ({len(text)} digits)"

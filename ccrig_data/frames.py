@@ -25,6 +25,7 @@ import numpy as np
 
 from ccrig_data.dataset import Dataset, data_files, episode_spans
 from ccrig_data.errors import CcrigError
+from ccrig_data.io import RESTORE_DATASET
 from ccrig_data.io import cache_dir as default_cache_dir
 
 CHUNK = 1024  # rows decoded per batch: bounds memory while streaming into the memmap
@@ -106,8 +107,9 @@ def _decode_run():
         return torch.jit.script(decode_run)
 
 
-def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None:
-    """Decode image i = data[offsets[i]:offsets[i + 1]] into out[i], resized to out's size."""
+def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray, where: str) -> None:
+    """Decode image i = data[offsets[i]:offsets[i + 1]] into out[i], resized to out's size
+    (`where`: the images' file and frames, for the message when one is not an image)."""
     import torch
 
     low = int(offsets[0])
@@ -120,21 +122,25 @@ def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray) -> None
             i, other = _decode_run()(blob, bounds, out_t, i)
         except RuntimeError:
             raise CcrigError(
-                "an image in the dataset could not be decoded; the file may be corrupt"
+                f"an image of {where} could not be decoded (not an image file); {RESTORE_DATASET}"
             ) from None
         if i < len(out):  # stored at another size than the model's: resize this one
             out[i] = resize_images(np.ascontiguousarray(other.numpy())[None], size)[0]
             i += 1
 
 
-def _png_buffer(col, root: Path) -> tuple[np.ndarray, np.ndarray]:
+def _png_buffer(col, root: Path, where: str) -> tuple[np.ndarray, np.ndarray]:
     """The PNG bytes of an image struct column as one uint8 buffer plus offsets, zero-copy; rows
-    stored as paths next to the data (no embedded bytes) are read from disk instead."""
+    stored as paths next to the data (no embedded bytes) are read from disk instead; a row with
+    neither is refused, naming `where` (its file and frames)."""
     import pyarrow as pa
+    import pyarrow.compute as pc
 
-    blobs = col.field("bytes")
+    blobs, paths = pc.struct_field(col, "bytes"), pc.struct_field(col, "path")
     if blobs.null_count:
-        rows = zip(blobs.to_pylist(), col.field("path").to_pylist(), strict=True)
+        rows = list(zip(blobs.to_pylist(), paths.to_pylist(), strict=True))
+        if any(b is None and p is None for b, p in rows):
+            raise CcrigError(f"an image of {where} is empty (no bytes, no path); {RESTORE_DATASET}")
         blobs = pa.array(
             [b if b is not None else (root / p).read_bytes() for b, p in rows], pa.large_binary()
         )
@@ -225,9 +231,11 @@ def _decode_image_feature(
         parts = []
         batches = pq.ParquetFile(path).iter_batches(CHUNK, groups, columns=[key, *INDEX_COLUMNS])
         for batch in batches:
-            data, offsets = _png_buffer(batch.column(key), root)
+            frames = batch.column("index")
+            where = f"{path} (frames {frames[0]} to {frames[-1]})"
+            data, offsets = _png_buffer(batch.column(key), root, where)
             images = buffers.images[: batch.num_rows]
-            _decode_into(data, offsets, images)
+            _decode_into(data, offsets, images, where)
             _write_all(fd, images, data_offset + row * frame_bytes)
             parts.append({c: batch.column(c).to_numpy() for c in INDEX_COLUMNS})
             row += batch.num_rows

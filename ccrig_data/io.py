@@ -10,10 +10,11 @@ import json
 import os
 import shutil
 import tempfile
+import types
 import typing
 from collections.abc import Iterator
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 from ccrig_data.errors import CcrigError
 
@@ -56,16 +57,103 @@ def save_config(config: Any, directory: Path) -> None:
     write_json(Path(directory) / "config.json", dataclasses.asdict(config))
 
 
+RESTORE_DATASET = "restore it from a copy (`ccrig pull`) or recollect"  # a dataset's damaged file
+_DAMAGED_RUN = "the run's config.json is damaged: restore it or start a new run"
+
+
 def load_config[T](cls: type[T], source: Path | dict) -> T:
-    """Rebuild a config dataclass (nested ones too) from its JSON, ignoring keys it no longer has."""
-    raw = source if isinstance(source, dict) else read_json(source)
-    hints = typing.get_type_hints(cls)
-    values = {}
-    for f in dataclasses.fields(cls):
-        if f.name in raw:
-            nested = dataclasses.is_dataclass(hints[f.name])
-            values[f.name] = load_config(hints[f.name], raw[f.name]) if nested else raw[f.name]
-    return cls(**values)
+    """Rebuild a config dataclass (nested ones too) from its saved JSON, every value checked by
+    `typed` (keys it no longer has are ignored: runs of other ccrig versions load)."""
+    where = "a saved config" if isinstance(source, dict) else str(source)
+    raw = source if isinstance(source, dict) else read_json_file(source, _DAMAGED_RUN)
+    return typed(cls, raw, where, _DAMAGED_RUN, extra=True)
+
+
+def read_json_file(path: Path, fix: str) -> Any:
+    """`read_json`, with a file that is not JSON refused in one line naming it and `fix`."""
+    try:
+        return read_json(path)
+    except ValueError as exc:
+        raise CcrigError(f"{path} is not valid JSON ({exc}); {fix}") from None
+    except OSError as exc:
+        raise CcrigError(f"cannot read {path} ({exc.strerror or exc}); {fix}") from None
+
+
+def _show(value: Any) -> str:
+    """A value as the JSON the user wrote, cut short (a 400-digit number is not a message)."""
+    text = json.dumps(value, default=str)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+_SCALARS = {bool: "true or false", int: "an integer", float: "a number", str: "a string"}
+
+
+def typed(kind: Any, raw: Any, where: str, fix: str, extra: bool = False) -> Any:
+    """`raw` (parsed JSON) checked against the type `kind`, the one place ccrig checks what it
+    reads: a dataclass is built from an object (missing fields take their defaults, a field's
+    `min` metadata is its lowest value, keys it lacks are refused unless `extra`), and lists,
+    tuples, `dict[str, X]`, `Literal`, `X | None`, paths and scalars are checked as such (an
+    integer is never a bool or 2.5; a number may be an integer). Anything else is one line
+    naming `where`, the key and `fix`."""
+
+    def refuse(key: str, why: str) -> CcrigError:
+        return CcrigError(f"{where}: {key or 'the file'} {why}; {fix}")
+
+    def check(kind: Any, value: Any, key: str) -> Any:
+        origin, args = typing.get_origin(kind), typing.get_args(kind)
+        if kind is Any:
+            return value
+        if dataclasses.is_dataclass(kind):
+            if not isinstance(value, dict):
+                raise refuse(key, f"must be an object of settings, got {_show(value)}")
+            hints, fields = typing.get_type_hints(kind), dataclasses.fields(kind)
+            unknown = sorted(set(value) - {f.name for f in fields})
+            if unknown and not extra:
+                raise refuse(f"{key}{'.' if key else ''}{unknown[0]}", "is not a known key")
+            built = {}
+            for f in fields:
+                name = f"{key}{'.' if key else ''}{f.name}"
+                if f.name in value:
+                    built[f.name] = check(hints[f.name], value[f.name], name)
+                    low = f.metadata.get("min")
+                    if low is not None and built[f.name] < low:
+                        raise refuse(name, f"must be at least {low}, got {_show(value[f.name])}")
+                elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+                    raise refuse(name, "is missing")
+            return kind(**built)
+        if origin in (typing.Union, types.UnionType):
+            if value is None and type(None) in args:
+                return None
+            (inner,) = (a for a in args if a is not type(None))  # ccrig's unions are X | None
+            return check(inner, value, key)
+        if origin is Literal:
+            if isinstance(value, str) and value in args:
+                return value
+            raise refuse(key, f"must be one of {', '.join(map(repr, args))}, got {_show(value)}")
+        if origin in (list, tuple):
+            sized = origin is tuple and Ellipsis not in args
+            if not isinstance(value, list) or (sized and len(value) != len(args)):
+                size = f" of {len(args)}" if sized else ""
+                raise refuse(key, f"must be a list{size}, got {_show(value)}")
+            items = [
+                check(args[i] if sized else args[0], v, f"{key}[{i}]") for i, v in enumerate(value)
+            ]
+            return tuple(items) if origin is tuple else items
+        if origin is dict or kind is dict:
+            if not isinstance(value, dict):
+                raise refuse(key, f"must be an object, got {_show(value)}")
+            inner = args[1] if args else Any
+            return {k: check(inner, v, f"{key}[{k!r}]") for k, v in value.items()}
+        if kind is Path:
+            return Path(check(str, value, key))
+        if kind not in _SCALARS:
+            raise TypeError(f"typed() cannot check {kind!r}")  # a new field type: add it here
+        wanted = (int, float) if kind is float else kind
+        if not isinstance(value, wanted) or (isinstance(value, bool) and kind is not bool):
+            raise refuse(key, f"must be {_SCALARS[kind]}, got {_show(value)}")
+        return float(value) if kind is float else value
+
+    return check(kind, raw, "")
 
 
 def safe_join(root: Path, relative: str) -> Path:
@@ -123,7 +211,7 @@ def replace_output(out: Path, kind: str, inputs: tuple[Path, ...] = ()) -> None:
             f"refusing to --overwrite {out}: it is {what}, and this command writes a {kind}; "
             "choose another --out or delete it yourself"
         )
-    shutil.rmtree(out)
+    remove_dir(out)
 
 
 # A batch may exceed the data (sampling is with replacement) up to this many rows; past that a
@@ -146,13 +234,19 @@ def check_out_dir(out: Path) -> None:
         raise CcrigError(f"--out {out} is a file, not a directory; choose a directory path")
 
 
+def check_deletable(path: Path) -> None:
+    """Refuse to delete anything at `path` but a real directory (a link there is never
+    followed, nor deleted in place of what it points to)."""
+    if path.is_symlink() or not path.is_dir():
+        what = "a symbolic link" if path.is_symlink() else "not a directory"
+        raise CcrigError(f"{path} is {what}; ccrig never deletes through it: remove it yourself")
+
+
 def remove_dir(path: Path, last: str | None = None) -> None:
     """Delete the directory `path` (never through a link), its entry named `last` after all the
     others: a marker that says the rest may go survives a crash midway through."""
     path = Path(path)
-    if path.is_symlink() or not path.is_dir():
-        what = "a symbolic link" if path.is_symlink() else "not a directory"
-        raise CcrigError(f"{path} is {what}; ccrig never deletes through it: remove it yourself")
+    check_deletable(path)
     for child in path.iterdir():
         if child.name != last:
             if child.is_dir() and not child.is_symlink():
@@ -182,8 +276,9 @@ def prepare_run_dir(
     if resume:
         if not (out / "config.json").is_file():
             raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
-        saved, mine = read_json(out / "config.json"), dataclasses.asdict(config)
-        diff = sorted(k for k in mine if k not in resumable and saved.get(k) != mine[k])
+        saved = dataclasses.asdict(load_config(type(config), out / "config.json"))
+        mine = dataclasses.asdict(config)
+        diff = sorted(k for k in mine if k not in resumable and saved[k] != mine[k])
         if diff:
             raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
         return out

@@ -26,7 +26,7 @@ from typing import Any
 
 import numpy as np
 
-from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir
+from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
 from ccrig_data.dataset import (
     EPISODE_RECORDS,
     Dataset,
@@ -52,14 +52,12 @@ GLOBAL_INDEX_COLUMNS = ("episode_index", "index")  # renumbered by the merge
 MERGED_FROM = "meta/ccrig_merged_from.json"  # the inputs of a merge that is not one collection
 
 
-def _collect_config(root: Path) -> CollectConfig | None:
-    path = root / COLLECT_CONFIG
-    if not path.is_file():
-        return None
-    stored = read_json(path)
-    return CollectConfig(
-        **{f.name: stored[f.name] for f in dataclasses.fields(CollectConfig) if f.name in stored}
-    )
+@dataclasses.dataclass
+class MergedFrom:
+    """One input of a merge, as MERGED_FROM lists it."""
+
+    dataset: str
+    collect: CollectConfig | None
 
 
 def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> None:
@@ -143,7 +141,7 @@ def _inputs(inputs: list[Path]) -> Iterator[tuple[list[Path], list[dict], list, 
         infos = [d.info for d in opened]
         if len({r.resolve() for r in roots}) != len(roots):
             raise CcrigError("cannot merge a dataset with itself: each input must be given once")
-        configs = [_collect_config(root) for root in roots]
+        configs = [read_collect_config(root) for root in roots]
         for root, info, config in zip(roots, infos, configs, strict=True):
             _check_finished(root, info, config)
         _check_compatible(roots, infos, configs)

@@ -91,11 +91,10 @@ def check_oracle_goal(where: str, goal_dim: int | None, state_dim: int | None) -
 def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """The action box: the env's, as collect recorded it; else from the dataset's stats
     (min/max); [-1, 1] when stats are missing."""
-    from ccrig_data.config import COLLECT_CONFIG
+    from ccrig_data.config import read_collect_config
 
-    collect_path = Path(root) / COLLECT_CONFIG
-    collected = read_json(collect_path) if collect_path.is_file() else {}
-    low, high = collected.get("action_low"), collected.get("action_high")
+    collected = read_collect_config(root)
+    low, high = (collected.action_low, collected.action_high) if collected else (None, None)
     if low is not None and high is not None and len(low) == len(high) == action_dim:
         low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
         if np.isfinite(low).all() and np.isfinite(high).all():

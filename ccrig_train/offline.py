@@ -87,9 +87,9 @@ def _check_inputs(config: OfflineRLConfig, ds) -> tuple[np.ndarray, np.ndarray] 
 
     state = ds.features.get(STATE_KEY, {}).get("shape")
     if config.method == "oracle":
-        collected = ds.collection or {}
+        goal_dim = ds.collection.goal_dim if ds.collection else None
         state_size = int(np.prod(state)) if state else None
-        check_oracle_goal(f"the dataset {ds}", collected.get("goal_dim"), state_size)
+        check_oracle_goal(f"the dataset {ds}", goal_dim, state_size)
     if config.eval_env is None:
         return None
     action = ds.features.get(ACTION_KEY, {}).get("shape") or [0]

@@ -53,6 +53,9 @@ ENV_DEFAULTS = {
     "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
 }
 FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
+# Larger inputs cost gigabytes before the first step (the frame cache holds every frame at this
+# size; the encoder's first dense layer grows with its square): 4096 tried to allocate 48 GiB.
+MAX_IMAGE_SIZE = 256
 
 
 def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfig:
@@ -81,8 +84,7 @@ def validate(config: VAETrainConfig) -> None:
             raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {value}")
     if config.model == "ccvae" and config.context_dim <= 0:
         raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {config.context_dim}")
-    if config.image_size < 32:
-        raise CcrigError(f"--image-size must be at least 32, got {config.image_size}")
+    check_range("--image-size", config.image_size, 32, MAX_IMAGE_SIZE)
     if len(config.color_jitter) != 4:
         raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {config.color_jitter}")
     check_range("--steps", config.steps, 1, 100_000_000)

@@ -105,7 +105,7 @@ def _flatten(cls: type, raw: dict[str, Any], path: tuple[str, ...] = ()) -> dict
     for f in dataclasses.fields(cls):
         if f.name not in raw:
             continue
-        if dataclasses.is_dataclass(hints[f.name]) and isinstance(raw[f.name], dict):
+        if dataclasses.is_dataclass(hints[f.name]):  # an object: `typed` checked it
             out.update(_flatten(hints[f.name], raw[f.name], (*path, f.name)))
         else:
             out[(*path, f.name)] = raw[f.name]
@@ -113,15 +113,13 @@ def _flatten(cls: type, raw: dict[str, Any], path: tuple[str, ...] = ()) -> dict
 
 
 def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
-    """A saved config.json as flat field values (keys the class no longer has are ignored)."""
-    from ccrig_data.io import read_json
+    """A saved config.json as flat field values, each checked against its field's type (an
+    unknown key, a wrong type or a null nested config is one line naming it)."""
+    from ccrig_data.io import read_json_file, typed
 
-    try:
-        raw = read_json(path)
-    except (OSError, ValueError) as exc:
-        raise CcrigError(f"cannot read --config {path}: {exc}") from None
-    if not isinstance(raw, dict):
-        raise CcrigError(f"--config {path} is not a saved ccrig config (not a JSON object)")
+    fix = "fix that key in the file, or pass the setting as a flag"
+    raw = read_json_file(path, "pass a config.json that ccrig saved")
+    typed(cls, raw, f"--config {path}", fix)
     return _flatten(cls, raw)
 
 

@@ -92,9 +92,9 @@ def test_png_rows_stored_as_paths_are_read_from_disk(tmp_path):
         [pa.array([pngs[0], None], pa.binary()), pa.array([None, "images/b.png"])],
         ["bytes", "path"],
     )
-    data, offsets = frames_mod._png_buffer(col, tmp_path)
+    data, offsets = frames_mod._png_buffer(col, tmp_path, "the test column")
     out = np.zeros((2, 4, 4, 3), np.uint8)
-    frames_mod._decode_into(data, offsets, out)
+    frames_mod._decode_into(data, offsets, out, "the test images")
     np.testing.assert_array_equal(out, np.stack(ims))
 
 
@@ -143,8 +143,11 @@ def test_interrupted_decode_leaves_no_cache(nav2d, tmp_path, monkeypatch):
 
 def test_undecodable_image_is_a_clear_error(tmp_path):
     data = np.frombuffer(b"\x89PNG not really", np.uint8)
-    with pytest.raises(CcrigError, match="could not be decoded"):
-        frames_mod._decode_into(data, np.array([0, len(data)]), np.zeros((1, 4, 4, 3), np.uint8))
+    with pytest.raises(CcrigError, match="an image of f.parquet .frames 7 to 7. could not be"):
+        where = "f.parquet (frames 7 to 7)"
+        frames_mod._decode_into(
+            data, np.array([0, len(data)]), np.zeros((1, 4, 4, 3), np.uint8), where
+        )
 
 
 def test_resize_to_64(nav2d, tmp_path):
@@ -172,7 +175,7 @@ def test_decoder_reads_what_cv2_reads_at_any_size():
     data = np.concatenate(blobs)
     offsets = np.r_[0, np.cumsum([len(b) for b in blobs])]
     out = np.zeros((6, 8, 8, 3), np.uint8)
-    frames_mod._decode_into(data, offsets, out)
+    frames_mod._decode_into(data, offsets, out, "the test images")
     for i, blob in enumerate(blobs):
         expected = frames_mod.resize_images(cv2.imdecode(blob, cv2.IMREAD_COLOR_RGB)[None], 8)
         tolerance = 1 if i == 3 else 0  # JPEG decoders may round differently

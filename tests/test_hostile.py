@@ -695,3 +695,164 @@ def test_resume_refuses_another_or_a_changed_dataset_naming_both(nav2d_dataset, 
             "--workers", "1", "--resume", "--quiet"]  # fmt: skip
     assert cli(*grow).exit_code == 0
     refused(data, f"on {data} (26 episodes, 286 frames")
+
+
+@pytest.mark.parametrize(
+    "stage, change, message",
+    [
+        ("collect", {"episodes": "two"}, 'episodes must be an integer, got "two"'),
+        ("collect", {"episodes": 2.5}, "episodes must be an integer, got 2.5"),
+        ("collect", {"env": ["nav2d"]}, 'env must be a string, got ["nav2d"]'),
+        ("collect", {"out": None}, "out must be a string, got null"),
+        (
+            "collect",
+            {"episodes": 10**400},
+            "--episodes must be at most 1e+07, got 10000000... (401",
+        ),
+        ("collect", {"workerz": 2}, "workerz is not a known key"),
+        ("train-vae", {"image_size": "48"}, 'image_size must be an integer, got "48"'),
+        ("offline-rl", {"td3": {"hidden": "400,300"}}, 'td3.hidden must be a list, got "400,300"'),
+        ("offline-rl", {"td3": {"gamma": "0.99"}}, 'td3.gamma must be a number, got "0.99"'),
+        ("offline-rl", {"td3": None}, "td3 must be an object of settings, got null"),
+        ("offline-rl", {"device": "gpu"}, "device must be one of 'auto', 'cpu', 'cuda'"),
+    ],
+    ids=lambda v: v if isinstance(v, str) and " " not in v else None,
+)
+def test_config_files_are_checked_by_type_before_any_work(tmp_path, stage, change, message):
+    """A --config file's every key is checked against its field's type: an unknown key, a wrong
+    type or a null nested config is one line naming the key, and nothing is written."""
+    import dataclasses
+
+    from ccrig_data.config import CollectConfig
+    from ccrig_train.configs import OfflineRLConfig, VAETrainConfig
+
+    out = tmp_path / "out"
+    cls = {"collect": CollectConfig, "train-vae": VAETrainConfig, "offline-rl": OfflineRLConfig}
+    saved = dataclasses.asdict(cls[stage](dataset="d", out=str(out)) if stage != "collect"
+                               else CollectConfig(out=str(out)))  # fmt: skip
+    for key, value in change.items():
+        nested = isinstance(value, dict) and isinstance(saved.get(key), dict)
+        saved[key] = {**saved[key], **value} if nested else value
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(saved))
+    result = cli(stage, "--config", str(path), "--quiet")
+    assert result.exit_code == 2, result.output
+    prefix = "" if message.startswith("--") else f"--config {path}: "
+    assert result.stderr.startswith(f"error: {prefix}{message}"), result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]
+
+
+def _rewrite_data(root: Path, change) -> None:
+    """Rewrite the first data file of `root` as `change(table)` returns it."""
+    import pyarrow.parquet as pq
+
+    path = sorted((root / "data").glob("*/*.parquet"))[0]
+    pq.write_table(change(pq.read_table(path)), path)
+
+
+def _edit_json(path: Path, change) -> None:
+    path.write_text(json.dumps(change(json.loads(path.read_text()))))
+
+
+def _null_image(table):
+    import pyarrow as pa
+
+    column = table.column("observation.image").combine_chunks()
+    cells = column.to_pylist()
+    cells[5] = None
+    return table.set_column(
+        table.schema.get_field_index("observation.image"),
+        "observation.image",
+        pa.array(cells, column.type),
+    )
+
+
+def _recipes(root: Path, other: Path, tmp: Path) -> dict:
+    """Each hostile input of issue 26: (damage to `root`, command, the message's heart)."""
+    import pyarrow.compute as pc
+
+    info, records = root / "meta/info.json", root / "meta/ccrig_episodes.jsonl"
+    offline = ["offline-rl", "--dataset", str(root), "--method", "oracle", "--steps", "1",
+               "--out", str(tmp / "rl"), "--quiet"]  # fmt: skip
+    merge = ["merge", str(tmp / "merged"), str(root), str(other)]
+    resume = ["collect", "--env", "nav2d", "--episodes", "25", "--horizon", "10", "--out",
+              str(root), "--workers", "1", "--resume", "--quiet"]  # fmt: skip
+    vae = ["train-vae", "--dataset", str(root), "--out", str(tmp / "vae"), "--steps", "1",
+           "--batch-size", "4", "--cache-dir", str(tmp / "cache"), "--quiet"]  # fmt: skip
+    lies = lambda i: {**i, "total_episodes": 1000}  # noqa: E731
+    drop_episode_1 = lambda t: t.filter(pc.not_equal(t["episode_index"], 1))  # noqa: E731
+    drop_action = lambda t: t.drop_columns(["action"])  # noqa: E731
+    no_features = lambda i: {k: v for k, v in i.items() if k != "features"}  # noqa: E731
+    lying = "has 24 episodes in meta/episodes but meta/info.json says 1000"
+    short = "has 253 frames in its data files but meta/info.json says 264"
+    column = "lacks the column 'action' that meta/info.json lists"
+
+    def link_out() -> None:
+        assert cli(*offline[:-3], "--out", str(tmp / "run"), "--quiet").exit_code == 0
+        (tmp / "rl").symlink_to(tmp / "run")
+
+    def long_manifest() -> None:
+        _store_revision(tmp / "mirror", {"meta/" + "x" * 300: b"x"}, "main")
+
+    return {
+        "info lies: info": (lambda: _edit_json(info, lies), ["info", str(root)], lying),
+        "info lies: merge": (lambda: _edit_json(info, lies), merge, lying),
+        "info lies: collect --resume": (lambda: _edit_json(info, lies), resume, lying),
+        "rows removed: offline-rl": (lambda: _rewrite_data(root, drop_episode_1), offline, short),
+        "rows removed: merge": (lambda: _rewrite_data(root, drop_episode_1), merge, short),
+        "column missing: info": (lambda: _rewrite_data(root, drop_action), ["info", str(root)],
+                                 column),  # fmt: skip
+        "column missing: offline-rl": (lambda: _rewrite_data(root, drop_action), offline, column),
+        "column missing: merge": (lambda: _rewrite_data(root, drop_action), merge, column),
+        "bad records line": (lambda: records.write_text('{"episode_index": 0}\n{oops\n'),
+                             offline, "ccrig_episodes.jsonl line 2 is not valid JSON"),
+        "record without episode_index": (lambda: records.write_text('{"goal": [0.1]}\n'),
+                                         offline, "line 1: episode_index is missing"),
+        "collect record is []": (lambda: (root / "meta/ccrig_collect.json").write_text("[]"),
+                                 offline, "ccrig_collect.json: the file must be an object"),
+        "broken stats.json": (lambda: (root / "meta/stats.json").write_text('{"action": {'),
+                              ["info", str(root)], "stats.json is not valid JSON"),
+        "info.json without features": (lambda: _edit_json(info, no_features),
+                                       ["info", str(root)], "info.json: features is missing"),
+        "null image cell": (lambda: _rewrite_data(root, _null_image), vae,
+                            "(frames 0 to 263) is empty (no bytes, no path)"),
+        "--out a symlink with --overwrite": (link_out, [*offline, "--overwrite"],
+                                             "rl is a symbolic link; ccrig never deletes"),
+        "manifest path too long": (long_manifest,
+                                   ["pull", f"file://{tmp / 'mirror'}", "--out", str(tmp / "p")],
+                                   "is longer than a filesystem stores"),
+        "train-vae --image-size 4096": (lambda: None, [*vae, "--image-size", "4096"],
+                                        "--image-size must be at most 256, got 4096"),
+        "a link at .OUT.ccrig-merge": (
+            lambda: (tmp / ".merged.ccrig-merge").symlink_to(tmp / "elsewhere"),
+            merge, ".merged.ccrig-merge is a symbolic link; ccrig never deletes"),
+        "--shard 00/2": (lambda: None, [*resume[:-4], "--shard", "00/2"], "--shard must be I/N"),
+        "--shard of Arabic digits": (lambda: None, [*resume[:-4], "--shard", "\u0661/2"],
+                                     "--shard must be I/N"),
+    }  # fmt: skip
+
+
+RECIPES = list(_recipes(Path("r"), Path("o"), Path("t")))
+
+
+@pytest.mark.parametrize("recipe", RECIPES)
+def test_no_traceback_reaches_a_user(nav2d_dataset, tmp_path, recipe):
+    """Every hostile input of issue 26 through the real CLI: exit 2, one line naming the
+    problem, no traceback, and what the user had is still there."""
+    root = Path(shutil.copytree(nav2d_dataset, tmp_path / "data"))
+    other = Path(shutil.copytree(nav2d_dataset, tmp_path / "other"))
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "keep.txt").write_text("keep me")
+    damage, args, message = _recipes(root, other, tmp_path)[recipe]
+    damage()
+    before = tree(tmp_path)
+    result = cli(*args)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert message in result.stderr, result.stderr
+    after = tree(tmp_path)
+    assert {k: after.get(k) for k in before if "/cache/" not in k} == {
+        k: v for k, v in before.items() if "/cache/" not in k
+    }

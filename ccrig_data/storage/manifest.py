@@ -133,6 +133,9 @@ def decode_manifest(revision: str, data: bytes, where: str) -> Manifest:
     return Manifest(revision, *header, _deliverable(files, revision, where))
 
 
+NAME_MAX, PATH_MAX = 255, 1024  # bytes: Linux's name limit; paths well under its 4096
+
+
 def _deliverable(files: tuple[FileEntry, ...], revision: str, where: str) -> tuple[FileEntry, ...]:
     """The files a pull delivers. Refuses paths that escape the destination, collide, or name a
     file and a folder at once; drops a commit journal (an older ccrig could push one), since a
@@ -142,6 +145,12 @@ def _deliverable(files: tuple[FileEntry, ...], revision: str, where: str) -> tup
     for entry in files:
         if not _SHA256.fullmatch(entry.sha256) or entry.size < 0:
             raise CcrigError(f"revision {revision} at {where}: bad entry {entry}")
+        longest = max(len(part.encode()) for part in entry.path.split("/"))
+        if longest > NAME_MAX or len(entry.path.encode()) > PATH_MAX:
+            raise CcrigError(
+                f"path {entry.path[:40]!r}... in revision {revision} is longer than a filesystem "
+                f"stores ({NAME_MAX} bytes a name, {PATH_MAX} in all); it cannot be pulled"
+            )
         plain = "\0" not in entry.path and "\\" not in entry.path
         target = safe_join(probe, entry.path) if plain else probe
         if target == probe:
