@@ -87,9 +87,9 @@ def _check_inputs(config: OfflineRLConfig, ds) -> tuple[np.ndarray, np.ndarray] 
 
     state = ds.features.get(STATE_KEY, {}).get("shape")
     if config.method == "oracle":
-        collected = ds.collection or {}
+        goal_dim = ds.collection.goal_dim if ds.collection else None
         state_size = int(np.prod(state)) if state else None
-        check_oracle_goal(f"the dataset {ds}", collected.get("goal_dim"), state_size)
+        check_oracle_goal(f"the dataset {ds}", goal_dim, state_size)
     if config.eval_env is None:
         return None
     action = ds.features.get(ACTION_KEY, {}).get("shape") or [0]
@@ -101,7 +101,7 @@ def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Train (or resume) an offline-rl run; returns RL_DIR."""
-    from ccrig_data.dataset import Dataset
+    from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
@@ -121,6 +121,7 @@ def train_offline(
     vae_dir = Path(config.vae) if config.vae else None
     inputs = (ds.root, *([vae_dir] if vae_dir else []))
     out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
+    check_run_dataset(out, ds, resume)
     seed_everything(config.seed)
 
     cache_dir = Path(config.cache_dir) if config.cache_dir else None
@@ -143,6 +144,7 @@ def train_offline(
         agent = TD3(obs_dim, obs_dim, low, high, config.td3, device, seed=config.seed)
         start = 0
     save_config(config, out)
+    record_run_dataset(out, ds)
     write_json(
         out / "split.json",
         {

@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
 import shutil
+from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
@@ -248,9 +250,9 @@ def test_overwrite_replaces_only_an_output_of_the_same_kind(nav2d_dataset, tmp_p
     vae = ["train-vae", "--dataset", str(data), "--steps", "1", "--batch-size", "4"]
 
     result = cli(*vae, "--out", str(data), "--overwrite")  # the command's own input
-    assert result.exit_code == 2 and "never deletes an input" in result.stderr
+    assert result.exit_code == 2 and "never writes into or deletes an input" in result.stderr
     result = cli(*vae, "--out", str(data / "meta"), "--overwrite")  # inside the input
-    assert result.exit_code == 2 and "never deletes an input" in result.stderr
+    assert result.exit_code == 2 and "never writes into or deletes an input" in result.stderr
     rl = ["offline-rl", "--dataset", str(nav2d_dataset), "--method", "oracle", "--steps", "2"]
     result = cli(*rl, "--out", str(data), "--overwrite")  # a dataset is no RL run
     assert result.exit_code == 2 and "it is a dataset, and this command writes a rl-run" in (
@@ -466,11 +468,33 @@ def test_the_lock_never_deletes_a_file_that_replaced_it(tmp_path):
     assert not (tmp_path / ".e.ccrig-lock").exists()  # our own lock file is still cleaned up
 
 
-def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path):
-    """A writer of `real` shuts out a writer that reaches the same dataset through a link."""
+@contextlib.contextmanager
+def held_lock(root: Path) -> Iterator[int]:
+    """Another process holding the writer lock of `root` (as a live writer does); its pid."""
     import subprocess
     import sys
 
+    hold = (
+        "import sys; from pathlib import Path; from ccrig_data.io import writer_lock\n"
+        "with writer_lock(Path(sys.argv[1])):\n"
+        "    print('held', flush=True); sys.stdin.read()\n"
+    )
+    holder = subprocess.Popen(
+        [sys.executable, "-c", hold, str(root)],
+        stdin=subprocess.PIPE,
+        stdout=subprocess.PIPE,
+        text=True,
+    )
+    try:
+        assert holder.stdout.readline() == "held\n"
+        yield holder.pid
+    finally:
+        holder.communicate("", timeout=60)
+    assert holder.returncode == 0
+
+
+def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path):
+    """A writer of `real` shuts out a writer that reaches the same dataset through a link."""
     from ccrig_data.io import writer_lock
 
     real = tmp_path / "real"
@@ -478,31 +502,54 @@ def test_one_dataset_has_one_lock_however_it_is_reached(nav2d_dataset, tmp_path)
     link = tmp_path / "link"
     link.symlink_to(real)
     before = tree(real)
-    hold = (
-        "import sys; from pathlib import Path; from ccrig_data.io import writer_lock\n"
-        "with writer_lock(Path(sys.argv[1])):\n"
-        "    print('held', flush=True); sys.stdin.read()\n"
-    )
-    holder = subprocess.Popen(
-        [sys.executable, "-c", hold, str(real)],
-        stdin=subprocess.PIPE,
-        stdout=subprocess.PIPE,
-        text=True,
-    )
-    try:
-        assert holder.stdout.readline() == "held\n"
-        with pytest.raises(CcrigError, match=rf"pid {holder.pid}"), writer_lock(link):
+    with held_lock(real) as pid:
+        with pytest.raises(CcrigError, match=rf"pid {pid}"), writer_lock(link):
             pass
         grow = ["collect", "--env", "nav2d", "--episodes", "30", "--horizon", "10", "--out",
                 str(link), "--workers", "1", "--resume", "--quiet"]  # fmt: skip
         result = cli(*grow)
         assert result.exit_code == 2, result.output
-        assert f"is being written by another ccrig process (pid {holder.pid})" in result.stderr
+        assert f"is being written by another ccrig process (pid {pid})" in result.stderr
         assert tree(real) == before
-    finally:
-        holder.communicate("", timeout=60)
-    assert holder.returncode == 0
     assert not list(tmp_path.glob(".*.ccrig-lock"))
+
+
+def test_merge_never_writes_inside_an_input_nor_reads_one_still_being_written(
+    nav2d_dataset, tmp_path
+):
+    """An output inside an input, an input whose writer is live, one with unmerged parallel
+    parts, or a shard short of its episodes: one line, and nothing written anywhere, whatever
+    the other inputs are."""
+    from conftest import collect_small
+
+    shards = [collect_small(tmp_path / f"sh{i}", "nav2d", 4, 10, shard=f"{i}/2") for i in (0, 1)]
+    plain = Path(shutil.copytree(nav2d_dataset, tmp_path / "plain"))
+    before = tree(tmp_path)
+
+    def refused(*args: Path, message: str, planted: str | None = None) -> None:
+        result = cli("merge", *map(str, args))
+        assert result.exit_code == 2, result.output
+        assert message in result.stderr and len(result.stderr.strip().splitlines()) == 1
+        assert {k: v for k, v in tree(tmp_path).items() if k != planted} == before
+        assert {p.name for p in tmp_path.rglob(".*ccrig-*")} == ({planted} - {None})
+        assert not (tmp_path / "out").exists()
+
+    refused(shards[0] / "merged", *shards, message="is (or holds, or is inside) this command's")
+    with held_lock(plain) as pid:
+        message = f"another ccrig process (pid {pid})"
+        refused(tmp_path / "out", shards[1], plain, message=message, planted=".plain.ccrig-lock")
+    parts = tmp_path / ".plain.ccrig-parts"
+    (parts / "shard-0-of-2").mkdir(parents=True)
+    message = "an unfinished parallel collection"
+    refused(tmp_path / "out", plain, *shards, message=message, planted=".plain.ccrig-parts")
+    shutil.rmtree(parts)
+
+    config_path = shards[0] / "meta/ccrig_collect.json"
+    config = json.loads(config_path.read_text())
+    config["episodes"] = 8  # its block is now episodes 0..3, and it holds 2 of them
+    config_path.write_text(json.dumps(config))
+    before = tree(tmp_path)
+    refused(tmp_path / "out", shards[0], plain, message="(shard 0/2) holds 2 of its 4 episodes")
 
 
 def test_a_refused_collect_keeps_the_parts_of_an_interrupted_parallel_one(nav2d_dataset, tmp_path):
@@ -615,3 +662,197 @@ def test_a_killed_worker_ends_the_collection_in_one_line_and_resume_continues(tm
     )
     assert resumed.returncode == 0, resumed.stderr
     assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == 200
+
+
+@pytest.mark.parametrize("command", ["offline-rl", "train-vae"])
+def test_resume_refuses_another_or_a_changed_dataset_naming_both(nav2d_dataset, tmp_path, command):
+    """A run records the dataset it trains on; --resume on another one (its config pointed
+    elsewhere) or on the same one grown is one line naming both, and trains nothing."""
+    data, other = (Path(shutil.copytree(nav2d_dataset, tmp_path / n)) for n in ("data", "other"))
+    run = tmp_path / "run"
+    args = {
+        "offline-rl": ["offline-rl", "--method", "oracle", "--batch-size", "4"],
+        "train-vae": ["train-vae", "--batch-size", "4", "--cache-dir", str(tmp_path / "cache")],
+    }[command]
+    args = [*args, "--out", str(run), "--quiet", "--device", "cpu", "--save-every", "1"]
+    assert cli(*args, "--dataset", str(data), "--steps", "2").exit_code == 0
+
+    def refused(dataset: Path, started: str) -> None:
+        before = tree(run)
+        result = cli(*args, "--dataset", str(dataset), "--steps", "4", "--resume")
+        assert result.exit_code == 2, result.output
+        assert len(result.stderr.strip().splitlines()) == 1
+        assert f"cannot --resume {run} on {dataset} (" in result.stderr
+        assert f"it started on {data} (24 episodes, 264 frames" in result.stderr, result.stderr
+        assert started in result.stderr
+        assert tree(run) == before
+
+    config = json.loads((run / "config.json").read_text())
+    (run / "config.json").write_text(json.dumps({**config, "dataset": str(other)}))
+    refused(other, "(24 episodes, 264 frames")
+    (run / "config.json").write_text(json.dumps(config))
+    grow = ["collect", "--env", "nav2d", "--episodes", "26", "--horizon", "10", "--out", str(data),
+            "--workers", "1", "--resume", "--quiet"]  # fmt: skip
+    assert cli(*grow).exit_code == 0
+    refused(data, f"on {data} (26 episodes, 286 frames")
+
+
+@pytest.mark.parametrize(
+    "stage, change, message",
+    [
+        ("collect", {"episodes": "two"}, 'episodes must be an integer, got "two"'),
+        ("collect", {"episodes": 2.5}, "episodes must be an integer, got 2.5"),
+        ("collect", {"env": ["nav2d"]}, 'env must be a string, got ["nav2d"]'),
+        ("collect", {"out": None}, "out must be a string, got null"),
+        (
+            "collect",
+            {"episodes": 10**400},
+            "--episodes must be at most 1e+07, got 10000000... (401",
+        ),
+        ("collect", {"workerz": 2}, "workerz is not a known key"),
+        ("train-vae", {"image_size": "48"}, 'image_size must be an integer, got "48"'),
+        ("offline-rl", {"td3": {"hidden": "400,300"}}, 'td3.hidden must be a list, got "400,300"'),
+        ("offline-rl", {"td3": {"gamma": "0.99"}}, 'td3.gamma must be a number, got "0.99"'),
+        ("offline-rl", {"td3": None}, "td3 must be an object of settings, got null"),
+        ("offline-rl", {"device": "gpu"}, "device must be one of 'auto', 'cpu', 'cuda'"),
+    ],
+    ids=lambda v: v if isinstance(v, str) and " " not in v else None,
+)
+def test_config_files_are_checked_by_type_before_any_work(tmp_path, stage, change, message):
+    """A --config file's every key is checked against its field's type: an unknown key, a wrong
+    type or a null nested config is one line naming the key, and nothing is written."""
+    import dataclasses
+
+    from ccrig_data.config import CollectConfig
+    from ccrig_train.configs import OfflineRLConfig, VAETrainConfig
+
+    out = tmp_path / "out"
+    cls = {"collect": CollectConfig, "train-vae": VAETrainConfig, "offline-rl": OfflineRLConfig}
+    saved = dataclasses.asdict(cls[stage](dataset="d", out=str(out)) if stage != "collect"
+                               else CollectConfig(out=str(out)))  # fmt: skip
+    for key, value in change.items():
+        nested = isinstance(value, dict) and isinstance(saved.get(key), dict)
+        saved[key] = {**saved[key], **value} if nested else value
+    path = tmp_path / "config.json"
+    path.write_text(json.dumps(saved))
+    result = cli(stage, "--config", str(path), "--quiet")
+    assert result.exit_code == 2, result.output
+    prefix = "" if message.startswith("--") else f"--config {path}: "
+    assert result.stderr.startswith(f"error: {prefix}{message}"), result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["config.json"]
+
+
+def _rewrite_data(root: Path, change) -> None:
+    """Rewrite the first data file of `root` as `change(table)` returns it."""
+    import pyarrow.parquet as pq
+
+    path = sorted((root / "data").glob("*/*.parquet"))[0]
+    pq.write_table(change(pq.read_table(path)), path)
+
+
+def _edit_json(path: Path, change) -> None:
+    path.write_text(json.dumps(change(json.loads(path.read_text()))))
+
+
+def _null_image(table):
+    import pyarrow as pa
+
+    column = table.column("observation.image").combine_chunks()
+    cells = column.to_pylist()
+    cells[5] = None
+    return table.set_column(
+        table.schema.get_field_index("observation.image"),
+        "observation.image",
+        pa.array(cells, column.type),
+    )
+
+
+def _recipes(root: Path, other: Path, tmp: Path) -> dict:
+    """Each hostile input of issue 26: (damage to `root`, command, the message's heart)."""
+    import pyarrow.compute as pc
+
+    info, records = root / "meta/info.json", root / "meta/ccrig_episodes.jsonl"
+    offline = ["offline-rl", "--dataset", str(root), "--method", "oracle", "--steps", "1",
+               "--out", str(tmp / "rl"), "--quiet"]  # fmt: skip
+    merge = ["merge", str(tmp / "merged"), str(root), str(other)]
+    resume = ["collect", "--env", "nav2d", "--episodes", "25", "--horizon", "10", "--out",
+              str(root), "--workers", "1", "--resume", "--quiet"]  # fmt: skip
+    vae = ["train-vae", "--dataset", str(root), "--out", str(tmp / "vae"), "--steps", "1",
+           "--batch-size", "4", "--cache-dir", str(tmp / "cache"), "--quiet"]  # fmt: skip
+    lies = lambda i: {**i, "total_episodes": 1000}  # noqa: E731
+    drop_episode_1 = lambda t: t.filter(pc.not_equal(t["episode_index"], 1))  # noqa: E731
+    drop_action = lambda t: t.drop_columns(["action"])  # noqa: E731
+    no_features = lambda i: {k: v for k, v in i.items() if k != "features"}  # noqa: E731
+    lying = "has 24 episodes in meta/episodes but meta/info.json says 1000"
+    short = "has 253 frames in its data files but meta/info.json says 264"
+    column = "lacks the column 'action' that meta/info.json lists"
+
+    def link_out() -> None:
+        assert cli(*offline[:-3], "--out", str(tmp / "run"), "--quiet").exit_code == 0
+        (tmp / "rl").symlink_to(tmp / "run")
+
+    def long_manifest() -> None:
+        _store_revision(tmp / "mirror", {"meta/" + "x" * 300: b"x"}, "main")
+
+    return {
+        "info lies: info": (lambda: _edit_json(info, lies), ["info", str(root)], lying),
+        "info lies: merge": (lambda: _edit_json(info, lies), merge, lying),
+        "info lies: collect --resume": (lambda: _edit_json(info, lies), resume, lying),
+        "rows removed: offline-rl": (lambda: _rewrite_data(root, drop_episode_1), offline, short),
+        "rows removed: merge": (lambda: _rewrite_data(root, drop_episode_1), merge, short),
+        "column missing: info": (lambda: _rewrite_data(root, drop_action), ["info", str(root)],
+                                 column),  # fmt: skip
+        "column missing: offline-rl": (lambda: _rewrite_data(root, drop_action), offline, column),
+        "column missing: merge": (lambda: _rewrite_data(root, drop_action), merge, column),
+        "bad records line": (lambda: records.write_text('{"episode_index": 0}\n{oops\n'),
+                             offline, "ccrig_episodes.jsonl line 2 is not valid JSON"),
+        "record without episode_index": (lambda: records.write_text('{"goal": [0.1]}\n'),
+                                         offline, "line 1: episode_index is missing"),
+        "collect record is []": (lambda: (root / "meta/ccrig_collect.json").write_text("[]"),
+                                 offline, "ccrig_collect.json: the file must be an object"),
+        "broken stats.json": (lambda: (root / "meta/stats.json").write_text('{"action": {'),
+                              ["info", str(root)], "stats.json is not valid JSON"),
+        "info.json without features": (lambda: _edit_json(info, no_features),
+                                       ["info", str(root)], "info.json: features is missing"),
+        "null image cell": (lambda: _rewrite_data(root, _null_image), vae,
+                            "(frames 0 to 263) is empty (no bytes, no path)"),
+        "--out a symlink with --overwrite": (link_out, [*offline, "--overwrite"],
+                                             "rl is a symbolic link; ccrig never deletes"),
+        "manifest path too long": (long_manifest,
+                                   ["pull", f"file://{tmp / 'mirror'}", "--out", str(tmp / "p")],
+                                   "is longer than a filesystem stores"),
+        "train-vae --image-size 4096": (lambda: None, [*vae, "--image-size", "4096"],
+                                        "--image-size must be at most 256, got 4096"),
+        "a link at .OUT.ccrig-merge": (
+            lambda: (tmp / ".merged.ccrig-merge").symlink_to(tmp / "elsewhere"),
+            merge, ".merged.ccrig-merge is a symbolic link; ccrig never deletes"),
+        "--shard 00/2": (lambda: None, [*resume[:-4], "--shard", "00/2"], "--shard must be I/N"),
+        "--shard of Arabic digits": (lambda: None, [*resume[:-4], "--shard", "\u0661/2"],
+                                     "--shard must be I/N"),
+    }  # fmt: skip
+
+
+RECIPES = list(_recipes(Path("r"), Path("o"), Path("t")))
+
+
+@pytest.mark.parametrize("recipe", RECIPES)
+def test_no_traceback_reaches_a_user(nav2d_dataset, tmp_path, recipe):
+    """Every hostile input of issue 26 through the real CLI: exit 2, one line naming the
+    problem, no traceback, and what the user had is still there."""
+    root = Path(shutil.copytree(nav2d_dataset, tmp_path / "data"))
+    other = Path(shutil.copytree(nav2d_dataset, tmp_path / "other"))
+    (tmp_path / "elsewhere").mkdir()
+    (tmp_path / "elsewhere" / "keep.txt").write_text("keep me")
+    damage, args, message = _recipes(root, other, tmp_path)[recipe]
+    damage()
+    before = tree(tmp_path)
+    result = cli(*args)
+    assert result.exit_code == 2, result.output
+    assert "Traceback" not in result.output
+    assert len(result.stderr.strip().splitlines()) == 1, result.stderr
+    assert message in result.stderr, result.stderr
+    after = tree(tmp_path)
+    assert {k: after.get(k) for k in before if "/cache/" not in k} == {
+        k: v for k, v in before.items() if "/cache/" not in k
+    }
