@@ -1,4 +1,11 @@
-"""Every training stage's config, in one light module (no torch): the single source of each setting.
+"""Every stage's config and its validation, in one light module: the single source of each
+setting. It imports no torch, no lerobot and no numpy (tests/test_cli.py checks), so the CLI,
+merge and a reader's script can load and check configs without the training stack.
+
+`CollectConfig` (`ccrig collect`) is defined in ccrig_data/config.py, beside `option`, because
+ccrig_data never imports ccrig_train (collect and merge need it without the training package);
+it is re-exported here so that every config can be imported from this one module. Every training
+config, `ReproduceConfig` and its profiles (`SCALES`) included, is defined here.
 
 `cli/options.py` makes the CLI's options from these fields; each run saves its config as
 RUN_DIR/config.json, which `--config RUN/config.json` loads back to rerun the stage exactly.
@@ -6,15 +13,39 @@ RUN_DIR/config.json, which `--config RUN/config.json` loads back to rerun the st
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, Literal, Protocol, get_args
 
-from ccrig_data.config import Device, option
+from ccrig_data.config import CollectConfig, Device, option
 from ccrig_data.errors import CcrigError, check_range
 
+__all__ = [
+    "BASELINES",
+    "METHODS",
+    "SCALES",
+    "CollectConfig",
+    "Device",
+    "EvalConfig",
+    "FinetuneConfig",
+    "Method",
+    "OfflineRLConfig",
+    "RelabelConfig",
+    "ReproduceConfig",
+    "Scale",
+    "TD3Config",
+    "VAETrainConfig",
+    "check_method",
+]
+
 Method = Literal["ccrig", "rig", "oracle"]
+METHODS: tuple[str, ...] = get_args(Method)  # the one tuple of method names (tests/test_cli.py)
+ENCODER_KIND = {"ccrig": "ccvae", "rig": "vae"}  # the VAE kind each image method needs
 CONV_CHANNELS = (16, 32, 64)  # the authors' encoder (docs/original-settings.md)
 ENCODER_HIDDEN = (500, 300, 150)
+# Larger inputs cost gigabytes before the first step (the frame cache holds every frame at this
+# size; the encoder's first dense layer grows with its square): 4096 tried to allocate 48 GiB.
+MAX_IMAGE_SIZE = 256
 
 
 @dataclass
@@ -55,6 +86,48 @@ class VAETrainConfig:
         None, "frame cache (default: $CCRIG_CACHE/frames or ~/.cache/ccrig/frames)"
     )
     threads: int = option(0, "torch CPU threads (0: torch's default; 1 is often faster when busy)")
+
+    def validate(self) -> None:
+        """Check a resolved config (`vae_train.resolve_defaults` fills the None fields first)."""
+        if self.model not in ("ccvae", "vae"):
+            raise CcrigError(f"--model must be ccvae or vae, got {self.model!r}")
+        for name in ("steps", "batch_size", "eval_every", "save_every", "log_every", "z_dim"):
+            value = getattr(self, name)
+            if value <= 0:
+                raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {value}")
+        if self.model == "ccvae" and self.context_dim <= 0:
+            raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {self.context_dim}")
+        check_range("--image-size", self.image_size, 32, MAX_IMAGE_SIZE)
+        if len(self.color_jitter) != 4:
+            raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {self.color_jitter}")
+        check_range("--steps", self.steps, 1, 100_000_000)
+        check_range("--lr", self.lr, 1e-12, 1.0)
+        check_range("--weight-decay", self.weight_decay, 0.0, 1.0)
+        check_range("--z-dim", self.z_dim, 1, 4096)
+        check_range("--seed", self.seed, 0, 2**32 - 1)
+        if self.beta_start < 0 or self.beta_end < 0:
+            raise CcrigError("--beta-start and --beta-end must be >= 0")
+
+
+class _Encoder(Protocol):
+    kind: str  # "ccvae" or "vae"
+
+
+def check_method(method: str, encoder: _Encoder | None) -> None:
+    """The method/encoder pairing rules, as one-line user errors (`encoder`: the loaded --vae)."""
+    if method not in METHODS:
+        raise CcrigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
+    if method == "oracle":
+        if encoder is not None:
+            raise CcrigError("--method oracle uses the true state; drop --vae")
+    elif encoder is None:
+        kind = "CC-VAE" if method == "ccrig" else "VAE"
+        raise CcrigError(f"--method {method} needs a trained {kind} run: pass --vae RUN_DIR")
+    elif encoder.kind != ENCODER_KIND[method]:
+        raise CcrigError(
+            f"--method {method} needs a {ENCODER_KIND[method]} run but --vae is a {encoder.kind} "
+            f"run; use --method {'ccrig' if encoder.kind == 'ccvae' else 'rig'} or another --vae"
+        )
 
 
 @dataclass
@@ -140,8 +213,6 @@ class OfflineRLConfig:
     threads: int = option(0, "torch CPU threads (0: torch's default)")
 
     def validate(self) -> None:
-        from ccrig_train.latents import check_method
-
         self.td3.validate()
         self.relabel.validate()
         if self.steps <= 0 or self.save_every <= 0 or self.log_every <= 0:
@@ -249,3 +320,123 @@ class EvalConfig:
             raise CcrigError(f"--episodes must be positive, got {self.episodes}")
         if self.horizon is not None:
             check_range("--horizon", self.horizon, 1, 100_000)
+
+
+@dataclass(frozen=True)
+class Scale:
+    episodes: int  # random episodes collected
+    horizon: int  # steps per random episode
+    vae_steps: int
+    rl_steps: int
+    eval_episodes: int
+    seeds: tuple[int, ...]
+    curve_points: int = 4  # evaluations during offline-rl
+    finetune_episodes: int = 0
+    finetune_evals: int = 2  # evaluations during finetune, besides the one at its start
+    curve_episodes: int | None = None  # episodes of each evaluation during training (eval / 2)
+    hidden: tuple[int, ...] = (400, 300)
+    vae_batch: int = 128
+    relabel: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout / prior / future goals
+    task_start_fraction: float = 0.0  # random episodes whose objects start at the task start
+    bc_alpha: float = 0.0  # TD3+BC's alpha (0: plain TD3)
+    critic_layer_norm: bool = False
+    # steps of an evaluation / finetune episode, when tasks are longer than the random episodes
+    # (pusher: 100-step tasks, 50-step random data); None: the data's horizon
+    task_horizon: int | None = None
+
+
+# The cpu profile's settings for both envs (why: the comment at "cpu" below).
+CPU = dict(vae_steps=7500, rl_steps=10_000, eval_episodes=200, seeds=(0, 1, 2), curve_points=2)
+CPU |= dict(curve_episodes=25)
+SCALES: dict[str, dict[str, Scale]] = {
+    "demo": {
+        "nav2d": Scale(
+            1000, 20, 2000, 4000, 20, (0,), curve_points=2, hidden=(256, 256), vae_batch=64
+        ),
+        "pusher": Scale(
+            60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256), task_horizon=100
+        ),
+    },
+    "small": {
+        "nav2d": Scale(1000, 20, 2500, 6000, 30, (0, 1), finetune_episodes=20),
+        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10, task_horizon=100),
+    },
+    # small's data and RL with 3x the VAE training: does a better representation separate the
+    # methods? (copying small's work dir in first resumes its VAE runs instead of starting over)
+    "medium": {
+        "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
+        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1), task_horizon=100),
+    },
+    # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
+    # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
+    # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
+    # (per-episode std 0.033; section 5); nav2d evaluates cheaply (20 steps, OpenCV) and gets the
+    # same. Curves evaluate 25 episodes (as run: eval / 2 when it evaluated 50).
+    # The pusher's offline stage pushes (reproduction.md, section 7): random episodes that start
+    # the puck where tasks do, TD3+BC (alpha 10) with LayerNorm critics, hindsight-heavy goals
+    # (offline: 80% future, 20% random dataset states / N(0, I)), 20k updates.
+    "cpu": {
+        "nav2d": Scale(1000, 20, finetune_episodes=1000, finetune_evals=10, **CPU),
+        "pusher": Scale(
+            1000,
+            50,
+            finetune_episodes=600,
+            finetune_evals=12,
+            task_horizon=100,
+            task_start_fraction=1.0,
+            bc_alpha=10.0,
+            critic_layer_norm=True,
+            relabel=(0.2, 0.0, 0.8),
+            **(CPU | dict(rl_steps=20_000)),
+        ),
+    },
+    "paper": {
+        "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),
+        "pusher": Scale(
+            1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000, task_horizon=100
+        ),
+    },
+}
+
+
+@dataclass
+class ReproduceConfig:
+    """What `ccrig reproduce` runs; saved in OUT/<env>/results.json."""
+
+    out: str = option("results", "tables and figures land in OUT/<env>/")
+    envs: tuple[str, ...] = option(("nav2d", "pusher"), "comma-separated envs", flag="env")
+    scale: Literal["demo", "small", "medium", "cpu", "paper"] = option(
+        "small",
+        "demo (minutes), small, medium (small, 3x VAE steps), cpu (the paper's effect on this "
+        "2-core machine, hours; docs/reproduction.md) or paper (a GPU)",
+    )
+    methods: tuple[str, ...] = option(METHODS, "comma-separated methods")
+    seeds: tuple[int, ...] | None = option(None, "comma-separated seeds (default: the scale's)")
+    finetune: bool = option(True, "also finetune online (the scale's episode count)")
+    offpolicy: bool = option(
+        False,
+        "also finetune each method and seed from untrained networks (same data, 0 offline "
+        "updates): the paper's off-policy figure, OUT/<env>/offpolicy.png (doubles the finetunes)",
+    )
+    device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
+    threads: int = option(0, "torch CPU threads per process (0: torch's default)")
+    work: str | None = option(None, "where datasets and runs go (default OUT/<env>/work)")
+    jobs: int = option(1, "runs at once, each its own process (use --threads 1 on a small CPU)")
+    overrides: dict[str, Any] | None = option(None, "Scale fields to replace", cli=False)
+
+    def scale_for(self, env: str) -> Scale:
+        scale = SCALES[self.scale][env]
+        return dataclasses.replace(scale, **self.overrides) if self.overrides else scale
+
+    def validate(self) -> None:
+        if self.scale not in SCALES:
+            raise CcrigError(f"unknown --scale {self.scale!r}; choose one of {', '.join(SCALES)}")
+        envs = SCALES[self.scale]
+        for env in self.envs:
+            if env not in envs:
+                raise CcrigError(f"unknown env {env!r}; choose from {', '.join(envs)}")
+        for method in self.methods:
+            if method not in METHODS:
+                raise CcrigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        if self.jobs < 1:
+            raise CcrigError(f"--jobs must be at least 1, got {self.jobs}")

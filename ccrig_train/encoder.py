@@ -21,8 +21,9 @@ from ccrig_data.errors import CcrigError
 from ccrig_data.frames import resize_images
 from ccrig_data.io import load_config
 from ccrig_train.checkpoint import checkpoint_dir, latest_step, load_weights
+from ccrig_train.configs import VAETrainConfig
 from ccrig_train.device import resolve_device
-from ccrig_train.vae_train import VAETrainConfig, make_model, to_tensor, to_uint8
+from ccrig_train.vae_train import make_model, to_tensor, to_uint8
 
 BATCH = 1024
 Array = np.ndarray | torch.Tensor

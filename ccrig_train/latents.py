@@ -26,9 +26,8 @@ from ccrig_data.dataset import ACTION_KEY, CONTEXT_FRAME_KEY, STATE_KEY, Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import cache_dir as default_cache_dir
 from ccrig_data.io import read_json
+from ccrig_train.configs import check_method
 
-METHODS = ("ccrig", "rig", "oracle")
-_ENCODER_KIND = {"ccrig": "ccvae", "rig": "vae"}
 ENCODE_BATCH = 4096  # frames per encode call: bounds memory, large enough to amortise overhead
 
 
@@ -52,23 +51,6 @@ class DatasetLatents:
             (int(self.episode_index[s]), slice(s, s + n))
             for s, n in zip(starts, lengths, strict=True)
         ]
-
-
-def check_method(method: str, encoder: Any | None) -> None:
-    """The method/encoder pairing rules, as one-line user errors."""
-    if method not in METHODS:
-        raise CcrigError(f"unknown method {method!r}; choose one of {', '.join(METHODS)}")
-    if method == "oracle":
-        if encoder is not None:
-            raise CcrigError("--method oracle uses the true state; drop --vae")
-    elif encoder is None:
-        kind = "CC-VAE" if method == "ccrig" else "VAE"
-        raise CcrigError(f"--method {method} needs a trained {kind} run: pass --vae RUN_DIR")
-    elif encoder.kind != _ENCODER_KIND[method]:
-        raise CcrigError(
-            f"--method {method} needs a {_ENCODER_KIND[method]} run but --vae is a {encoder.kind} "
-            f"run; use --method {'ccrig' if encoder.kind == 'ccvae' else 'rig'} or another --vae"
-        )
 
 
 ORACLE_GOAL_RULE = (

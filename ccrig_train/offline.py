@@ -20,8 +20,8 @@ import torch
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import ReplayBuffer
-from ccrig_train.configs import OfflineRLConfig, RelabelConfig
-from ccrig_train.latents import DatasetLatents, check_method, check_oracle_goal
+from ccrig_train.configs import OfflineRLConfig, RelabelConfig, check_method
+from ccrig_train.latents import DatasetLatents, check_oracle_goal
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.td3 import TD3
 

@@ -12,7 +12,7 @@ samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and resul
 Every stage is skipped when its output is already complete, so an interrupted reproduction
 continues where it stopped.
 
-Scales (`SCALES`): `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per
+Scales (`configs.SCALES`): `demo` (one env, minutes), `small` (this 2-core machine, ~20-30 min per
 env), `medium`, `cpu` (hours) and `paper` (the authors' sizes, for a GPU machine).
 """
 
@@ -25,139 +25,26 @@ import os
 import signal
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 
-from ccrig_data.config import Device, option
-from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json, write_json
-from ccrig_train.configs import BASELINES
+from ccrig_train.configs import (
+    BASELINES,
+    CollectConfig,
+    EvalConfig,
+    FinetuneConfig,
+    OfflineRLConfig,
+    RelabelConfig,
+    ReproduceConfig,
+    Scale,
+    TD3Config,
+    VAETrainConfig,
+)
 
-METHODS = ("ccrig", "rig", "oracle")
 OBJECT_METRIC = {"pusher": "puck_distance", "nav2d": "distance"}
-
-
-@dataclass(frozen=True)
-class Scale:
-    episodes: int  # random episodes collected
-    horizon: int  # steps per random episode
-    vae_steps: int
-    rl_steps: int
-    eval_episodes: int
-    seeds: tuple[int, ...]
-    curve_points: int = 4  # evaluations during offline-rl
-    finetune_episodes: int = 0
-    finetune_evals: int = 2  # evaluations during finetune, besides the one at its start
-    curve_episodes: int | None = None  # episodes of each evaluation during training (eval / 2)
-    hidden: tuple[int, ...] = (400, 300)
-    vae_batch: int = 128
-    relabel: tuple[float, float, float] = (0.2, 0.5, 0.3)  # rollout / prior / future goals
-    task_start_fraction: float = 0.0  # random episodes whose objects start at the task start
-    bc_alpha: float = 0.0  # TD3+BC's alpha (0: plain TD3)
-    critic_layer_norm: bool = False
-    # steps of an evaluation / finetune episode, when tasks are longer than the random episodes
-    # (pusher: 100-step tasks, 50-step random data); None: the data's horizon
-    task_horizon: int | None = None
-
-
-# The cpu profile's settings for both envs (why: the comment at "cpu" below).
-CPU = dict(vae_steps=7500, rl_steps=10_000, eval_episodes=200, seeds=(0, 1, 2), curve_points=2)
-CPU |= dict(curve_episodes=25)
-SCALES: dict[str, dict[str, Scale]] = {
-    "demo": {
-        "nav2d": Scale(
-            1000, 20, 2000, 4000, 20, (0,), curve_points=2, hidden=(256, 256), vae_batch=64
-        ),
-        "pusher": Scale(
-            60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256), task_horizon=100
-        ),
-    },
-    "small": {
-        "nav2d": Scale(1000, 20, 2500, 6000, 30, (0, 1), finetune_episodes=20),
-        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10, task_horizon=100),
-    },
-    # small's data and RL with 3x the VAE training: does a better representation separate the
-    # methods? (copying small's work dir in first resumes its VAE runs instead of starting over)
-    "medium": {
-        "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
-        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1), task_horizon=100),
-    },
-    # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
-    # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
-    # 200 eval episodes: 50-episode means of one policy differed by 0.026 between task sets
-    # (per-episode std 0.033; section 5); nav2d evaluates cheaply (20 steps, OpenCV) and gets the
-    # same. Curves evaluate 25 episodes (as run: eval / 2 when it evaluated 50).
-    # The pusher's offline stage pushes (reproduction.md, section 7): random episodes that start
-    # the puck where tasks do, TD3+BC (alpha 10) with LayerNorm critics, hindsight-heavy goals
-    # (offline: 80% future, 20% random dataset states / N(0, I)), 20k updates.
-    "cpu": {
-        "nav2d": Scale(1000, 20, finetune_episodes=1000, finetune_evals=10, **CPU),
-        "pusher": Scale(
-            1000,
-            50,
-            finetune_episodes=600,
-            finetune_evals=12,
-            task_horizon=100,
-            task_start_fraction=1.0,
-            bc_alpha=10.0,
-            critic_layer_norm=True,
-            relabel=(0.2, 0.0, 0.8),
-            **(CPU | dict(rl_steps=20_000)),
-        ),
-    },
-    "paper": {
-        "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),
-        "pusher": Scale(
-            1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000, task_horizon=100
-        ),
-    },
-}
-
-
-@dataclass
-class ReproduceConfig:
-    """What `ccrig reproduce` runs; saved in OUT/<env>/results.json."""
-
-    out: str = option("results", "tables and figures land in OUT/<env>/")
-    envs: tuple[str, ...] = option(("nav2d", "pusher"), "comma-separated envs", flag="env")
-    scale: Literal["demo", "small", "medium", "cpu", "paper"] = option(
-        "small",
-        "demo (minutes), small, medium (small, 3x VAE steps), cpu (the paper's effect on this "
-        "2-core machine, hours; docs/reproduction.md) or paper (a GPU)",
-    )
-    methods: tuple[str, ...] = option(METHODS, "comma-separated methods")
-    seeds: tuple[int, ...] | None = option(None, "comma-separated seeds (default: the scale's)")
-    finetune: bool = option(True, "also finetune online (the scale's episode count)")
-    offpolicy: bool = option(
-        False,
-        "also finetune each method and seed from untrained networks (same data, 0 offline "
-        "updates): the paper's off-policy figure, OUT/<env>/offpolicy.png (doubles the finetunes)",
-    )
-    device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
-    threads: int = option(0, "torch CPU threads per process (0: torch's default)")
-    work: str | None = option(None, "where datasets and runs go (default OUT/<env>/work)")
-    jobs: int = option(1, "runs at once, each its own process (use --threads 1 on a small CPU)")
-    overrides: dict[str, Any] | None = option(None, "Scale fields to replace", cli=False)
-
-    def scale_for(self, env: str) -> Scale:
-        scale = SCALES[self.scale][env]
-        return dataclasses.replace(scale, **self.overrides) if self.overrides else scale
-
-    def validate(self) -> None:
-        if self.scale not in SCALES:
-            raise CcrigError(f"unknown --scale {self.scale!r}; choose one of {', '.join(SCALES)}")
-        envs = SCALES[self.scale]
-        for env in self.envs:
-            if env not in envs:
-                raise CcrigError(f"unknown env {env!r}; choose from {', '.join(envs)}")
-        for method in self.methods:
-            if method not in METHODS:
-                raise CcrigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
-        if self.jobs < 1:
-            raise CcrigError(f"--jobs must be at least 1, got {self.jobs}")
 
 
 def _log(message: str) -> None:
@@ -183,7 +70,7 @@ def _stage(name: str, work: Path) -> Iterator[None]:
 
 
 def _collect(env: str, scale: Scale, work: Path) -> Path:
-    from ccrig_data.collect import COLLECT_CONFIG, CollectConfig, collect
+    from ccrig_data.collect import COLLECT_CONFIG, collect
 
     root = work / f"{env}-random"
     config = CollectConfig(
@@ -203,7 +90,7 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
 def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
     from ccrig_train.checkpoint import latest_step
     from ccrig_train.vae_report import vae_report
-    from ccrig_train.vae_train import VAETrainConfig, train_vae
+    from ccrig_train.vae_train import train_vae
 
     run = work / model
     if latest_step(run) != scale.vae_steps:
@@ -235,10 +122,8 @@ def _offline(
     work: Path,
     cfg: ReproduceConfig,
 ) -> Path:
-    from ccrig_train.buffer import RelabelConfig
     from ccrig_train.checkpoint import latest_step
-    from ccrig_train.offline import OfflineRLConfig, train_offline
-    from ccrig_train.td3 import TD3Config
+    from ccrig_train.offline import train_offline
 
     run = work / f"rl-{method}-s{seed}"
     if latest_step(run) == scale.rl_steps:
@@ -270,7 +155,7 @@ def _offline(
 
 
 def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig) -> dict:
-    from ccrig_train.evaluate import EvalConfig, evaluate
+    from ccrig_train.evaluate import evaluate
 
     path = run / f"eval_{env}.json"
     config = EvalConfig(
@@ -287,7 +172,7 @@ def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig
     return read_json(path)
 
 
-def _same_eval(path: Path, config: Any) -> bool:
+def _same_eval(path: Path, config: EvalConfig) -> bool:
     """Whether `path` holds an evaluation made with `config`'s episodes, seed and env."""
     if not path.is_file():
         return False
@@ -309,7 +194,7 @@ def _finetune(
     data (finetuning appends to it)."""
     import shutil
 
-    from ccrig_train.finetune import FinetuneConfig, finetune
+    from ccrig_train.finetune import finetune
 
     name = f"{run.name}-scratch" if from_scratch else run.name
     copy = work / f"{env}-ft-{name.removeprefix('rl-')}"

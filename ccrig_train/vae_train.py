@@ -32,7 +32,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from ccrig_data.errors import CcrigError, check_range
+from ccrig_data.errors import CcrigError
 from ccrig_data.io import (
     check_batch_size,
     check_out_dir,
@@ -53,9 +53,6 @@ ENV_DEFAULTS = {
     "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
 }
 FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
-# Larger inputs cost gigabytes before the first step (the frame cache holds every frame at this
-# size; the encoder's first dense layer grows with its square): 4096 tried to allocate 48 GiB.
-MAX_IMAGE_SIZE = 256
 
 
 def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfig:
@@ -73,27 +70,6 @@ def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfi
         lr=config.lr if config.lr is not None else env["lr"],
         weight_decay=config.weight_decay if config.weight_decay is not None else env["wd"],
     )
-
-
-def validate(config: VAETrainConfig) -> None:
-    if config.model not in ("ccvae", "vae"):
-        raise CcrigError(f"--model must be ccvae or vae, got {config.model!r}")
-    for name in ("steps", "batch_size", "eval_every", "save_every", "log_every", "z_dim"):
-        value = getattr(config, name)
-        if value <= 0:
-            raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {value}")
-    if config.model == "ccvae" and config.context_dim <= 0:
-        raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {config.context_dim}")
-    check_range("--image-size", config.image_size, 32, MAX_IMAGE_SIZE)
-    if len(config.color_jitter) != 4:
-        raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {config.color_jitter}")
-    check_range("--steps", config.steps, 1, 100_000_000)
-    check_range("--lr", config.lr, 1e-12, 1.0)
-    check_range("--weight-decay", config.weight_decay, 0.0, 1.0)
-    check_range("--z-dim", config.z_dim, 1, 4096)
-    check_range("--seed", config.seed, 0, 2**32 - 1)
-    if config.beta_start < 0 or config.beta_end < 0:
-        raise CcrigError("--beta-start and --beta-end must be >= 0")
 
 
 def make_model(config: VAETrainConfig) -> nn.Module:
@@ -216,7 +192,7 @@ def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETr
         )
     else:
         config = resolve_defaults(config, ds.info.get("robot_type"))
-    validate(config)
+    config.validate()
     if config.batch_size % world:
         raise CcrigError(
             f"--batch-size {config.batch_size} must split evenly over {world} processes"

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ccrig_train.reproduce import ReproduceConfig
+from ccrig_train.configs import ReproduceConfig
 from ccrig_train.reproduce import reproduce as run
 from cli.app import DEVICE_HELP, command
 from cli.options import config_command

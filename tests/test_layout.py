@@ -1,0 +1,75 @@
+"""The house's rules, checked on the source: the configs load without the training stack and
+each name is defined once."""
+
+from __future__ import annotations
+
+import ast
+import importlib
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+PACKAGES = ("ccrig_data", "ccrig_train", "cli")
+
+
+def _sources() -> list[Path]:
+    return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
+
+
+def test_the_configs_load_and_validate_without_torch_or_lerobot():
+    """`import ccrig_train.configs` and every config's validate() import no torch, no lerobot."""
+    code = (
+        "import ccrig_train.configs as c\n"
+        "c.VAETrainConfig(z_dim=6, context_dim=4, lr=1e-3, weight_decay=0.0).validate()\n"
+        "c.TD3Config().validate(); c.RelabelConfig().validate()\n"
+        "c.OfflineRLConfig(dataset='d', out='o', method='oracle').validate()\n"
+        "c.FinetuneConfig(run='r', dataset='d', env='nav2d', out='o').validate()\n"
+        "c.EvalConfig(run='r', env='nav2d').validate()\n"
+        "c.ReproduceConfig().validate(); c.CollectConfig().validate()\n"
+    )
+    result = subprocess.run(
+        [sys.executable, "-X", "importtime", "-c", code],
+        capture_output=True,
+        text=True,
+        cwd=ROOT,
+        check=True,
+    )
+    # -X importtime writes "import time: self | cumulative | <indent>module" per import
+    modules = {
+        line.rsplit("|", 1)[1].strip()
+        for line in result.stderr.splitlines()
+        if line.startswith("import time:") and "|" in line
+    }
+    assert "ccrig_train.configs" in modules
+    heavy = sorted(m for m in modules if m.split(".")[0] in ("torch", "lerobot"))
+    assert not heavy, f"importing/validating the configs loaded {heavy[:5]}"
+
+
+def test_methods_are_defined_once():
+    """One METHODS tuple (ccrig_train/configs.py): no other module assigns it or spells the
+    method names out as a tuple or list of their own."""
+    from typing import get_args
+
+    from ccrig_train import configs
+
+    names = set(configs.METHODS)
+    assert configs.METHODS == get_args(configs.Method) == ("ccrig", "rig", "oracle")
+    for path in _sources():
+        tree = ast.parse(path.read_text(), str(path))
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Assign | ast.AnnAssign):
+                targets = node.targets if isinstance(node, ast.Assign) else [node.target]
+                for target in targets:
+                    if isinstance(target, ast.Name) and target.id == "METHODS":
+                        assert path.name == "configs.py", f"{path}:{node.lineno} defines METHODS"
+            if isinstance(node, ast.Tuple | ast.List) and path.name != "configs.py":
+                values = {e.value for e in node.elts if isinstance(e, ast.Constant)}
+                assert values != names, f"{path}:{node.lineno} spells out the methods"
+    # every module that has a METHODS has the same object
+    for path in _sources():
+        name = ".".join(path.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        if "METHODS" in path.read_text():
+            module = importlib.import_module(name)
+            if hasattr(module, "METHODS"):
+                assert module.METHODS is configs.METHODS, name
