@@ -1,7 +1,13 @@
 # Everything a newcomer needs: `make demo` (the main job on a small default) and `make test`.
 # Both create .venv with Python 3.12 and install the package on first use, from requirements.lock
 # (every package's exact version and hashes; `make lock` refreshes it).
-PYTHON ?= $(shell test -x /root/.pyenv/versions/3.12.1/bin/python && echo /root/.pyenv/versions/3.12.1/bin/python || command -v python3.12)
+# Python 3.12: PYTHON=... if given, else a python3.12 on PATH that runs (resolved to its real
+# executable; a pyenv shim whose selected versions lack 3.12 does not), else `pyenv prefix 3.12`;
+# none of them: the targets that need it stop with a one-line error.
+ifeq ($(origin PYTHON),undefined)
+PYTHON := $(or $(shell python3.12 -c 'import sys; print(sys.executable)' 2>/dev/null),$(shell \
+	p=$$(pyenv prefix 3.12 2>/dev/null) && test -x "$$p/bin/python3.12" && echo "$$p/bin/python3.12"))
+endif
 VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
@@ -15,7 +21,7 @@ export MUJOCO_GL ?= egl
 .PHONY: demo test test-fast lint bench clean-demo lock
 
 $(STAMP): pyproject.toml $(LOCK)
-	@test -n "$(PYTHON)" || { echo "error: Python 3.12 not found; set PYTHON=/path/to/python3.12"; exit 1; }
+	@test -n "$(PYTHON)" || { echo "error: Python 3.12 not found (no python3.12 on PATH, no pyenv 3.12); set PYTHON=/path/to/python3.12"; exit 1; }
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/pip install -q --upgrade pip
 	$(BIN)/pip install -q --require-hashes -r $(LOCK)
@@ -26,7 +32,7 @@ $(STAMP): pyproject.toml $(LOCK)
 # with uv, each package at its newest allowed version (LOCK_FLAGS= keeps the current pins that
 # still fit). Needs the package index; uv lives in its own venv, not in .venv.
 lock:
-	@test -n "$(PYTHON)" || { echo "error: Python 3.12 not found; set PYTHON=/path/to/python3.12"; exit 1; }
+	@test -n "$(PYTHON)" || { echo "error: Python 3.12 not found (no python3.12 on PATH, no pyenv 3.12); set PYTHON=/path/to/python3.12"; exit 1; }
 	test -x $(VENV)-lock/bin/uv || { $(PYTHON) -m venv $(VENV)-lock && $(VENV)-lock/bin/pip install -q uv==$(UV_VERSION); }
 	cp $(LOCK) $(LOCK).new 2>/dev/null || true  # uv reads the current pins from its output file
 	$(VENV)-lock/bin/uv pip compile -q pyproject.toml --extra test $(LOCK_TARGET) \

@@ -1,12 +1,15 @@
-"""The house's rules, checked on the source: the configs load without the training stack and
-each name is defined once."""
+"""The house's rules, checked on the source: the configs load without the training stack, each
+name is defined once, and pyproject declares every package the code imports."""
 
 from __future__ import annotations
 
 import ast
 import importlib
+import importlib.metadata
+import re
 import subprocess
 import sys
+import tomllib
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -73,3 +76,60 @@ def test_methods_are_defined_once():
             module = importlib.import_module(name)
             if hasattr(module, "METHODS"):
                 assert module.METHODS is configs.METHODS, name
+
+
+def _imports() -> dict[str, bool]:
+    """Third-party top-level name -> whether some import of it runs at module import (False:
+    every import of it sits inside a function, run only when that function is)."""
+    ours = set(PACKAGES)
+    found: dict[str, bool] = {}
+
+    def visit(node: ast.AST, in_function: bool) -> None:
+        for child in ast.iter_child_nodes(node):
+            if isinstance(child, ast.Import):
+                names = [a.name for a in child.names]
+            elif isinstance(child, ast.ImportFrom) and child.level == 0 and child.module:
+                names = [child.module]
+            else:
+                names = []
+            for name in names:
+                top = name.split(".")[0]
+                if top not in sys.stdlib_module_names and top not in ours:
+                    found[top] = found.get(top, False) or not in_function
+            inner = in_function or isinstance(child, ast.FunctionDef | ast.AsyncFunctionDef)
+            visit(child, inner)
+
+    for path in _sources():
+        visit(ast.parse(path.read_text(), str(path)), False)
+    return found
+
+
+def _names(requirements: list[str]) -> set[str]:
+    """PEP 503 names of requirement strings (`lerobot[dataset]==0.6.1` -> `lerobot`)."""
+    return {
+        re.sub(r"[-_.]+", "-", re.match(r"[A-Za-z0-9._-]+", r).group()).lower()
+        for r in requirements
+    }
+
+
+def test_pyproject_declares_every_package_the_code_imports():
+    """Each third-party import of ccrig_data, ccrig_train and cli comes from a distribution that
+    pyproject declares: in `dependencies` when imported at module level or by the core, or in an
+    optional extra (not `test`) when only imported lazily for that extra."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    core = _names(project["dependencies"])
+    extras = {
+        extra: _names(reqs)
+        for extra, reqs in project["optional-dependencies"].items()
+        if extra != "test"
+    }
+    optional = set().union(*extras.values())
+    distributions = importlib.metadata.packages_distributions()
+    missing = []
+    for top, at_module_level in sorted(_imports().items()):
+        assert top in distributions, f"`import {top}`: no installed distribution provides it"
+        dists = _names(distributions[top])
+        allowed = core if at_module_level else core | optional
+        if not dists & allowed:
+            missing.append(f"{top} ({', '.join(sorted(dists))})")
+    assert not missing, f"imported but not declared in pyproject.toml: {missing}"
