@@ -133,3 +133,28 @@ def test_pyproject_declares_every_package_the_code_imports():
         if not dists & allowed:
             missing.append(f"{top} ({', '.join(sorted(dists))})")
     assert not missing, f"imported but not declared in pyproject.toml: {missing}"
+
+
+def test_readme_counts_the_slow_tests_and_names_the_functions_it_wraps():
+    """README's Tests section: the number of `slow` tests, and each of our functions that a test
+    replaces exists (a renamed one would leave the README's list stale)."""
+    readme = (ROOT / "README.md").read_text()
+    slow = 0
+    for path in sorted((ROOT / "tests").glob("test_*.py")):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.FunctionDef):
+                slow += sum(ast.unparse(d) == "pytest.mark.slow" for d in node.decorator_list)
+    assert f"skips the {slow} marked `slow`" in readme
+    from ccrig_data import envs, frames
+    from ccrig_data.storage import backends
+    from ccrig_train import vae_train
+
+    for owner, name in (
+        (vae_train, "vae_loss"),
+        (frames, "_write_all"),
+        (frames, "_decode_image_feature"),
+        (frames, "CHUNK"),
+        (backends.S3Store, "put_files"),
+        (envs, "make_env"),
+    ):
+        assert hasattr(owner, name) and f"{name}`" in readme, name
