@@ -1,6 +1,6 @@
 """Every stage's config and its validation, in one light module: the single source of each
-setting. It imports no torch, no lerobot and no numpy (tests/test_cli.py checks), so the CLI,
-merge and a reader's script can load and check configs without the training stack.
+setting. It imports no torch, no lerobot and no numpy (tests/test_layout.py checks), so the CLI
+and a reader's script can load and check configs without the training stack.
 
 `CollectConfig` (`ccrig collect`) is defined in ccrig_data/config.py, beside `option`, because
 ccrig_data never imports ccrig_train (collect and merge need it without the training package);
@@ -39,7 +39,7 @@ __all__ = [
 ]
 
 Method = Literal["ccrig", "rig", "oracle"]
-METHODS: tuple[str, ...] = get_args(Method)  # the one tuple of method names (tests/test_cli.py)
+METHODS: tuple[str, ...] = get_args(Method)  # the one tuple of method names (tests/test_layout.py)
 ENCODER_KIND = {"ccrig": "ccvae", "rig": "vae"}  # the VAE kind each image method needs
 CONV_CHANNELS = (16, 32, 64)  # the authors' encoder (docs/original-settings.md)
 ENCODER_HIDDEN = (500, 300, 150)

@@ -21,7 +21,7 @@ def _sources() -> list[Path]:
 
 
 def test_the_configs_load_and_validate_without_torch_or_lerobot():
-    """`import ccrig_train.configs` and every config's validate() import no torch, no lerobot."""
+    """Importing ccrig_train.configs and validating each config loads no torch, lerobot, numpy."""
     code = (
         "import ccrig_train.configs as c\n"
         "c.VAETrainConfig(z_dim=6, context_dim=4, lr=1e-3, weight_decay=0.0).validate()\n"
@@ -45,7 +45,7 @@ def test_the_configs_load_and_validate_without_torch_or_lerobot():
         if line.startswith("import time:") and "|" in line
     }
     assert "ccrig_train.configs" in modules
-    heavy = sorted(m for m in modules if m.split(".")[0] in ("torch", "lerobot"))
+    heavy = sorted(m for m in modules if m.split(".")[0] in ("torch", "lerobot", "numpy"))
     assert not heavy, f"importing/validating the configs loaded {heavy[:5]}"
 
 
