@@ -30,7 +30,6 @@ from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_col
 from ccrig_data.dataset import (
     EPISODE_RECORDS,
     Dataset,
-    lerobot_speedups,
     read_columns,
     read_episode_records,
     repo_id_for,
@@ -46,6 +45,7 @@ from ccrig_data.io import (
     write_json,
     writer_lock,
 )
+from ccrig_data.lerobot_compat import lerobot_speedups
 
 COMPARED = ("fps", "robot_type")  # besides the features, as lerobot's aggregation demands
 GLOBAL_INDEX_COLUMNS = ("episode_index", "index")  # renumbered by the merge

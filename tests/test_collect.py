@@ -195,52 +195,6 @@ def test_workers_run_at_most_a_few_episodes_ahead_of_the_writer(monkeypatch):
     assert submitted == list(range(8))
 
 
-def test_batched_image_embedding_matches_lerobots_own(tmp_path):
-    import lerobot.datasets.io_utils as io_utils
-
-    import datasets
-    from ccrig_data.dataset import _embed_images_batched
-
-    png = tmp_path / "a.png"
-    import cv2
-
-    cv2.imwrite(str(png), np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3))
-    features = datasets.Features({"img": datasets.Image(), "x": datasets.Value("int64")})
-    ds = datasets.Dataset.from_dict({"img": [str(png)] * 3, "x": [1, 2, 3]}, features=features)
-    ours = _embed_images_batched(ds).with_format("arrow")[:]
-    theirs = io_utils.embed_images(ds).with_format("arrow")[:]
-    assert ours.equals(theirs)
-
-
-def test_image_stats_match_lerobots_own():
-    """Stats from per-channel pixel counts equal lerobot's: min, max, count and the histogram
-    quantiles exactly. Mean and std are exact float64 sums, checked against numpy in float64;
-    lerobot's float32 running sums are not compared: on a narrow channel of 230k pixels its
-    std is ~19% off (mean of squares minus squared mean, in float32)."""
-    import lerobot.datasets.compute_stats as cs
-
-    from ccrig_data import dataset as ds_mod
-
-    rng = np.random.default_rng(0)
-    images = rng.integers(0, 256, (100, 3, 48, 48), dtype=np.uint8)
-    images[:, 1] = rng.integers(90, 101, (100, 48, 48))  # a narrow channel: edges inside
-    images[::7, 2] = 255
-    fractional = rng.normal(size=(5000, 2)).astype(np.float32)  # not pixels: lerobot's path
-    cases = [(images, (0, 2, 3), True), (images[:1], (0, 2, 3), True), (fractional, 0, False)]
-    with ds_mod.lerobot_speedups():  # as ccrig's writer runs it
-        ours = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
-    theirs = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
-    exact = images.astype(np.float64)
-    for key, value in (("mean", exact.mean((0, 2, 3))), ("std", exact.std((0, 2, 3)))):
-        np.testing.assert_allclose(ours[0][key].reshape(-1), value, rtol=1e-5, err_msg=key)
-    for mine, ref in zip(ours, theirs, strict=True):
-        assert mine.keys() == ref.keys()
-        for key in ref:
-            assert mine[key].shape == ref[key].shape and mine[key].dtype == ref[key].dtype, key
-            if key not in ("mean", "std") or mine is not ours[0]:
-                np.testing.assert_array_equal(mine[key], ref[key], err_msg=key)
-
-
 @pytest.mark.slow
 def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tmp_path):
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -402,44 +356,6 @@ def test_old_lerobot_versions_are_refused_with_conversion_advice(tmp_path, nav2d
     (old / "meta/info.json").write_text(json.dumps(info))
     result = run_cli("info", str(old))
     assert result.returncode == 2 and "v2.1" in result.stderr and "convert" in result.stderr
-
-
-def test_lerobot_speedups_apply_only_inside_ccrigs_writer():
-    """Outside ccrig's writer, every caller of lerobot in the process runs lerobot's own code."""
-    import lerobot.datasets.aggregate as aggregate
-    import lerobot.datasets.compute_stats as cs
-    import lerobot.datasets.dataset_writer as writer
-    import lerobot.datasets.io_utils as io_utils
-
-    from ccrig_data import dataset as ds_mod
-
-    lerobots = io_utils.embed_images
-    assert writer.embed_images is lerobots and lerobots is not ds_mod._embed_images_batched
-    assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
-    with ds_mod.lerobot_speedups() as active, ds_mod.lerobot_speedups():
-        assert active  # the verified lerobot version is what pyproject pins
-        assert writer.embed_images is ds_mod._embed_images_batched
-        assert io_utils.embed_images is ds_mod._embed_images_batched  # aggregation (merge)
-        assert aggregate.to_parquet_with_hf_images is ds_mod._to_parquet_with_hf_images_arrow
-        assert aggregate.aggregate_metadata is ds_mod._aggregate_metadata_one_file_per_input
-        assert cs.RunningQuantileStats.update is ds_mod._stats_update_by_pixel_value
-    assert writer.embed_images is lerobots and io_utils.embed_images is lerobots
-    assert cs.RunningQuantileStats.update is ds_mod._lerobot_stats_update
-    assert aggregate.to_parquet_with_hf_images is io_utils.to_parquet_with_hf_images
-    assert aggregate.aggregate_metadata.__module__ == aggregate.__name__
-
-
-def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):
-    import importlib.metadata
-
-    import lerobot.datasets.dataset_writer as writer
-    import lerobot.datasets.io_utils as io_utils
-
-    from ccrig_data import dataset as ds_mod
-
-    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.7.0")
-    with ds_mod.lerobot_speedups() as active:
-        assert not active and writer.embed_images is io_utils.embed_images
 
 
 def test_lerobots_image_writer_threads_write_the_same_dataset(tmp_path):

@@ -1,0 +1,105 @@
+"""ccrig_data.lerobot_compat against the lerobot that is installed.
+
+Each replacement is compared with the lerobot function it replaces, on this lerobot, with the
+speedups forced on where a test needs them active: after a lerobot upgrade these are the tests
+that fail when upstream changed what a replaced function does (docs/lerobot-upgrade.md).
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+
+import cv2
+import lerobot.datasets.aggregate as aggregate
+import lerobot.datasets.compute_stats as cs
+import lerobot.datasets.dataset_writer as writer
+import lerobot.datasets.io_utils as io_utils
+import numpy as np
+
+import datasets
+from ccrig_data import lerobot_compat as compat
+
+# lerobot's own functions, as imported before any test swapped anything
+LEROBOTS = {
+    "embed_images": io_utils.embed_images,
+    "to_parquet_with_hf_images": aggregate.to_parquet_with_hf_images,
+    "aggregate_metadata": aggregate.aggregate_metadata,
+    "update": cs.RunningQuantileStats.update,
+}
+
+
+def lerobots_own_in_place() -> bool:
+    return (
+        writer.embed_images is LEROBOTS["embed_images"]
+        and io_utils.embed_images is LEROBOTS["embed_images"]
+        and aggregate.to_parquet_with_hf_images is LEROBOTS["to_parquet_with_hf_images"]
+        and aggregate.aggregate_metadata is LEROBOTS["aggregate_metadata"]
+        and cs.RunningQuantileStats.update is LEROBOTS["update"]
+    )
+
+
+def replacements_in_place() -> bool:
+    return (
+        writer.embed_images is compat._embed_images_batched
+        and io_utils.embed_images is compat._embed_images_batched
+        and aggregate.to_parquet_with_hf_images is compat._to_parquet_with_hf_images_arrow
+        and aggregate.aggregate_metadata is compat._aggregate_metadata_one_file_per_input
+        and cs.RunningQuantileStats.update is compat._stats_update_by_pixel_value
+    )
+
+
+def test_batched_image_embedding_matches_lerobots_own(tmp_path):
+    png = tmp_path / "a.png"
+    cv2.imwrite(str(png), np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3))
+    features = datasets.Features({"img": datasets.Image(), "x": datasets.Value("int64")})
+    ds = datasets.Dataset.from_dict({"img": [str(png)] * 3, "x": [1, 2, 3]}, features=features)
+    ours = compat._embed_images_batched(ds).with_format("arrow")[:]
+    theirs = io_utils.embed_images(ds).with_format("arrow")[:]
+    assert ours.equals(theirs)
+
+
+def test_image_stats_match_lerobots_own():
+    """Stats from per-channel pixel counts equal lerobot's: min, max, count and the histogram
+    quantiles exactly. Mean and std are exact float64 sums, checked against numpy in float64;
+    lerobot's float32 running sums are not compared: on a narrow channel of 230k pixels its
+    std is ~19% off (mean of squares minus squared mean, in float32)."""
+    rng = np.random.default_rng(0)
+    images = rng.integers(0, 256, (100, 3, 48, 48), dtype=np.uint8)
+    images[:, 1] = rng.integers(90, 101, (100, 48, 48))  # a narrow channel: edges inside
+    images[::7, 2] = 255
+    fractional = rng.normal(size=(5000, 2)).astype(np.float32)  # not pixels: lerobot's path
+    cases = [(images, (0, 2, 3), True), (images[:1], (0, 2, 3), True), (fractional, 0, False)]
+    with compat.lerobot_speedups() as active:  # as ccrig's writer runs it
+        assert active
+        ours = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
+    theirs = [cs.get_feature_stats(a, axis=ax, keepdims=k) for a, ax, k in cases]
+    exact = images.astype(np.float64)
+    for key, value in (("mean", exact.mean((0, 2, 3))), ("std", exact.std((0, 2, 3)))):
+        np.testing.assert_allclose(ours[0][key].reshape(-1), value, rtol=1e-5, err_msg=key)
+    for mine, ref in zip(ours, theirs, strict=True):
+        assert mine.keys() == ref.keys()
+        for key in ref:
+            assert mine[key].shape == ref[key].shape and mine[key].dtype == ref[key].dtype, key
+            if key not in ("mean", "std") or mine is not ours[0]:
+                np.testing.assert_array_equal(mine[key], ref[key], err_msg=key)
+
+
+def test_lerobot_speedups_apply_only_inside_ccrigs_writer():
+    """Outside ccrig's writer, every caller of lerobot in the process runs lerobot's own code.
+    Not forced: the installed lerobot must be the verified one (what pyproject pins)."""
+    assert LEROBOTS["embed_images"] is not compat._embed_images_batched
+    assert LEROBOTS["update"] is compat._lerobot_stats_update
+    assert lerobots_own_in_place()
+    with compat.lerobot_speedups() as active, compat.lerobot_speedups():
+        assert active, f"lerobot {importlib.metadata.version('lerobot')} is not verified"
+        assert replacements_in_place()
+    assert lerobots_own_in_place()
+    assert aggregate.to_parquet_with_hf_images is io_utils.to_parquet_with_hf_images
+    assert aggregate.aggregate_metadata.__module__ == aggregate.__name__
+
+
+def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):
+    monkeypatch.setattr(importlib.metadata, "version", lambda name: "0.7.0")
+    with compat.lerobot_speedups() as active:
+        assert not active and writer.embed_images is io_utils.embed_images
+        assert lerobots_own_in_place()
