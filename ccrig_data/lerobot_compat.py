@@ -31,6 +31,7 @@ import importlib.metadata
 import logging
 import os
 import shutil
+import threading
 from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
@@ -150,37 +151,50 @@ def _stats_update_by_pixel_value(self: Any, batch: np.ndarray) -> None:
         self._histograms.append(hist.astype(np.float64))  # lerobot's dtype
 
 
-_speedup_depth = 0
+# (owner, attribute, replacement): what `lerobot_speedups()` swaps in.
+_SWAPS = (
+    (_lerobot_writer, "embed_images", _embed_images_batched),
+    (_lerobot_io, "embed_images", _embed_images_batched),
+    (_lerobot_aggregate, "to_parquet_with_hf_images", _to_parquet_with_hf_images_arrow),
+    (_lerobot_aggregate, "aggregate_metadata", _aggregate_metadata_one_file_per_input),
+    (_lerobot_stats.RunningQuantileStats, "update", _stats_update_by_pixel_value),
+)
+# Guards _swap_depth and _swapped_out together. Held only around the swaps, never across the
+# `yield`, so a plain Lock: no thread ever re-acquires it while holding it.
+_swap_lock = threading.Lock()
+_swap_depth = 0  # how many `lerobot_speedups()` contexts are open, in every thread
+_swapped_out: list[Any] = []  # lerobot's originals while _swap_depth > 0
 
 
 @contextlib.contextmanager
 def lerobot_speedups() -> Iterator[bool]:
     """Swap in the faster lerobot functions above while ccrig writes or merges: only inside this
-    context (re-entrant) and only on the verified lerobot version, so no other caller of lerobot
-    in the process sees them. Yields whether they are active."""
-    global _speedup_depth
+    context and only on the verified lerobot version. Yields whether they are active.
+
+    Re-entrant and thread-safe: under one lock, the first context to open (depth 0 -> 1) saves
+    lerobot's originals and swaps, and the last to close (1 -> 0) restores them, whichever
+    thread each runs in (`DatasetAppender(background=True)` writes from a thread of its own).
+    The swaps are module attributes, so they are process-global: while any thread is inside,
+    every caller of lerobot in the process runs the replacements; when none is, none does."""
+    global _swap_depth
     if importlib.metadata.version("lerobot") != SPEEDUPS_VERIFIED_FOR:
         yield False
         return
-    swaps = [
-        (_lerobot_writer, "embed_images", _embed_images_batched),
-        (_lerobot_io, "embed_images", _embed_images_batched),
-        (_lerobot_aggregate, "to_parquet_with_hf_images", _to_parquet_with_hf_images_arrow),
-        (_lerobot_aggregate, "aggregate_metadata", _aggregate_metadata_one_file_per_input),
-        (_lerobot_stats.RunningQuantileStats, "update", _stats_update_by_pixel_value),
-    ]
-    saved = [getattr(owner, name) for owner, name, _ in swaps]
-    if _speedup_depth == 0:
-        for owner, name, faster in swaps:
-            setattr(owner, name, faster)
-    _speedup_depth += 1
+    with _swap_lock:
+        if _swap_depth == 0:
+            _swapped_out[:] = [getattr(owner, name) for owner, name, _ in _SWAPS]
+            for owner, name, faster in _SWAPS:
+                setattr(owner, name, faster)
+        _swap_depth += 1
     try:
         yield True
     finally:
-        _speedup_depth -= 1
-        if _speedup_depth == 0:
-            for (owner, name, _), original in zip(swaps, saved, strict=True):
-                setattr(owner, name, original)
+        with _swap_lock:
+            _swap_depth -= 1
+            if _swap_depth == 0:
+                for (owner, name, _), original in zip(_SWAPS, _swapped_out, strict=True):
+                    setattr(owner, name, original)
+                _swapped_out.clear()
 
 
 DISK_FULL_BYTES = 2**21  # less free space than this after a failed write: the disk filled

@@ -8,6 +8,7 @@ that fail when upstream changed what a replaced function does (docs/lerobot-upgr
 from __future__ import annotations
 
 import importlib.metadata
+import threading
 
 import cv2
 import lerobot.datasets.aggregate as aggregate
@@ -15,6 +16,7 @@ import lerobot.datasets.compute_stats as cs
 import lerobot.datasets.dataset_writer as writer
 import lerobot.datasets.io_utils as io_utils
 import numpy as np
+import pytest
 
 import datasets
 from ccrig_data import lerobot_compat as compat
@@ -48,6 +50,12 @@ def replacements_in_place() -> bool:
     )
 
 
+@pytest.fixture
+def forced(monkeypatch):
+    """The speedups active on whatever lerobot is installed, as on the verified release."""
+    monkeypatch.setattr(compat, "SPEEDUPS_VERIFIED_FOR", importlib.metadata.version("lerobot"))
+
+
 def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     png = tmp_path / "a.png"
     cv2.imwrite(str(png), np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3))
@@ -58,7 +66,7 @@ def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     assert ours.equals(theirs)
 
 
-def test_image_stats_match_lerobots_own():
+def test_image_stats_match_lerobots_own(forced):
     """Stats from per-channel pixel counts equal lerobot's: min, max, count and the histogram
     quantiles exactly. Mean and std are exact float64 sums, checked against numpy in float64;
     lerobot's float32 running sums are not compared: on a narrow channel of 230k pixels its
@@ -103,3 +111,59 @@ def test_lerobot_speedups_stand_down_on_another_lerobot(monkeypatch):
     with compat.lerobot_speedups() as active:
         assert not active and writer.embed_images is io_utils.embed_images
         assert lerobots_own_in_place()
+
+
+@pytest.mark.parametrize("first_out", ["first in", "last in"])
+def test_lerobot_speedups_two_threads_interleaved(forced, first_out):
+    """Two threads enter one after the other and leave in either order: the replacements are
+    in place while either is inside, lerobot's own exactly when the last one has left."""
+    steps = {t: {e: threading.Event() for e in ("in", "leave", "out")} for t in ("a", "b")}
+    seen: dict[str, bool] = {}
+
+    def inside(name: str) -> None:
+        with compat.lerobot_speedups() as active:
+            seen[name] = active and replacements_in_place()
+            steps[name]["in"].set()
+            assert steps[name]["leave"].wait(30)
+        steps[name]["out"].set()
+
+    threads = {t: threading.Thread(target=inside, args=(t,)) for t in ("a", "b")}
+    try:
+        threads["a"].start()
+        assert steps["a"]["in"].wait(30) and replacements_in_place()
+        threads["b"].start()
+        assert steps["b"]["in"].wait(30) and replacements_in_place()
+        leaving = ["a", "b"] if first_out == "first in" else ["b", "a"]
+        steps[leaving[0]]["leave"].set()
+        assert steps[leaving[0]]["out"].wait(30)
+        assert replacements_in_place()  # the other is still inside
+        steps[leaving[1]]["leave"].set()
+        assert steps[leaving[1]]["out"].wait(30)
+        assert lerobots_own_in_place()
+        assert seen == {"a": True, "b": True}
+    finally:
+        for t in ("a", "b"):
+            steps[t]["leave"].set()
+            threads[t].join(30)
+    assert compat._swap_depth == 0
+
+
+def test_lerobot_speedups_many_threads_racing(forced):
+    """Four threads entering and leaving at once, many times over: each sees the replacements
+    while inside, and lerobot's own are back when all have left."""
+    start = threading.Barrier(4)
+    failures: list[str] = []
+
+    def churn() -> None:
+        start.wait(30)
+        for _ in range(50):
+            with compat.lerobot_speedups(), compat.lerobot_speedups():
+                if not replacements_in_place():
+                    failures.append("a thread inside saw lerobot's own")
+
+    threads = [threading.Thread(target=churn) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join(60)
+    assert not failures and lerobots_own_in_place() and compat._swap_depth == 0
