@@ -8,7 +8,9 @@ that fail when upstream changed what a replaced function does (docs/lerobot-upgr
 from __future__ import annotations
 
 import importlib.metadata
+import json
 import threading
+from pathlib import Path
 
 import cv2
 import lerobot.datasets.aggregate as aggregate
@@ -16,10 +18,16 @@ import lerobot.datasets.compute_stats as cs
 import lerobot.datasets.dataset_writer as writer
 import lerobot.datasets.io_utils as io_utils
 import numpy as np
+import pandas as pd
+import pyarrow.parquet as pq
 import pytest
+from conftest import collect_small
+from lerobot.datasets.dataset_metadata import LeRobotDatasetMetadata
+from lerobot.datasets.feature_utils import get_hf_features_from_features
 
 import datasets
 from ccrig_data import lerobot_compat as compat
+from ccrig_data.dataset import repo_id_for
 
 # lerobot's own functions, as imported before any test swapped anything
 LEROBOTS = {
@@ -56,6 +64,15 @@ def forced(monkeypatch):
     monkeypatch.setattr(compat, "SPEEDUPS_VERIFIED_FOR", importlib.metadata.version("lerobot"))
 
 
+@pytest.fixture(scope="module")
+def two_inputs(tmp_path_factory) -> list[Path]:
+    """Two tiny nav2d datasets: one with an episodes file per episode, one with one in all."""
+    root = tmp_path_factory.mktemp("compat")
+    a = collect_small(root / "a", "nav2d", 3, 5, flush_episodes=1)
+    b = collect_small(root / "b", "nav2d", 2, 5, seed=1)
+    return [a, b]
+
+
 def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     png = tmp_path / "a.png"
     cv2.imwrite(str(png), np.arange(48 * 48 * 3, dtype=np.uint8).reshape(48, 48, 3))
@@ -64,6 +81,96 @@ def test_batched_image_embedding_matches_lerobots_own(tmp_path):
     ours = compat._embed_images_batched(ds).with_format("arrow")[:]
     theirs = io_utils.embed_images(ds).with_format("arrow")[:]
     assert ours.equals(theirs)
+
+
+def parquet_pages(path: Path) -> bytes:
+    """A parquet file's bytes before its footer: every data page."""
+    data = path.read_bytes()
+    assert data[-4:] == b"PAR1"
+    return data[: len(data) - 8 - int.from_bytes(data[-8:-4], "little")]
+
+
+def footer(path: Path) -> tuple:
+    """A parquet file's footer, less the random `datasets` fingerprint that lerobot's own
+    writer leaves in its features metadata (two runs of lerobot's differ there)."""
+    f = pq.ParquetFile(path)
+    meta = dict(f.schema_arrow.metadata)
+    hf = json.loads(meta.pop(b"huggingface"))
+    hf.pop("fingerprint", None)
+    chunks = [
+        f.metadata.row_group(i).column(c).to_dict()
+        for i in range(f.metadata.num_row_groups)
+        for c in range(f.metadata.num_columns)
+    ]
+    return f.schema_arrow.remove_metadata(), meta, hf, f.metadata.num_row_groups, chunks
+
+
+def test_arrow_parquet_writer_matches_lerobots_own(tmp_path, two_inputs):
+    """An input's data file, read as lerobot's aggregation reads it, written by each: the same
+    data pages byte for byte, and the same footer (schema, features metadata, one row group per
+    episode, each column chunk's offsets and statistics) but for lerobot's fingerprint."""
+    root = two_inputs[0]
+    meta = LeRobotDatasetMetadata(repo_id_for(root), root=root)
+    features = get_hf_features_from_features(meta.features)
+    sources = sorted((root / "data").rglob("*.parquet"))
+    assert sources
+    for i, src in enumerate(sources):
+        df = datasets.Dataset.from_parquet(str(src)).to_pandas()  # as aggregate_data reads it
+        ours, theirs = tmp_path / f"ours-{i}.parquet", tmp_path / f"theirs-{i}.parquet"
+        compat._to_parquet_with_hf_images_arrow(df, ours, features=features)
+        io_utils.to_parquet_with_hf_images(df, theirs, features=features)
+        assert parquet_pages(ours) == parquet_pages(theirs), src
+        assert footer(ours) == footer(theirs), src
+        assert pq.read_table(ours).equals(pq.read_table(theirs))
+
+
+def test_episodes_metadata_one_file_per_input_matches_lerobots_own(
+    tmp_path, two_inputs, monkeypatch
+):
+    """lerobot's aggregation with only `aggregate_metadata` replaced writes every other file
+    byte for byte as lerobot alone does, and lerobot's episode rows, each input in a file of its
+    own whose name its `meta/episodes/*` indices give."""
+    ids = [repo_id_for(r) for r in two_inputs]
+
+    def aggregated(name: str) -> Path:
+        out = tmp_path / name
+        aggregate.aggregate_datasets(
+            ids, f"local/{name}", roots=two_inputs, aggr_root=out, concatenate_data=False
+        )
+        return out
+
+    theirs = aggregated("theirs")
+    with monkeypatch.context() as m:
+        m.setattr(aggregate, "aggregate_metadata", compat._aggregate_metadata_one_file_per_input)
+        ours = aggregated("ours")
+
+    def files(root: Path) -> dict[str, bytes]:
+        return {
+            str(p.relative_to(root)): p.read_bytes()
+            for p in sorted(root.rglob("*"))
+            if p.is_file() and "meta/episodes" not in str(p.relative_to(root))
+        }
+
+    mine, lerobots = files(ours), files(theirs)
+    assert "meta/info.json" in mine and "meta/stats.json" in mine
+    assert mine.keys() == lerobots.keys()
+    for rel in mine:
+        assert mine[rel] == lerobots[rel], rel
+
+    def episodes(root: Path) -> list[tuple[Path, pd.DataFrame]]:
+        return [(p, pq.read_table(p).to_pandas()) for p in sorted(root.glob("meta/episodes/*/*"))]
+
+    mine, lerobots = episodes(ours), episodes(theirs)
+    assert [len(df) for _, df in mine] == [3, 2] and [len(df) for _, df in lerobots] == [5]
+    for path, df in mine:
+        chunk, file = (int(part.split("-")[1]) for part in (path.parent.name, path.stem))
+        assert (df["meta/episodes/chunk_index"] == chunk).all()
+        assert (df["meta/episodes/file_index"] == file).all()
+    where = ["meta/episodes/chunk_index", "meta/episodes/file_index"]
+    rows = pd.concat([df for _, df in mine], ignore_index=True).drop(columns=where)
+    assert rows.to_json() == lerobots[0][1].drop(columns=where).to_json()
+    info = json.loads((ours / "meta/info.json").read_text())
+    assert info["total_episodes"] == 5
 
 
 def test_image_stats_match_lerobots_own(forced):
