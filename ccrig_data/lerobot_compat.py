@@ -1,24 +1,29 @@
 """Everything ccrig knows about lerobot's internals, in one place: lerobot 0.6.1 exactly.
 
 ccrig writes and merges LeRobot v3.0 datasets through lerobot's own `LeRobotDataset` and
-`aggregate_datasets`. Five private lerobot functions are slow enough to dominate collection or
-merging, so `lerobot_speedups()` swaps in replacements that write the same bytes, only while
-ccrig's writer (`DatasetAppender`) or `ccrig merge` runs, and only on the lerobot release they
-were verified on, `SPEEDUPS_VERIFIED_FOR` = 0.6.1 (pyproject pins `lerobot[dataset]==0.6.1`);
+`aggregate_datasets`. Four private lerobot functions (five attributes: `embed_images` is bound
+in two modules) are slow enough to dominate collection or merging, so `lerobot_speedups()`
+swaps in replacements that write what lerobot writes (each difference below is named), only
+while ccrig's writer (`DatasetAppender`) or `ccrig merge` runs, and only on the lerobot release
+they were verified on, `SPEEDUPS_VERIFIED_FOR` = 0.6.1 (pyproject pins `lerobot[dataset]==0.6.1`);
 on any other release lerobot's own code runs. Each replacement, and why it exists:
 
 - `_embed_images_batched` for `dataset_writer.embed_images` and `io_utils.embed_images`:
   lerobot maps `embed_table_storage` one row at a time (~1.8 ms per frame, the largest cost of
   collection); batched, ~0.25 ms.
 - `_to_parquet_with_hf_images_arrow` for `aggregate.to_parquet_with_hf_images`: the same table
-  built in arrow instead of `datasets` encoding each row in Python (a merge ran ~300 frames/s).
+  built in arrow instead of `datasets` encoding each row in Python (a merge ran ~300 frames/s);
+  the same data pages, without the random `datasets` fingerprint lerobot's footer carries.
 - `_aggregate_metadata_one_file_per_input` for `aggregate.aggregate_metadata`: lerobot rewrites
-  one growing `meta/episodes` file per input file (quadratic: a 1M-frame merge took 2,057 s).
+  one growing `meta/episodes` file per input file (quadratic: a 1M-frame merge took 2,057 s);
+  the same rows, each input's in a file of its own that their indices name.
 - `_stats_update_by_pixel_value` for `compute_stats.RunningQuantileStats.update`: a uint8
   image's stats from per-channel value counts instead of `np.histogram` on 5000 edges (~30 ms
   of an episode's ~50 ms of stats), with exact float64 mean and std.
 
-tests/test_lerobot_compat.py compares them against lerobot's own output. Besides the swaps, this module quiets lerobot's import (it must be
+tests/test_lerobot_compat.py compares each against lerobot's own output on the installed
+lerobot (the speedups forced on), and docs/lerobot-upgrade.md is the procedure for moving to
+another lerobot release. Besides the swaps, this module quiets lerobot's import (it must be
 imported before lerobot) and `image_write_failures_named` names a full disk that lerobot's
 image-writer threads would only log.
 """
