@@ -143,14 +143,18 @@ class MultiColorPusherEnv(ImageGoalEnv):
         return np.concatenate([hand, puck]).astype(np.float32)
 
     def render_goal(self, goal: np.ndarray) -> np.ndarray:
-        """Render hand and puck at `goal`, then restore the exact physics state."""
+        """Render hand and puck at `goal`, then restore the exact physics state: all of what
+        integration reads (MuJoCo's mjSTATE_INTEGRATION: positions, velocities, mocap, the
+        solver's warm start, ...), so the next step is the one it would have been on every
+        MuJoCo release (restoring qpos/qvel/mocap alone was exact on 4.0, not on 3.x)."""
         goal = np.asarray(goal, np.float64).reshape(4)
-        data = self.data
-        saved = data.qpos.copy(), data.qvel.copy(), data.mocap_pos.copy()
+        spec = mujoco.mjtState.mjSTATE_INTEGRATION
+        saved = np.empty(mujoco.mj_stateSize(self.model, spec))
+        mujoco.mj_getState(self.model, self.data, saved, spec)
         self._place(goal[:2], goal[2:])
         image = self._render()
-        data.qpos[:], data.qvel[:], data.mocap_pos[:] = saved
-        mujoco.mj_forward(self.model, data)
+        mujoco.mj_setState(self.model, self.data, saved, spec)
+        mujoco.mj_forward(self.model, self.data)
         return image
 
     # --- internals ------------------------------------------------------------------------
