@@ -154,20 +154,111 @@ def explore_episode(
     }
 
 
+class OnlineLoop:
+    """The authors' online schedule, one episode per call of `episode`: explore with an imagined
+    goal, append the episode to the dataset and the buffer, then `updates_per_episode` TD3
+    updates. `done` (episodes of this run in the dataset) and `env_steps` are the progress that
+    `save` checkpoints and `evaluate` reports."""
+
+    def __init__(
+        self,
+        config: FinetuneConfig,
+        out: Path,
+        policy: Any,
+        env: Any,
+        buffer: Any,
+        periodic: Any,
+        context_dim: int,
+        done: int,
+        env_steps: int,
+    ) -> None:
+        self.config, self.out, self.policy, self.env = config, out, policy, env
+        self.context_dim = context_dim  # z_c's share of a latent: imagined goals keep it
+        self.buffer, self.periodic = buffer, periodic
+        self.done, self.env_steps = done, env_steps
+        self.agent, self.encoder = policy.agent, policy.observer.encoder
+        self.method, self.run_id = policy.method, str(out.resolve())
+        eps = config.epsilon
+        self.epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if eps is None else eps
+        per_episode = config.updates_per_episode
+        self.updates = env.horizon if per_episode is None else per_episode
+        self.appender: Any = None  # the dataset appender and the loop's logger, set by finetune
+        self.log: Any = None
+
+    def episode(self, _: int) -> dict[str, Any]:
+        from ccrig_data.dataset import POLICY_TASK
+
+        config, encoder = self.config, self.encoder
+        seeds = np.random.SeedSequence([config.seed, 7, self.done])
+        ep = explore_episode(
+            self.policy, self.env, self.method, self.context_dim, config.exploration_sigma,
+            self.epsilon, seeds,
+        )  # fmt: skip
+        record = {
+            "method": self.method,
+            "encoder": encoder.fingerprint if encoder else None,
+            "goal_latent": ep["goal"].tolist(),
+            "goal_state": None if ep["goal_state"] is None else ep["goal_state"].tolist(),
+            "finetune_run": self.run_id,
+            "finetune_episode": self.done,
+            # the buffer's own latents: a reload uses them, so a resume is bit-identical
+            "latents": ep["obs"].tolist() if encoder is not None else None,
+        }
+        self.appender.add_episode(ep["frames"], POLICY_TASK, record)
+        self.buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
+        self.done += 1
+        self.env_steps += len(ep["action"])
+        self.log("explore", ep["metrics"])
+        sums: dict[str, Any] = {}
+        for _ in range(self.updates):
+            batch = self.buffer.sample(self.agent.config.batch_size, 1.0 - config.offline_fraction)
+            metrics = self.agent.update(batch)
+            sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
+        return {k: v / max(self.updates, 1) for k, v in sums.items()}
+
+    def save(self, _: int) -> None:
+        self.appender.flush()  # the dataset first: progress is counted from its records
+        extra = {"env_steps": self.env_steps}
+        self.agent.save(self.out, self.done, rng=self.buffer.rng, extra=extra)
+
+    def evaluate(self, _: int) -> dict[str, float]:
+        from ccrig_train.evaluate import plot_curves
+
+        row = self.periodic(self.env_steps, {"episodes": self.done})
+        plot_curves({"policy": [self.out]}, CURVE_CSV, self.out / CURVE_PNG, "env steps")
+        return row
+
+
+def _start_agent(
+    config: FinetuneConfig, out: Path, resume: bool, device: torch.device, buffer: Any
+) -> tuple[Any, int]:
+    """The agent and env steps to go on from: this run's checkpoint on --resume, else the
+    offline run's (or, --from-scratch, its networks and settings initialised afresh)."""
+    from ccrig_train.td3 import TD3
+
+    if resume and (out / "agent.json").is_file():
+        agent, state = TD3.load(out, device, rng=buffer.rng)
+        return agent, int(state.get("env_steps", 0))
+    agent, _ = TD3.load(Path(config.run), device)
+    if config.from_scratch:
+        dims, bounds = (agent.obs_dim, agent.goal_dim), (agent.action_low, agent.action_high)
+        agent = TD3(*dims, *bounds, agent.config, device, seed=config.seed)
+    return agent, 0
+
+
 def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from ccrig_data.dataset import POLICY_TASK, Dataset, DatasetAppender, resolve_root
+    from ccrig_data.dataset import Dataset, DatasetAppender, resolve_root
     from ccrig_data.envs import make_env
     from ccrig_data.io import writer_lock
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval, plot_curves
+    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval
     from ccrig_train.latents import Observer, dataset_latents
     from ccrig_train.loop import Cadence, TrainingLoop
     from ccrig_train.offline import build_buffer
-    from ccrig_train.td3 import TD3
 
     config.validate()
     run = Path(config.run)
@@ -199,70 +290,22 @@ def finetune(
         buffer = build_buffer(latents, episodes, method, offline.relabel, config.seed, device)
         run_id = str(out.resolve())
         done = sum(r.get("finetune_run") == run_id for r in ds.records.values())
-        if resume and (out / "agent.json").is_file():
-            agent, state = TD3.load(out, device, rng=buffer.rng)
-            env_steps = int(state.get("env_steps", 0))
-        else:
-            agent, _ = TD3.load(Path(config.run), device)
-            if config.from_scratch:  # the run's networks and settings, initialised afresh
-                agent = TD3(
-                    agent.obs_dim,
-                    agent.goal_dim,
-                    agent.action_low,
-                    agent.action_high,
-                    agent.config,
-                    device,
-                    seed=config.seed,
-                )
-            env_steps = 0
+        agent, env_steps = _start_agent(config, out, resume, device, buffer)
         save_config(config, out)
         observer = Observer(method, encoder)
         policy = GoalReachingPolicy(agent, observer, offline.vae, ds.image_size, env.horizon)
         policy.save_spec(out)
-        epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if config.epsilon is None else config.epsilon
-        updates = env.horizon if config.updates_per_episode is None else config.updates_per_episode
-        online_fraction = 1.0 - config.offline_fraction
-        eval_seed = config.seed + 10_000
         periodic = PeriodicEval(
-            policy, config.env, config.eval_episodes, eval_seed, out / CURVE_CSV, env_steps
+            policy,
+            config.env,
+            config.eval_episodes,
+            config.seed + 10_000,
+            out / CURVE_CSV,
+            env_steps,
         )
-
-        def evaluate(_: int) -> dict[str, float]:
-            row = periodic(env_steps, {"episodes": done})
-            plot_curves({"policy": [out]}, CURVE_CSV, out / CURVE_PNG, "env steps")
-            return row
-
-        def episode(_: int) -> dict[str, Any]:
-            nonlocal done, env_steps
-            seeds = np.random.SeedSequence([config.seed, 7, done])
-            ep = explore_episode(
-                policy, env, method, latents.context_dim, config.exploration_sigma, epsilon, seeds
-            )
-            record = {
-                "method": method,
-                "encoder": encoder.fingerprint if encoder else None,
-                "goal_latent": ep["goal"].tolist(),
-                "goal_state": None if ep["goal_state"] is None else ep["goal_state"].tolist(),
-                "finetune_run": run_id,
-                "finetune_episode": done,
-                # the buffer's own latents: a reload uses them, so a resume is bit-identical
-                "latents": ep["obs"].tolist() if encoder is not None else None,
-            }
-            appender.add_episode(ep["frames"], POLICY_TASK, record)
-            buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
-            done += 1
-            env_steps += len(ep["action"])
-            loop.log("explore", ep["metrics"])
-            sums: dict[str, Any] = {}
-            for _ in range(updates):
-                metrics = agent.update(buffer.sample(agent.config.batch_size, online_fraction))
-                sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
-            return {k: v / max(updates, 1) for k, v in sums.items()}
-
-        def save(_: int) -> None:
-            appender.flush()  # the dataset first: progress is counted from its records
-            agent.save(out, done, rng=buffer.rng, extra={"env_steps": env_steps})
-
+        online = OnlineLoop(
+            config, out, policy, env, buffer, periodic, latents.context_dim, done, env_steps
+        )
         loop = TrainingLoop(
             out,
             config,
@@ -272,13 +315,14 @@ def finetune(
             unit="episode",
             desc=f"finetune {method}",
             progress=progress,
-            x_axis=lambda: env_steps,
+            x_axis=lambda: online.env_steps,
         )
         # commits only in save() (checkpoint order: dataset, then agent), so a kill -9 never leaves
-        # the dataset with episodes the agent's checkpoint has not trained on: resume is exact
+        # the dataset with episodes the agent's checkpoint has not trained on: resume is exact;
         # the writer thread writes an episode while the agent trains on it
         with DatasetAppender(
             ds.root, flush_episodes=math.inf, flush_seconds=math.inf, background=True
         ) as appender:
-            loop.fit(episode, save, evaluate)
+            online.appender, online.log = appender, loop.log
+            loop.fit(online.episode, online.save, online.evaluate)
         return out
