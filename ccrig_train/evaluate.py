@@ -303,9 +303,14 @@ class EvalLog:
                 self._append(r)
 
     def _append(self, row: dict[str, Any]) -> None:
+        """One row, under the file's own header when it has one (a resumed run's baselines come
+        from the cache with their keys in another order than the first run wrote)."""
         new = not self.path.is_file()
+        if not new:
+            with open(self.path, newline="") as f:
+                fields = next(csv.reader(f), None) or list(row)
         with open(self.path, "a", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=list(row))
+            writer = csv.DictWriter(f, fieldnames=list(row) if new else fields)
             if new:
                 writer.writeheader()
             writer.writerow(row)

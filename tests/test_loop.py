@@ -90,3 +90,22 @@ def test_eval_log_keeps_rows_up_to_the_checkpoint_and_none_for_a_fresh_start(tmp
     assert [line.split(",")[0] for line in lines] == ["step", "0", "100"]
     EvalLog(tmp_path / "curve.csv", 0)  # killed before any checkpoint: step 0 is evaluated again
     assert not (tmp_path / "curve.csv").exists()
+
+
+def test_eval_log_rows_follow_the_files_header_whatever_their_key_order(tmp_path):
+    """A resumed run reads its baselines from the cache (keys sorted) while the CSV's header was
+    written from freshly computed ones: every row lands under its own columns."""
+    import csv
+
+    from ccrig_train.evaluate import EvalLog
+
+    fresh = {"distance": {"mean": 1.0}, "success": {"mean": 0.0}, "latent_distance": {"mean": 2.0}}
+    cached = dict(sorted(fresh.items()))
+    log = EvalLog(tmp_path / "curve.csv", 0)
+    log.write(0, {"policy": fresh, "random": fresh, "still": fresh})
+    EvalLog(tmp_path / "curve.csv", 0 + 1).write(
+        1, {"policy": fresh, "random": cached, "still": cached}
+    )
+    with open(tmp_path / "curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert rows[1]["random/success"] == "0.0" and rows[1]["still/latent_distance"] == "2.0"
