@@ -103,13 +103,14 @@ def test_collect_with_workers_writes_parts_and_merges_them_into_the_same_collect
 @pytest.mark.slow
 def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupted_one(tmp_path):
     out = tmp_path / "killed"
-    args = ["collect", "--env", "nav2d", "--episodes", "400", "--horizon", "10", "--out", str(out),
-            "--workers", "2", "--quiet"]  # fmt: skip
+    # commits every 5 episodes, so each part has committed some long before its 50 are done
+    args = ["collect", "--env", "nav2d", "--episodes", "100", "--horizon", "10", "--out", str(out),
+            "--workers", "2", "--flush-episodes", "5", "--quiet"]  # fmt: skip
     proc = subprocess.Popen([*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     infos = [tmp_path / ".killed.ccrig-parts" / f"shard-{i}-of-2/meta/info.json" for i in (0, 1)]
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
-        if all(p.exists() and json.loads(p.read_text())["total_episodes"] >= 20 for p in infos):
+        if all(p.exists() and json.loads(p.read_text())["total_episodes"] >= 5 for p in infos):
             break
         time.sleep(0.02)
     assert proc.poll() is None, "collection finished before it could be killed"
@@ -120,7 +121,7 @@ def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupt
     assert again.returncode == 2 and "pass --resume to continue it" in again.stderr
     resumed = ccrig(*args, "--resume")  # fails on a part's lock if a worker outlived its parent
     assert resumed.returncode == 0, resumed.stderr
-    fresh = collect_small(tmp_path / "fresh", "nav2d", 400, 10)
+    fresh = collect_small(tmp_path / "fresh", "nav2d", 100, 10)
     want, got = read_columns(fresh, COLUMNS), read_columns(out, COLUMNS)
     for key in want:
         np.testing.assert_array_equal(got[key], want[key], err_msg=key)
