@@ -3,11 +3,26 @@
 from __future__ import annotations
 
 import os
+import subprocess
 from pathlib import Path
 
 import pytest
+from typer.testing import CliRunner
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+
+
+def ccrig_cli(*args: str | Path) -> subprocess.CompletedProcess:
+    """`ccrig ARGS` run in this process, through the same typer app as the console script: the
+    same exit code, stdout and stderr, without a fresh interpreter's 3-5 s of imports. Tests
+    that need a process of their own (kill -9, signals, a lock another process holds) start one."""
+    from cli.main import app  # importing cli.main registers every command
+
+    args = [str(a) for a in args]
+    result = CliRunner().invoke(app, args, catch_exceptions=False)
+    return subprocess.CompletedProcess(
+        ["ccrig", *args], result.exit_code, result.stdout, result.stderr
+    )
 
 
 def collect_small(out: Path, env: str, episodes: int, horizon: int, seed: int = 0, **kw) -> Path:

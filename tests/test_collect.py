@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import collect_small
+from conftest import ccrig_cli, collect_small
 
 from ccrig_data.collect import CollectConfig, rollout_random_episode
 from ccrig_data.dataset import DatasetAppender, open_dataset, read_columns
@@ -22,10 +22,6 @@ from ccrig_data.envs import make_env
 from ccrig_data.info import dataset_summary
 
 CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
-
-
-def run_cli(*args: str, **kw) -> subprocess.CompletedProcess:
-    return subprocess.run([*CCRIG, *args], capture_output=True, text=True, timeout=300, **kw)
 
 
 def image_bytes(root: Path) -> list[bytes]:
@@ -221,7 +217,7 @@ def test_kill_minus_9_keeps_committed_episodes_readable_then_resume_completes(tm
     assert len(ds.hf_dataset) == ds.num_frames
     before = image_bytes(root)
     target = committed + 5
-    resumed = run_cli(*args(target), "--resume")
+    resumed = ccrig_cli(*args(target), "--resume")
     assert resumed.returncode == 0, resumed.stderr
     ds = LeRobotDataset("local/killed", root=root)
     assert ds.num_episodes == target
@@ -259,7 +255,7 @@ def test_interrupted_commit_is_rolled_forward(tmp_path, nav2d_dataset):
 )
 def test_bad_arguments_fail_with_one_line_and_touch_nothing(tmp_path, args, message):
     out = tmp_path / "ds"
-    result = run_cli("collect", "--out", str(out), "--env", "nav2d", *args)
+    result = ccrig_cli("collect", "--out", str(out), "--env", "nav2d", *args)
     assert result.returncode == 2
     assert result.stderr.strip().count("\n") == 0 and message in result.stderr
     assert not out.exists()
@@ -270,11 +266,11 @@ def test_existing_output_is_never_overwritten_without_asking(tmp_path, nav2d_dat
     root = tmp_path / "mine"
     collect_small(root, "nav2d", 3, 10)
     before = image_bytes(root)
-    result = run_cli(
+    result = ccrig_cli(
         "collect", "--env", "nav2d", "--episodes", "3", "--horizon", "10", "--out", str(root)
     )
     assert result.returncode == 2 and "--resume" in result.stderr and "--overwrite" in result.stderr
-    result = run_cli(
+    result = ccrig_cli(
         "collect",
         "--env",
         "nav2d",
@@ -293,12 +289,12 @@ def test_existing_output_is_never_overwritten_without_asking(tmp_path, nav2d_dat
     precious = tmp_path / "precious"
     precious.mkdir()
     (precious / "notes.txt").write_text("keep me")
-    result = run_cli(
+    result = ccrig_cli(
         "collect", "--env", "nav2d", "--episodes", "3", "--out", str(precious), "--overwrite"
     )
     assert result.returncode == 2 and "not a LeRobot dataset" in result.stderr
     assert (precious / "notes.txt").read_text() == "keep me"
-    result = run_cli(
+    result = ccrig_cli(
         "collect",
         "--env",
         "nav2d",
@@ -322,7 +318,7 @@ def test_info_summarises_ours_and_plain_lerobot_datasets(tmp_path, nav2d_dataset
     assert summary["tasks"] == {"random interaction": 24}
     assert summary["features"]["observation.image"] == {"dtype": "image", "shape": [48, 48, 3]}
     assert summary["contexts"]["context.color"]["distinct_per_episode"] == 24
-    result = run_cli("info", str(nav2d_dataset))
+    result = ccrig_cli("info", str(nav2d_dataset))
     assert result.returncode == 0 and "context.walls" in result.stdout and "24" in result.stdout
 
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
@@ -342,7 +338,7 @@ def test_info_summarises_ours_and_plain_lerobot_datasets(tmp_path, nav2d_dataset
     assert (
         summary["episodes"] == 1 and summary["tasks"] == {"wave": 1} and summary["contexts"] == {}
     )
-    result = run_cli("info", str(tmp_path / "nothing"))
+    result = ccrig_cli("info", str(tmp_path / "nothing"))
     assert result.returncode == 2 and "no LeRobot dataset" in result.stderr
 
 
@@ -354,7 +350,7 @@ def test_old_lerobot_versions_are_refused_with_conversion_advice(tmp_path, nav2d
     info = json.loads((old / "meta/info.json").read_text())
     info["codebase_version"] = "v2.1"
     (old / "meta/info.json").write_text(json.dumps(info))
-    result = run_cli("info", str(old))
+    result = ccrig_cli("info", str(old))
     assert result.returncode == 2 and "v2.1" in result.stderr and "convert" in result.stderr
 
 

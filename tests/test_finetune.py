@@ -13,7 +13,7 @@ import time
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
-from conftest import collect_small, train_tiny_ccvae
+from conftest import ccrig_cli, collect_small, train_tiny_ccvae
 
 from ccrig_data.dataset import (
     POLICY_TASK,
@@ -122,12 +122,7 @@ def test_rollouts_are_appended_and_earlier_episodes_never_change(offline_run, tm
     assert lines[0].startswith("step,episodes,policy/distance")
     assert [line.split(",")[1] for line in lines[1:]] == ["0", "2", "4"]
     assert (out / "curve.png").stat().st_size > 1000
-    result = subprocess.run(
-        [*CCRIG, "eval", str(out), "--env", "nav2d", "--episodes", "2"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    result = ccrig_cli("eval", out, "--env", "nav2d", "--episodes", "2")
     assert result.returncode == 0, result.stderr
     assert json.loads((out / "eval_nav2d.json").read_text())["policy"]["distance"]["mean"] >= 0
 
@@ -189,9 +184,7 @@ def test_mismatched_env_and_bad_input_are_refused_with_nothing_written(offline_r
     before = frame_rows(data)
 
     def run(*args):
-        return subprocess.run(
-            [*CCRIG, "finetune", *args], capture_output=True, text=True, timeout=300
-        )
+        return ccrig_cli("finetune", *args)
 
     wrong_env = run(
         str(rl), "--dataset", str(data), "--env", "pusher", "--out", str(tmp_path / "a")

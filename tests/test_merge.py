@@ -1,6 +1,6 @@
 """Sharded collection (`collect --shard I/N`), `ccrig merge`, and goal envs from outside ccrig.
 
-The shards run as separate `ccrig` processes, as the cluster recipe in README runs them."""
+The shards are written by separate `ccrig collect` calls, as the cluster recipe in README runs them."""
 
 from __future__ import annotations
 
@@ -15,20 +15,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import collect_small
+from conftest import ccrig_cli, collect_small
 
 from ccrig_data.dataset import DatasetAppender, read_columns, read_episode_records
 from ccrig_data.errors import CcrigError
 from ccrig_data.merge import merge
 
 CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
-TESTS = Path(__file__).parent
 COLUMNS = ["episode_index", "frame_index", "observation.state", "action", "context.color"]
-
-
-def ccrig(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), os.getcwd()])}
-    return subprocess.run([*CCRIG, *args], capture_output=True, text=True, timeout=300, env=env)
 
 
 def collect_args(out: Path, *extra: str) -> list[str]:
@@ -46,12 +40,12 @@ def frames(root: Path) -> dict[str, np.ndarray]:
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory) -> tuple[Path, list[Path]]:
-    """The unsharded collection and its 3 shards, each written by its own process."""
+    """The unsharded collection and its 3 shards, each written by its own `ccrig collect` call."""
     root = tmp_path_factory.mktemp("shards")
     for i in range(3):
-        done = ccrig(*collect_args(root / f"shard{i}", "--shard", f"{i}/3"))
+        done = ccrig_cli(*collect_args(root / f"shard{i}", "--shard", f"{i}/3"))
         assert done.returncode == 0, done.stderr
-    done = ccrig(*collect_args(root / "whole"))
+    done = ccrig_cli(*collect_args(root / "whole"))
     assert done.returncode == 0, done.stderr
     return root / "whole", [root / f"shard{i}" for i in range(3)]
 
@@ -63,7 +57,7 @@ def test_the_merge_of_three_shards_is_the_unsharded_collection(shards, tmp_path)
         2,
         3,
     ]
-    done = ccrig("merge", str(tmp_path / "merged"), *map(str, [parts[2], parts[0], parts[1]]))
+    done = ccrig_cli("merge", str(tmp_path / "merged"), *map(str, [parts[2], parts[0], parts[1]]))
     assert done.returncode == 0, done.stderr
     merged = tmp_path / "merged"
     want, got = frames(whole), frames(merged)
@@ -79,7 +73,7 @@ def test_the_merge_of_three_shards_is_the_unsharded_collection(shards, tmp_path)
     config = json.loads((merged / "meta/ccrig_collect.json").read_text())
     unsharded = json.loads((whole / "meta/ccrig_collect.json").read_text())
     assert {**config, "out": None} == {**unsharded, "out": None} and config["shard"] is None
-    grown = ccrig("collect", "--env", "pusher", "--episodes", "8", "--horizon", "5",
+    grown = ccrig_cli("collect", "--env", "pusher", "--episodes", "8", "--horizon", "5",
                   "--workers", "1", "--out", str(merged), "--quiet", "--resume")  # fmt: skip
     assert grown.returncode == 0, grown.stderr  # the merged collection continues like any other
     assert json.loads((merged / "meta/info.json").read_text())["total_episodes"] == 8
@@ -90,7 +84,7 @@ def test_collect_with_workers_writes_parts_and_merges_them_into_the_same_collect
 ):
     whole, _ = shards
     out = tmp_path / "parallel"
-    done = ccrig(*collect_args(out)[:-3], "--workers", "3", "--out", str(out), "--quiet")
+    done = ccrig_cli(*collect_args(out)[:-3], "--workers", "3", "--out", str(out), "--quiet")
     assert done.returncode == 0, done.stderr
     want, got = frames(whole), frames(out)
     for key in want:
@@ -117,9 +111,9 @@ def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupt
     os.kill(proc.pid, signal.SIGKILL)  # the parent only: its part workers must die with it
     proc.wait()
     assert not out.exists()
-    again = ccrig(*args)
+    again = ccrig_cli(*args)
     assert again.returncode == 2 and "pass --resume to continue it" in again.stderr
-    resumed = ccrig(*args, "--resume")  # fails on a part's lock if a worker outlived its parent
+    resumed = ccrig_cli(*args, "--resume")  # fails on a part's lock if a worker outlived its parent
     assert resumed.returncode == 0, resumed.stderr
     fresh = collect_small(tmp_path / "fresh", "nav2d", 100, 10)
     want, got = read_columns(fresh, COLUMNS), read_columns(out, COLUMNS)
@@ -135,7 +129,7 @@ def test_a_mismatched_or_unfinished_merge_is_one_line_and_writes_nothing(shards,
     whole, parts = shards
     nav2d = collect_small(tmp_path / "nav2d", "nav2d", 2, 5)
     out = tmp_path / "out"
-    done = ccrig("merge", str(out), str(parts[0]), str(nav2d))
+    done = ccrig_cli("merge", str(out), str(parts[0]), str(nav2d))
     assert done.returncode == 2 and done.stderr.count("\n") == 1
     assert "features differ" in done.stderr
     assert not out.exists() and not list(tmp_path.glob(".out*"))
@@ -164,7 +158,7 @@ def test_an_interrupted_merge_leaves_no_output_and_the_next_one_completes(shards
     proc.wait()
     assert not out.exists()
     assert staging.exists(), "the merge finished before it could be killed"
-    done = ccrig("merge", str(out), *map(str, parts))
+    done = ccrig_cli("merge", str(out), *map(str, parts))
     assert done.returncode == 0, done.stderr
     assert not staging.exists()
     assert json.loads((out / "meta/info.json").read_text())["total_episodes"] == 7
@@ -190,7 +184,7 @@ def test_on_policy_records_keep_their_episodes_through_a_merge(tmp_path):
 
 def test_collect_from_a_goal_env_defined_outside_ccrig(tmp_path):
     out = tmp_path / "dot"
-    done = ccrig("collect", "--env", "goal_envs:ccrig_test/Dot-v0", "--episodes", "3", "--image-size", "16",
+    done = ccrig_cli("collect", "--env", "goal_envs:ccrig_test/Dot-v0", "--episodes", "3", "--image-size", "16",
                  "--workers", "1", "--out", str(out), "--quiet")  # fmt: skip
     assert done.returncode == 0, done.stderr
     info = json.loads((out / "meta/info.json").read_text())
@@ -199,7 +193,7 @@ def test_collect_from_a_goal_env_defined_outside_ccrig(tmp_path):
     assert info["features"]["observation.state"]["names"] == ["x", "y"]
     cols = read_columns(out, ["context.color", "context_frame"])
     assert cols["context.color"].shape == (24, 3) and not cols["context_frame"].any()
-    broken = ccrig("collect", "--env", "goal_envs:ccrig_test/NoGoals-v0", "--episodes", "1",
+    broken = ccrig_cli("collect", "--env", "goal_envs:ccrig_test/NoGoals-v0", "--episodes", "1",
                    "--out", str(tmp_path / "broken"))  # fmt: skip
     assert broken.returncode == 2 and broken.stderr.count("\n") == 1
     assert "set_goal, render_goal" in broken.stderr and "protocol.py" in broken.stderr

@@ -6,15 +6,12 @@ before any work, the dataset keeps the env's timing, and the horizon travels."""
 from __future__ import annotations
 
 import json
-import os
 import shutil
-import subprocess
-import sys
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import collect_small
+from conftest import ccrig_cli, collect_small
 
 from ccrig_data.dataset import open_dataset, read_columns, read_episode_records
 from ccrig_data.errors import CcrigError
@@ -25,17 +22,10 @@ from ccrig_train.td3 import TD3Config
 
 SLIDE = "goal_envs:ccrig_test/Slide-v0"
 BARE = "goal_envs:ccrig_test/SlideNoContext-v0"
-TESTS = Path(__file__).parent
-ROOT = TESTS.parent
-CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
+ROOT = Path(__file__).parent.parent
 TINY = TD3Config(hidden=[16, 16], batch_size=8)
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
-
-
-def ccrig(*args: str) -> subprocess.CompletedProcess:
-    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(TESTS), str(ROOT)])}
-    return subprocess.run([*CCRIG, *args], capture_output=True, text=True, timeout=300, env=env)
 
 
 def slide_data(out: Path, env: str = SLIDE, episodes: int = 6) -> Path:
@@ -165,10 +155,10 @@ def test_ccrig_collect_train_eval_finetune_in_a_users_env(env, tmp_path):
 
 def test_the_cli_speaks_module_ids_and_names_the_file_without_the_colon(slide, tmp_path):
     """`eval --help` names gymnasium ids, and `ccrig eval --env module:Id` says the horizon."""
-    help_text = " ".join(ccrig("eval", "--help").stdout.split())
+    help_text = " ".join(ccrig_cli("eval", "--help").stdout.split())
     assert "gymnasium id" in help_text and "pusher or nav2d)" not in help_text
     run = tiny_ccrig_run(slide, tmp_path)
-    done = ccrig("eval", str(run), "--env", SLIDE, "--episodes", "1", "--device", "cpu")
+    done = ccrig_cli("eval", run, "--env", SLIDE, "--episodes", "1", "--device", "cpu")
     assert done.returncode == 0, done.stderr
     assert "1 episodes of 4 steps" in done.stdout
     assert (run / "eval_goal_envs_ccrig_test_Slide-v0.json").is_file()
