@@ -11,6 +11,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from conftest import ccrig_cli
 from typer.testing import CliRunner
 
 import cli.data  # noqa: F401  (registers info)
@@ -179,27 +180,17 @@ def test_a_second_writer_is_refused_and_kill_9_releases_the_lock(tmp_path):
         assert first.poll() is None, first.stderr.read()
         time.sleep(0.05)
     try:
-        second = subprocess.run(
-            [*ccrig, *args, "--episodes", "2000", "--resume", "--quiet"],
-            capture_output=True,
-            text=True,
-            timeout=120,
-        )
+        second = ccrig_cli(*args, "--episodes", "2000", "--resume", "--quiet")
         assert second.returncode == 2, second.stderr
         assert f"is being written by another ccrig process (pid {first.pid})" in second.stderr
         assert len(second.stderr.strip().splitlines()) == 1
-        reader = subprocess.run([*ccrig, "info", str(root)], capture_output=True, text=True)
+        reader = ccrig_cli("info", root)
         assert reader.returncode == 0, reader.stderr
     finally:
         os.kill(first.pid, signal.SIGKILL)
         first.wait()
     done = json.loads((root / "meta" / "info.json").read_text())["total_episodes"]
-    resumed = subprocess.run(
-        [*ccrig, *args, "--episodes", str(done + 3), "--resume", "--quiet"],
-        capture_output=True,
-        text=True,
-        timeout=300,
-    )
+    resumed = ccrig_cli(*args, "--episodes", done + 3, "--resume", "--quiet")
     assert resumed.returncode == 0, resumed.stderr
     assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == done + 3
 
@@ -637,11 +628,11 @@ def test_a_killed_worker_ends_the_collection_in_one_line_and_resume_continues(tm
     args = ["collect", "--env", "nav2d", "--horizon", "10", "--out", str(root), "--quiet"]
     args += ["--flush-episodes", "5"]
     if mode == "env-worker":  # a grown collection: one writer, its env stepped in a worker
-        subprocess.run([*ccrig, *args, "--episodes", "2", "--workers", "1"], check=True)
+        assert ccrig_cli(*args, "--episodes", "2", "--workers", "1").returncode == 0
         args += ["--resume", "--workers", "1"]
     else:
         args += ["--workers", "2"]
-    episodes = ["--episodes", "200"]
+    episodes = ["--episodes", "60"]  # killed as soon as its workers start, long before 60
     proc = subprocess.Popen([*ccrig, *args, *episodes], stderr=subprocess.PIPE, text=True)
     try:
         workers = _spawned_workers(proc.pid, 2 if mode == "parts" else 1)
@@ -657,11 +648,9 @@ def test_a_killed_worker_ends_the_collection_in_one_line_and_resume_continues(tm
     lines = err.strip().splitlines()
     assert len(lines) == 1 and "worker process died" in lines[0] and "--resume" in lines[0], err
     resume = [] if mode == "env-worker" else ["--resume"]  # env-worker's args hold it already
-    resumed = subprocess.run(
-        [*ccrig, *args, *episodes, *resume], capture_output=True, text=True, timeout=300
-    )
+    resumed = ccrig_cli(*args, *episodes, *resume)
     assert resumed.returncode == 0, resumed.stderr
-    assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == 200
+    assert json.loads((root / "meta" / "info.json").read_text())["total_episodes"] == 60
 
 
 @pytest.mark.parametrize("command", ["offline-rl", "train-vae"])
