@@ -6,6 +6,7 @@ import hashlib
 import json
 import os
 import select
+import shutil
 import signal
 import subprocess
 import sys
@@ -309,6 +310,31 @@ def test_file_url_round_trip(dataset, tmp_path):
 
     out = storage.pull(url, tmp_path / "out", revision="release-1")
     assert tree(out) == tree(dataset)
+
+
+def test_pulled_folders_get_the_users_mode_not_a_private_one(dataset, tmp_path):
+    url = f"file://{tmp_path / 'mirror'}"
+    assert cli("push", str(dataset), url).exit_code == 0
+    out = storage.pull(url, tmp_path / "out")
+    (tmp_path / "plain").mkdir()  # what the user's umask gives any new folder
+    want = (tmp_path / "plain").stat().st_mode & 0o777
+    assert {p.stat().st_mode & 0o777 for p in [out, *out.rglob("*")] if p.is_dir()} == {want}
+
+
+def test_a_file_store_inside_the_folder_or_holding_it_is_refused(dataset, tmp_path):
+    data = Path(shutil.copytree(dataset, tmp_path / "data"))
+    before = tree(data)
+    inside = cli("push", str(data), f"file://{data / 'store'}")
+    assert inside.exit_code == 2 and inside.output.count("\n") == 1
+    assert "is inside the pushed folder" in inside.output and tree(data) == before
+    holder = Path(shutil.copytree(dataset, tmp_path / "holder"))  # a dataset holding a store
+    mirror = holder / "store"
+    assert cli("push", str(data), f"file://{mirror}").exit_code == 0
+    kept = tree(holder)
+    for out, says in ((holder, "is inside the destination"), (mirror / "copy", "inside the store")):
+        refused = cli("pull", f"file://{mirror}", "--out", str(out), "--overwrite")
+        assert refused.exit_code == 2 and says in refused.output, refused.output
+        assert tree(holder) == kept
 
 
 class FakeHub:

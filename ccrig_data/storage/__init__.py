@@ -25,7 +25,13 @@ from pathlib import Path
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.storage.backends import parse_url
-from ccrig_data.storage.transfer import PushResult, check_destination, pull_revision, push_revision
+from ccrig_data.storage.transfer import (
+    PushResult,
+    check_apart,
+    check_destination,
+    pull_revision,
+    push_revision,
+)
 
 __all__ = ["PushResult", "pull", "push", "push_revision"]
 
@@ -48,6 +54,7 @@ def push(
     """Push a dataset or run directory to `url` (s3://, file:// or hf://) as a new revision;
     `verify` re-hashes the stored objects a push would skip and resends damaged ones (s3:// and
     file://; the Hub checks content itself on upload)."""
+    check_apart(Path(path), url, "pushed folder")
     if parse_url(url).scheme == "hf":
         return _hub(endpoint_url).push_hf(Path(path), url, tag=tag)
     return push_revision(Path(path), url, tag=tag, endpoint_url=endpoint_url, verify=verify)
@@ -64,6 +71,7 @@ def pull(
     and `out` is checked (and never replaced unless `overwrite`) before anything downloads."""
     scheme = parse_url(url).scheme
     out = check_destination(Path(out), overwrite)
+    check_apart(out, url, "destination")
     if scheme == "hf":
         return _hub(endpoint_url).pull_hf(url, out, revision)
     return pull_revision(url, out, revision, endpoint_url)

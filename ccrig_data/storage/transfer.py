@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import glob
 import os
+import secrets
 import shutil
 import tempfile
 from collections.abc import Callable, Iterator
@@ -60,6 +61,22 @@ def plan_push(
     return files, source_kind, codebase_version, tuple(refs)
 
 
+def check_apart(folder: Path, url: str, what: str) -> None:
+    """Refuse a file:// store that lies inside `folder` or holds it: a push would carry the
+    store into its next revision, and a pull with --overwrite would replace the store itself."""
+    location = parse_url(url)
+    if location.scheme != "file":
+        return
+    store, folder = Path(location.root).resolve(), folder.resolve()
+    if store.is_relative_to(folder):
+        overlap = f"the store {store} is inside the {what} {folder}"
+    elif folder.is_relative_to(store):
+        overlap = f"the {what} {folder} is inside the store {store}"
+    else:
+        return
+    raise CcrigError(f"{overlap}; choose a file:// store and a {what} that hold neither the other")
+
+
 def check_destination(out: Path, overwrite: bool) -> Path:
     """Refuse a non-empty destination unless asked, before anything is downloaded."""
     out = out.absolute()
@@ -78,12 +95,15 @@ def check_destination(out: Path, overwrite: bool) -> Path:
 
 def install_tree(out: Path, fill: Callable[[Path], None]) -> Path:
     """Fill a staging folder beside `out`, then swap it into place; on failure leave `out` be.
-    Under `out`'s writer lock no live pull owns the staging a killed one left, so it goes first."""
+    Under `out`'s writer lock no live pull owns the staging a killed one left, so it goes first.
+    The staging folder becomes `out`, so it is made like any folder (the user's umask), not
+    with mkdtemp's private 0700."""
     with writer_lock(out):
         for kind in ("pull", "old", "hub"):  # the hidden folders a pull makes beside `out`
             for stale in out.parent.glob(f".{glob.escape(out.name)}.{kind}-*"):
                 shutil.rmtree(stale, ignore_errors=True)
-        staging = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.pull-"))
+        staging = out.parent / f".{out.name}.pull-{secrets.token_hex(8)}"
+        staging.mkdir()
         try:
             fill(staging)
             old = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".{out.name}.old-"))
