@@ -102,7 +102,7 @@ def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) ->
     """One finetune (a copy of the dataset: finetune appends to it), its parts timed."""
     from ccrig_data.dataset import DatasetAppender
     from ccrig_data.envs.protocol import ImageGoalEnv
-    from ccrig_train import evaluate, finetune
+    from ccrig_train import eval_log, finetune, policy
     from ccrig_train.buffer import ReplayBuffer
     from ccrig_train.latents import Observer
     from ccrig_train.td3 import TD3
@@ -112,14 +112,14 @@ def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) ->
     watch.wrap(ImageGoalEnv, "reset", "env reset")
     watch.wrap(Observer, "observe", "encode")
     watch.wrap(Observer, "reset", "encode")
-    watch.wrap(evaluate.GoalReachingPolicy, "act_latent", "act")
+    watch.wrap(policy.GoalReachingPolicy, "act_latent", "act")
     watch.wrap(DatasetAppender, "add_episode", "dataset buffering")
     watch.wrap(DatasetAppender, "flush", "dataset commits")
     watch.wrap(TD3, "update", "TD3 update")
     watch.wrap(ReplayBuffer, "sample", "batch sampling")
     watch.wrap(finetune, "explore_episode", "explore (all of it)")
-    watch.wrap(evaluate.PeriodicEval, "__call__", "evaluation")
-    watch.wrap(evaluate, "plot_curves", "curve plot")
+    watch.wrap(eval_log.PeriodicEval, "__call__", "evaluation")
+    watch.wrap(eval_log, "plot_curves", "curve plot")
     dataset = out / "data"
     shutil.copytree(data, dataset)
     config = finetune.FinetuneConfig(
@@ -163,9 +163,10 @@ def time_references(
     from ccrig_train.configs import OfflineRLConfig
     from ccrig_train.device import resolve_device
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.evaluate import GoalReachingPolicy, evaluate_env
     from ccrig_train.latents import dataset_latents
     from ccrig_train.offline import build_buffer
+    from ccrig_train.policy import GoalReachingPolicy
+    from ccrig_train.rollouts import evaluate_env
     from ccrig_train.td3 import TD3
 
     seconds: dict[str, float] = {}

@@ -76,7 +76,7 @@ def _horizon(config: FinetuneConfig, ds: Any, resume: bool) -> int | None:
     """The episode length: --horizon, else the dataset's (collect recorded it), else the env's
     (None); a resumed run keeps its own. Another than the data's is refused unless
     --allow-other-horizon: the rollouts join the dataset, which would then mix episode lengths."""
-    from ccrig_train.evaluate import GoalReachingPolicy
+    from ccrig_train.policy import GoalReachingPolicy
 
     data = ds.horizon
     if config.horizon is None:
@@ -222,7 +222,7 @@ class OnlineLoop:
         self.agent.save(self.out, self.done, rng=self.buffer.rng, extra=extra)
 
     def evaluate(self, _: int) -> dict[str, float]:
-        from ccrig_train.evaluate import plot_curves
+        from ccrig_train.eval_log import plot_curves
 
         row = self.periodic(self.env_steps, {"episodes": self.done})
         plot_curves({"policy": [self.out]}, CURVE_CSV, self.out / CURVE_PNG, "env steps")
@@ -255,10 +255,11 @@ def finetune(
     from ccrig_data.io import writer_lock
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval
+    from ccrig_train.eval_log import PeriodicEval
     from ccrig_train.latents import Observer, dataset_latents
     from ccrig_train.loop import Cadence, TrainingLoop
     from ccrig_train.offline import build_buffer
+    from ccrig_train.policy import GoalReachingPolicy
 
     config.validate()
     run = Path(config.run)

@@ -105,8 +105,9 @@ def train_offline(
     from ccrig_data.frames import split_episodes
     from ccrig_train.device import resolve_device, seed_everything
     from ccrig_train.encoder import load_encoder
-    from ccrig_train.evaluate import GoalReachingPolicy, PeriodicEval
+    from ccrig_train.eval_log import PeriodicEval
     from ccrig_train.latents import Observer, action_bounds, dataset_latents
+    from ccrig_train.policy import GoalReachingPolicy
 
     config.validate()
     if config.vae is not None:  # absolute, so finetune and eval find it from any directory

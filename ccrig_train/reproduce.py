@@ -341,7 +341,7 @@ def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
 
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
-    from ccrig_train.evaluate import plot_curves
+    from ccrig_train.eval_log import plot_curves
     from ccrig_train.finetune import CURVE_CSV
 
     scale = cfg.scale_for(env)

@@ -309,8 +309,8 @@ def test_nav_s0_shows_the_context_with_the_ball_at_the_centre_whatever_the_start
 
 
 def test_evaluation_takes_s0_from_the_reset_observation():
-    from ccrig_train.evaluate import rollout
     from ccrig_train.latents import Observer
+    from ccrig_train.rollouts import StillPolicy, rollout
 
     class RecordingObserver(Observer):
         def reset(self, context_image: np.ndarray) -> None:
@@ -318,7 +318,8 @@ def test_evaluation_takes_s0_from_the_reset_observation():
             super().reset(context_image)
 
     observer = RecordingObserver("oracle")
-    rollout("still", make_env("nav2d"), 7, 2, np.random.default_rng(0), observer)
+    env = make_env("nav2d")
+    rollout(StillPolicy(env.action_space), env, 7, 2, observer)
     _, info = make_env("nav2d").reset(seed=7)
     np.testing.assert_array_equal(observer.s0, info["reset_observation"]["image"])
 

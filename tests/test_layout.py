@@ -145,9 +145,9 @@ def test_readme_counts_the_slow_tests_and_names_the_functions_it_wraps():
             if isinstance(node, ast.FunctionDef):
                 slow += sum(ast.unparse(d) == "pytest.mark.slow" for d in node.decorator_list)
     assert f"skips the {slow} marked `slow`" in readme
-    from ccrig_data import envs, frames, lerobot_compat
+    from ccrig_data import frames, lerobot_compat
     from ccrig_data.storage import backends
-    from ccrig_train import vae_train
+    from ccrig_train import rollouts, vae_train
 
     for owner, name in (
         (vae_train, "vae_loss"),
@@ -155,7 +155,7 @@ def test_readme_counts_the_slow_tests_and_names_the_functions_it_wraps():
         (frames, "_decode_image_feature"),
         (frames, "CHUNK"),
         (backends.S3Store, "put_files"),
-        (envs, "make_env"),
+        (rollouts, "make_env"),
         (lerobot_compat, "SPEEDUPS_VERIFIED_FOR"),
     ):
         assert hasattr(owner, name) and f"{name}`" in readme, name

@@ -79,7 +79,7 @@ def test_non_finite_metric_stops_before_the_save(tmp_path):
 
 
 def test_eval_log_keeps_rows_up_to_the_checkpoint_and_none_for_a_fresh_start(tmp_path):
-    from ccrig_train.evaluate import EvalLog
+    from ccrig_train.eval_log import EvalLog
 
     result = {who: {"d": {"mean": 1.0}} for who in ("policy", "random", "still")}
     log = EvalLog(tmp_path / "curve.csv", 0)
@@ -97,7 +97,7 @@ def test_eval_log_rows_follow_the_files_header_whatever_their_key_order(tmp_path
     written from freshly computed ones: every row lands under its own columns."""
     import csv
 
-    from ccrig_train.evaluate import EvalLog
+    from ccrig_train.eval_log import EvalLog
 
     fresh = {"distance": {"mean": 1.0}, "success": {"mean": 0.0}, "latent_distance": {"mean": 2.0}}
     cached = dict(sorted(fresh.items()))

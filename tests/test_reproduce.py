@@ -118,7 +118,7 @@ def test_parallel_stages_that_finish_leave_no_traceback():
 
 
 def test_an_evaluation_overwritten_by_hand_is_not_reused(tmp_path):
-    from ccrig_train.evaluate import EvalConfig
+    from ccrig_train.configs import EvalConfig
     from ccrig_train.reproduce import _same_eval
 
     config = EvalConfig(run=str(tmp_path), env="pusher", episodes=50, seed=1000)

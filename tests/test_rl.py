@@ -20,9 +20,12 @@ from typer.testing import CliRunner
 import cli.rl  # noqa: F401  (registers offline-rl and eval)
 from ccrig_data.errors import CcrigError
 from ccrig_train.buffer import RelabelConfig, ReplayBuffer
-from ccrig_train.evaluate import EvalConfig, GoalReachingPolicy, evaluate, evaluate_env
+from ccrig_train.configs import EvalConfig
+from ccrig_train.evaluate import evaluate
 from ccrig_train.latents import dataset_latents
 from ccrig_train.offline import OfflineRLConfig, build_buffer, train_offline
+from ccrig_train.policy import GoalReachingPolicy
+from ccrig_train.rollouts import evaluate_env
 from ccrig_train.td3 import TD3Config
 from cli.app import app
 
@@ -346,8 +349,8 @@ def test_cli_errors(nav, ccvae, tmp_path):
 def test_eval_renders_at_the_image_size_the_policy_learned_from(tmp_path, monkeypatch):
     from conftest import collect_small
 
-    import ccrig_train.evaluate as evaluate_mod
     from ccrig_data.envs import make_env as real_make_env
+    from ccrig_train import rollouts
 
     data = collect_small(tmp_path / "d32", "nav2d", 6, 5, image_size=32)
     run = train_offline(
@@ -362,7 +365,7 @@ def test_eval_renders_at_the_image_size_the_policy_learned_from(tmp_path, monkey
         ),  # fmt: skip
         progress=False,
     )
-    policy = evaluate_mod.GoalReachingPolicy.load(run, "cpu")
+    policy = GoalReachingPolicy.load(run, "cpu")
     assert policy.image_size == 32
     sizes = []
 
@@ -371,8 +374,8 @@ def test_eval_renders_at_the_image_size_the_policy_learned_from(tmp_path, monkey
         sizes.append(env.observation_space["image"].shape[0])
         return env
 
-    monkeypatch.setattr("ccrig_data.envs.make_env", recording_make_env)
-    evaluate_mod.evaluate_env(policy, "nav2d", 1, baseline=False)
+    monkeypatch.setattr(rollouts, "make_env", recording_make_env)
+    evaluate_env(policy, "nav2d", 1, baseline=False)
     assert sizes == [32]
 
 
@@ -442,6 +445,7 @@ def test_periodic_evaluation_runs_at_eval_horizon(nav, tmp_path, monkeypatch):
     """--eval-horizon: offline-rl's periodic evaluation runs tasks of that length (the pusher's
     are 100 steps on 50-step random data), not the data's horizon."""
     from ccrig_data.envs import make_env as real_make_env
+    from ccrig_train import rollouts
 
     horizons = []
 
@@ -450,7 +454,7 @@ def test_periodic_evaluation_runs_at_eval_horizon(nav, tmp_path, monkeypatch):
         horizons.append(env.horizon)
         return env
 
-    monkeypatch.setattr("ccrig_data.envs.make_env", recording_make_env)
+    monkeypatch.setattr(rollouts, "make_env", recording_make_env)  # the eval env's
     config = OfflineRLConfig(
         dataset=str(nav), out=str(tmp_path / "rl"), method="oracle", steps=2, td3=SMALL,
         device="cpu", holdout=0.0, eval_env="nav2d", eval_every=2, eval_episodes=1,

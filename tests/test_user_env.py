@@ -15,9 +15,11 @@ from conftest import ccrig_cli, collect_small
 
 from ccrig_data.dataset import open_dataset, read_columns, read_episode_records
 from ccrig_data.errors import CcrigError
-from ccrig_train.evaluate import EvalConfig, GoalReachingPolicy, evaluate
+from ccrig_train.configs import EvalConfig
+from ccrig_train.evaluate import evaluate
 from ccrig_train.finetune import FinetuneConfig, _check_features, finetune
 from ccrig_train.offline import OfflineRLConfig, train_offline
+from ccrig_train.policy import GoalReachingPolicy
 from ccrig_train.td3 import TD3Config
 
 SLIDE = "goal_envs:ccrig_test/Slide-v0"

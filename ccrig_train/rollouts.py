@@ -1,0 +1,229 @@
+"""Goal-image evaluation in an env: rollouts of a policy beside the baselines, and their videos.
+
+Env evaluation follows the authors' protocol: every episode resets the env (new colour / walls),
+keeps s0 (the image at reset) for z_c, lets the env sample a goal state, renders the goal image
+with that episode's context, encodes z_g = encode(goal image, s0) and runs the deterministic
+actor for the horizon. The true-state metrics at the final step (`env.metric_names`) and the final
+latent distance ||zbar_T - z_g|| are reported as mean, std and per episode, beside the same
+numbers for the baselines on the same episodes (same seeds, same goals): a uniform-random policy
+and one that never moves. The baselines never depend on the policy, so they are cached per task
+set (`_baseline_cache`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import inspect
+from pathlib import Path
+from typing import Any, Protocol
+
+import av
+import numpy as np
+from gymnasium.spaces import Box
+
+from ccrig_data.envs import env_fps, goal_dim, make_env
+from ccrig_data.errors import CcrigError
+from ccrig_data.io import cache_dir, read_json, write_json
+from ccrig_train.configs import BASELINES
+from ccrig_train.latents import Observer, check_oracle_goal
+from ccrig_train.policy import GoalReachingPolicy
+
+VIDEO_SCALE = 4  # 48 px -> 192 px per panel
+
+
+class Actor(Protocol):
+    """What `rollout` runs: an action for each env observation, towards a goal that the
+    episode's observer encoded (`GoalReachingPolicy` and the baselines)."""
+
+    def act_env(
+        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
+    ) -> np.ndarray: ...
+
+
+class RandomPolicy:
+    """The uniform-random baseline: each action drawn from the env's box with `rng`."""
+
+    def __init__(self, space: Box, rng: np.random.Generator) -> None:
+        self.space, self.rng = space, rng
+
+    def act_env(
+        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
+    ) -> np.ndarray:
+        return self.rng.uniform(self.space.low, self.space.high).astype(np.float32)
+
+
+class StillPolicy:
+    """The baseline that never moves (zero actions): on the pusher it is what the task's start
+    already scores, so the policy must push to beat it."""
+
+    def __init__(self, space: Box) -> None:
+        self.space = space
+
+    def act_env(
+        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
+    ) -> np.ndarray:
+        return np.zeros(self.space.shape, np.float32)
+
+
+def baseline_policy(name: str, space: Box, seed: int) -> Actor:
+    """The baseline `name` (one of `configs.BASELINES`) on the env's action `space`; the random
+    one draws from `default_rng(seed)` over all of an evaluation's episodes."""
+    if name == "random":
+        return RandomPolicy(space, np.random.default_rng(seed))
+    if name == "still":
+        return StillPolicy(space)
+    raise ValueError(f"no baseline {name!r}; the baselines are {BASELINES}")
+
+
+def _video_frame(frame: np.ndarray, goal: np.ndarray) -> np.ndarray:
+    """Current frame and goal image side by side, upscaled (nearest) for visibility."""
+    both = np.concatenate([frame, goal], axis=1)
+    return np.repeat(np.repeat(both, VIDEO_SCALE, axis=0), VIDEO_SCALE, axis=1)
+
+
+def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
+    """H.264 MP4 (yuv420p, plays everywhere) with PyAV."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = frames[0].shape[:2]
+    with av.open(str(path), mode="w") as container:
+        stream = container.add_stream("libx264", rate=fps)
+        stream.width, stream.height, stream.pix_fmt = w - w % 2, h - h % 2, "yuv420p"
+        for frame in frames:
+            image = np.ascontiguousarray(frame[: h - h % 2, : w - w % 2])
+            container.mux(stream.encode(av.VideoFrame.from_ndarray(image, format="rgb24")))
+        container.mux(stream.encode())
+
+
+def rollout(
+    policy: Actor,
+    env: Any,
+    seed: int,
+    horizon: int,
+    observer: Observer,
+    goal_image: np.ndarray | None = None,
+    record: bool = False,
+) -> dict[str, Any]:
+    """One evaluation episode of a policy or of a baseline (`baseline_policy`).
+
+    The env's goal state is sampled right after reset, so a baseline on the same seed faces the
+    same colour, walls, start and goal as the policy.
+    """
+    obs, reset_info = env.reset(seed=seed)
+    observer.reset(reset_info.get("reset_observation", obs)["image"])
+    goal_state = env.sample_goal()
+    env.set_goal(goal_state)
+    if goal_image is None:
+        goal_image = env.render_goal(goal_state)
+    goal = observer.goal(goal_image, goal_state)
+    frames = [_video_frame(obs["image"], goal_image)] if record else []
+    info: dict[str, Any] = {}
+    for _ in range(horizon):
+        obs, _, _, _, info = env.step(policy.act_env(obs, goal, observer))
+        if record:
+            frames.append(_video_frame(obs["image"], goal_image))
+    final = observer.observe(obs["image"], obs["state"])
+    result = {name: float(info[name]) for name in env.metric_names}
+    result["latent_distance"] = float(np.linalg.norm(final - goal))
+    return {"metrics": result, "frames": frames}
+
+
+def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
+    values = {name: np.array([m[name] for m in per_episode]) for name in per_episode[0]}
+    return {
+        name: {"mean": float(np.mean(v)), "std": float(np.std(v)), "per_episode": v.tolist()}
+        for name, v in values.items()
+    }
+
+
+def _check_env(env: Any, env_name: str, policy: GoalReachingPolicy) -> None:
+    """The env takes the policy's actions and (oracle) has its states and state goals."""
+    if env.action_space.shape[0] != policy.agent.action_dim:
+        raise CcrigError(
+            f"the policy has {policy.agent.action_dim}-D actions but {env_name} takes "
+            f"{env.action_space.shape[0]}-D; evaluate in the env the data came from"
+        )
+    state_dim = env.observation_space["state"].shape[0]
+    if policy.method == "oracle":
+        check_oracle_goal(f"env {env_name}", goal_dim(env), state_dim)
+    if policy.method == "oracle" and state_dim != policy.agent.obs_dim:
+        raise CcrigError(
+            f"the oracle policy was trained on {policy.agent.obs_dim}-D states but "
+            f"{env_name} has {state_dim}-D states; evaluate in the env the data came from"
+        )
+
+
+def evaluate_env(
+    policy: GoalReachingPolicy,
+    env_name: str,
+    episodes: int,
+    seed: int = 0,
+    horizon: int | None = None,
+    video_dir: Path | None = None,
+    videos: int = 3,
+    goal_image: np.ndarray | None = None,
+    baseline: bool = True,
+) -> dict[str, Any]:
+    """Policy and baseline metrics over `episodes` env episodes (seeds seed..seed+N-1).
+
+    `horizon` defaults to the policy's (the horizon its data was collected with), else the env's.
+    `baseline=False` skips the baselines (periodic evaluation computes them once).
+    """
+    horizon = policy.horizon if horizon is None else horizon
+    env = make_env(env_name, image_size=policy.image_size, horizon=horizon)
+    try:
+        _check_env(env, env_name, policy)
+        steps = env.horizon
+        results: dict[str, Any] = {}
+        cache = _baseline_cache(env, policy, episodes, seed, goal_image) if baseline else None
+        cached = read_json(cache) if cache is not None and cache.is_file() else None
+        if cached is not None:
+            results.update(cached)
+        todo = [] if not baseline or cached is not None else list(BASELINES)
+        for name in ["policy", *todo]:
+            actor = policy if name == "policy" else baseline_policy(name, env.action_space, seed)
+            per_episode = []
+            for i in range(episodes):
+                record = video_dir is not None and name == "policy" and i < videos
+                out = rollout(actor, env, seed + i, steps, policy.observer, goal_image, record)
+                per_episode.append(out["metrics"])
+                if record:
+                    path = Path(video_dir) / f"episode_{i:03d}.mp4"
+                    write_video(path, out["frames"], env_fps(env))
+            results[name] = _summarise(per_episode)
+        if todo and cache is not None:
+            write_json(cache, {b: results[b] for b in BASELINES})
+        summary = {"env": env_name, "episodes": episodes, "horizon": steps, "seed": seed}
+        if baseline:
+            summary["baselines_cached"] = cached is not None
+        return {**summary, **results}
+    finally:
+        env.close()
+
+
+def _baseline_cache(
+    env: Any, policy: GoalReachingPolicy, episodes: int, seed: int, goal_image: np.ndarray | None
+) -> Path | None:
+    """Where the baselines of one task set are cached: they depend on the env (its code, image
+    size, horizon), the episodes' seeds and goal, and the observer (latent_distance), never on
+    the policy, so every policy evaluated on the same tasks reuses them. None for an env whose
+    code cannot be read (nothing to key a cache on)."""
+    key = hashlib.sha256()
+    for cls in type(env.unwrapped).__mro__[:-1]:  # the env's code, its base classes' too
+        try:
+            key.update(Path(inspect.getfile(cls)).read_bytes())
+        except (OSError, TypeError):
+            return None
+    encoder = policy.observer.encoder
+    for part in (
+        type(env.unwrapped).__qualname__,
+        env.unwrapped.image_size if hasattr(env.unwrapped, "image_size") else None,
+        env.horizon,
+        episodes,
+        seed,
+        policy.method,
+        encoder.fingerprint if encoder is not None else None,
+    ):
+        key.update(repr(part).encode())
+    if goal_image is not None:
+        key.update(np.ascontiguousarray(goal_image).tobytes())
+    return cache_dir("baselines") / f"{key.hexdigest()[:24]}.json"
