@@ -119,7 +119,7 @@ def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) ->
     watch.wrap(ReplayBuffer, "sample", "batch sampling")
     watch.wrap(finetune, "explore_episode", "explore (all of it)")
     watch.wrap(eval_log.PeriodicEval, "__call__", "evaluation")
-    watch.wrap(eval_log, "plot_curves", "curve plot")
+    watch.wrap(finetune, "plot_curves", "curve plot")  # as the online loop calls it
     dataset = out / "data"
     shutil.copytree(data, dataset)
     config = finetune.FinetuneConfig(

@@ -19,6 +19,7 @@ import numpy as np
 import torch
 
 from ccrig_data.errors import CcrigError
+from ccrig_train.device import resolve_device
 
 
 @dataclass
@@ -53,7 +54,7 @@ class ProcessGroup:
         """Rank 0's value, in every process."""
         if self.accelerator is None:
             return value
-        from accelerate.utils import broadcast_object_list
+        from accelerate.utils import broadcast_object_list  # optional: the [scale] extra
 
         return broadcast_object_list([value])[0]
 
@@ -64,12 +65,10 @@ class ProcessGroup:
 
 def process_group(device: str) -> tuple[ProcessGroup, torch.device]:
     """The process group a launcher set up (WORLD_SIZE > 1), and this process's device."""
-    from ccrig_train.device import resolve_device
-
     if int(os.environ.get("WORLD_SIZE", "1")) <= 1:
         return ProcessGroup(), resolve_device(device)
     try:
-        from accelerate import Accelerator
+        from accelerate import Accelerator  # optional: the [scale] extra
     except ImportError:
         raise CcrigError(
             "training in several processes needs Accelerate: pip install 'ccrig[scale]'"

@@ -30,9 +30,27 @@ from typing import Any
 import numpy as np
 import torch
 
+from ccrig_data.collect import episode_frames
+from ccrig_data.dataset import (
+    CONTEXT_FRAME_KEY,
+    POLICY_TASK,
+    Dataset,
+    DatasetAppender,
+    dataset_features,
+    resolve_root,
+)
+from ccrig_data.envs import env_fps, goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import load_config, prepare_run_dir, save_config
+from ccrig_data.io import load_config, prepare_run_dir, save_config, writer_lock
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
+from ccrig_train.device import resolve_device, seed_everything
+from ccrig_train.encoder import load_encoder
+from ccrig_train.eval_log import PeriodicEval, plot_curves
+from ccrig_train.latents import Observer, check_oracle_goal, dataset_latents
+from ccrig_train.loop import Cadence, TrainingLoop
+from ccrig_train.offline import build_buffer
+from ccrig_train.policy import GoalReachingPolicy
+from ccrig_train.td3 import TD3
 
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
@@ -49,8 +67,6 @@ def _check_features(env: Any, info: dict) -> None:
     """The env must produce exactly the dataset's features, or lerobot would refuse the frames:
     one line naming each key that differs (its shape in the env and in the dataset), and the
     ones only one side has."""
-    from ccrig_data.dataset import CONTEXT_FRAME_KEY, dataset_features
-
     mine = {k: list(v["shape"]) for k, v in dataset_features(env).items()}
     if CONTEXT_FRAME_KEY not in info["features"]:  # optional: datasets from before it, yours
         del mine[CONTEXT_FRAME_KEY]
@@ -76,8 +92,6 @@ def _horizon(config: FinetuneConfig, ds: Any, resume: bool) -> int | None:
     """The episode length: --horizon, else the dataset's (collect recorded it), else the env's
     (None); a resumed run keeps its own. Another than the data's is refused unless
     --allow-other-horizon: the rollouts join the dataset, which would then mix episode lengths."""
-    from ccrig_train.policy import GoalReachingPolicy
-
     data = ds.horizon
     if config.horizon is None:
         return GoalReachingPolicy.resumed_horizon(config.out, data) if resume else data
@@ -92,9 +106,6 @@ def _horizon(config: FinetuneConfig, ds: Any, resume: bool) -> int | None:
 
 def _check_env(env: Any, name: str, ds: Any, method: str) -> None:
     """The env's frames, rate and (oracle) goals against the dataset's, before anything is written."""
-    from ccrig_data.envs import env_fps, goal_dim, state_dim
-    from ccrig_train.latents import check_oracle_goal
-
     _check_features(env, ds.info)
     if int(env_fps(env)) != ds.fps:
         raise CcrigError(
@@ -115,8 +126,6 @@ def explore_episode(
     seed_sequence: np.random.SeedSequence,
 ) -> dict[str, Any]:
     """One on-policy episode with an imagined goal: frames for the dataset, latents for the buffer."""
-    from ccrig_data.collect import episode_frames
-
     env_seed, noise_seed = seed_sequence.generate_state(2)
     rng = np.random.default_rng(noise_seed)
     obs, info = env.reset(seed=int(env_seed))
@@ -186,8 +195,6 @@ class OnlineLoop:
         self.log: Any = None
 
     def episode(self, _: int) -> dict[str, Any]:
-        from ccrig_data.dataset import POLICY_TASK
-
         config, encoder = self.config, self.encoder
         seeds = np.random.SeedSequence([config.seed, 7, self.done])
         ep = explore_episode(
@@ -222,8 +229,6 @@ class OnlineLoop:
         self.agent.save(self.out, self.done, rng=self.buffer.rng, extra=extra)
 
     def evaluate(self, _: int) -> dict[str, float]:
-        from ccrig_train.eval_log import plot_curves
-
         row = self.periodic(self.env_steps, {"episodes": self.done})
         plot_curves({"policy": [self.out]}, CURVE_CSV, self.out / CURVE_PNG, "env steps")
         return row
@@ -234,8 +239,6 @@ def _start_agent(
 ) -> tuple[Any, int]:
     """The agent and env steps to go on from: this run's checkpoint on --resume, else the
     offline run's (or, --from-scratch, its networks and settings initialised afresh)."""
-    from ccrig_train.td3 import TD3
-
     if resume and (out / "agent.json").is_file():
         agent, state = TD3.load(out, device, rng=buffer.rng)
         return agent, int(state.get("env_steps", 0))
@@ -250,17 +253,6 @@ def finetune(
     config: FinetuneConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Finetune (or resume finetuning) an offline-rl run online; returns FT_DIR."""
-    from ccrig_data.dataset import Dataset, DatasetAppender, resolve_root
-    from ccrig_data.envs import make_env
-    from ccrig_data.io import writer_lock
-    from ccrig_train.device import resolve_device, seed_everything
-    from ccrig_train.encoder import load_encoder
-    from ccrig_train.eval_log import PeriodicEval
-    from ccrig_train.latents import Observer, dataset_latents
-    from ccrig_train.loop import Cadence, TrainingLoop
-    from ccrig_train.offline import build_buffer
-    from ccrig_train.policy import GoalReachingPolicy
-
     config.validate()
     run = Path(config.run)
     if not (run / "config.json").is_file() or not (run / "agent.json").is_file():

@@ -21,9 +21,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
+from ccrig_data.config import read_collect_config
 from ccrig_data.dataset import ACTION_KEY, CONTEXT_FRAME_KEY, STATE_KEY, Dataset, episode_spans
 from ccrig_data.errors import CcrigError
+from ccrig_data.frames import load_frames, read_rows
 from ccrig_data.io import cache_dir as default_cache_dir
 from ccrig_data.io import read_json
 from ccrig_train.configs import check_method
@@ -73,8 +76,6 @@ def check_oracle_goal(where: str, goal_dim: int | None, state_dim: int | None) -
 def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """The action box: the env's, as collect recorded it; else from the dataset's stats
     (min/max); [-1, 1] when stats are missing."""
-    from ccrig_data.config import read_collect_config
-
     collected = read_collect_config(root)
     low, high = (collected.action_low, collected.action_high) if collected else (None, None)
     if low is not None and high is not None and len(low) == len(high) == action_dim:
@@ -102,10 +103,6 @@ def encode_frames(
     progress: bool = False,
 ) -> np.ndarray:
     """zbar of every frame of the dataset (dataset order), from the cache when it is there."""
-    from tqdm import tqdm
-
-    from ccrig_data.frames import load_frames, read_rows
-
     ds = Dataset.open(dataset)
     if cache_dir is None:  # $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents
         in_run = vae_dir is not None and not os.environ.get("CCRIG_CACHE")

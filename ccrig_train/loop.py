@@ -29,6 +29,7 @@ from pathlib import Path
 from typing import Any
 
 import torch
+from tqdm import tqdm
 
 from ccrig_data.errors import CcrigError
 
@@ -65,6 +66,8 @@ class TrainingLoop:
         """`x_axis` gives the TensorBoard step (default: the loop's step; finetune: env steps).
         `writes=False` (every process of a group but rank 0) steps and checks, and writes
         nothing: no TensorBoard, progress bar, evaluation or checkpoint."""
+        # here, not at the top: heavy (~1 s) and only for a process that writes; `ccrig eval` and a
+        # user's policy import this module (policy -> encoder -> vae_train) and never write one
         from torch.utils.tensorboard import SummaryWriter
 
         self.total, self.start, self.cadence, self.unit = total, start, cadence, unit
@@ -92,8 +95,6 @@ class TrainingLoop:
         evaluate: Callable[[int], Mapping[str, float]] | None = None,
         postfix: tuple[str, ...] = (),
     ) -> None:
-        from tqdm import tqdm
-
         c, start = self.cadence, self.start
         if not self.writes:
             save, evaluate = (lambda _: None), None

@@ -17,12 +17,31 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from ccrig_data.dataset import (
+    ACTION_KEY,
+    STATE_KEY,
+    Dataset,
+    check_run_dataset,
+    record_run_dataset,
+)
+from ccrig_data.envs import goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
+from ccrig_data.frames import split_episodes
 from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
 from ccrig_train.buffer import ReplayBuffer
 from ccrig_train.configs import OfflineRLConfig, RelabelConfig, check_method
-from ccrig_train.latents import DatasetLatents, check_oracle_goal
+from ccrig_train.device import resolve_device, seed_everything
+from ccrig_train.encoder import load_encoder
+from ccrig_train.eval_log import PeriodicEval
+from ccrig_train.latents import (
+    DatasetLatents,
+    Observer,
+    action_bounds,
+    check_oracle_goal,
+    dataset_latents,
+)
 from ccrig_train.loop import Cadence, TrainingLoop
+from ccrig_train.policy import GoalReachingPolicy
 from ccrig_train.td3 import TD3
 
 # Settings that may differ between a run and its --resume (everything else must match).
@@ -66,8 +85,6 @@ def _env_action_bounds(
 ) -> tuple[np.ndarray, np.ndarray]:
     """The eval env's action box, after checking that it fits the dataset's actions (and, for the
     oracle, that its goals are states)."""
-    from ccrig_data.envs import goal_dim, make_env, state_dim
-
     with closing(make_env(env_name, image_size=image_size, horizon=horizon)) as env:
         space = env.action_space
         if method == "oracle":
@@ -83,13 +100,11 @@ def _env_action_bounds(
 def _check_inputs(config: OfflineRLConfig, ds) -> tuple[np.ndarray, np.ndarray] | None:
     """What can be refused from the dataset's metadata and the eval env alone, before the run
     directory exists: the oracle's goal rule, and the eval env's action box (returned)."""
-    from ccrig_data.dataset import ACTION_KEY, STATE_KEY
-
     state = ds.features.get(STATE_KEY, {}).get("shape")
     if config.method == "oracle":
-        goal_dim = ds.collection.goal_dim if ds.collection else None
+        goal_size = ds.collection.goal_dim if ds.collection else None
         state_size = int(np.prod(state)) if state else None
-        check_oracle_goal(f"the dataset {ds}", goal_dim, state_size)
+        check_oracle_goal(f"the dataset {ds}", goal_size, state_size)
     if config.eval_env is None:
         return None
     action = ds.features.get(ACTION_KEY, {}).get("shape") or [0]
@@ -101,14 +116,6 @@ def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
     """Train (or resume) an offline-rl run; returns RL_DIR."""
-    from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
-    from ccrig_data.frames import split_episodes
-    from ccrig_train.device import resolve_device, seed_everything
-    from ccrig_train.encoder import load_encoder
-    from ccrig_train.eval_log import PeriodicEval
-    from ccrig_train.latents import Observer, action_bounds, dataset_latents
-    from ccrig_train.policy import GoalReachingPolicy
-
     config.validate()
     if config.vae is not None:  # absolute, so finetune and eval find it from any directory
         config = dataclasses.replace(config, vae=str(Path(config.vae).resolve()))

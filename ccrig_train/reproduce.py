@@ -21,7 +21,9 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
+import multiprocessing as mp
 import os
+import shutil
 import signal
 import time
 from collections.abc import Iterator
@@ -29,8 +31,12 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import torch
 
+from ccrig_data.collect import COLLECT_CONFIG, collect
+from ccrig_data.frames import load_frames
 from ccrig_data.io import read_json, write_json
+from ccrig_train.checkpoint import latest_step
 from ccrig_train.configs import (
     BASELINES,
     CollectConfig,
@@ -43,6 +49,13 @@ from ccrig_train.configs import (
     TD3Config,
     VAETrainConfig,
 )
+from ccrig_train.encoder import load_encoder
+from ccrig_train.eval_log import plot_curves
+from ccrig_train.evaluate import evaluate
+from ccrig_train.finetune import CURVE_CSV, finetune
+from ccrig_train.offline import train_offline
+from ccrig_train.vae_report import vae_report
+from ccrig_train.vae_train import image_grid, train_vae, write_png
 
 OBJECT_METRIC = {"pusher": "puck_distance", "nav2d": "distance"}
 
@@ -70,8 +83,6 @@ def _stage(name: str, work: Path) -> Iterator[None]:
 
 
 def _collect(env: str, scale: Scale, work: Path) -> Path:
-    from ccrig_data.collect import COLLECT_CONFIG, collect
-
     root = work / f"{env}-random"
     config = CollectConfig(
         env=env,
@@ -88,10 +99,6 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
 
 
 def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
-    from ccrig_train.checkpoint import latest_step
-    from ccrig_train.vae_report import vae_report
-    from ccrig_train.vae_train import train_vae
-
     run = work / model
     if latest_step(run) != scale.vae_steps:
         config = VAETrainConfig(
@@ -122,9 +129,6 @@ def _offline(
     work: Path,
     cfg: ReproduceConfig,
 ) -> Path:
-    from ccrig_train.checkpoint import latest_step
-    from ccrig_train.offline import train_offline
-
     run = work / f"rl-{method}-s{seed}"
     if latest_step(run) == scale.rl_steps:
         return run
@@ -155,8 +159,6 @@ def _offline(
 
 
 def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig) -> dict:
-    from ccrig_train.evaluate import evaluate
-
     path = run / f"eval_{env}.json"
     config = EvalConfig(
         run=str(run),
@@ -192,10 +194,6 @@ def _finetune(
 ) -> Path:
     """Finetune `run` (or, `from_scratch`, fresh networks of its shape) on its own copy of the
     data (finetuning appends to it)."""
-    import shutil
-
-    from ccrig_train.finetune import finetune
-
     name = f"{run.name}-scratch" if from_scratch else run.name
     copy = work / f"{env}-ft-{name.removeprefix('rl-')}"
     if not copy.exists():
@@ -257,12 +255,6 @@ def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int,
 
 def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -> None:
     """The paper's figure: contexts s0 / CC-VAE samples with that z_c / VAE prior samples."""
-    import torch
-
-    from ccrig_data.frames import load_frames
-    from ccrig_train.encoder import load_encoder
-    from ccrig_train.vae_train import image_grid, write_png
-
     ccvae = load_encoder(vaes["ccvae"], "cpu")
     frames = load_frames(data, image_size=ccvae.image_size)
     starts = np.unique(frames.first_frame)
@@ -319,8 +311,6 @@ def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
     """
     if jobs == 1 or len(calls) == 1:
         return [fn(*args) for fn, *args in calls]
-    import multiprocessing as mp
-
     previous = signal.signal(signal.SIGTERM, _interrupt)
     try:
         with mp.get_context("spawn").Pool(
@@ -341,9 +331,6 @@ def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
 
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
-    from ccrig_train.eval_log import plot_curves
-    from ccrig_train.finetune import CURVE_CSV
-
     scale = cfg.scale_for(env)
     seeds = cfg.seeds or scale.seeds
     out = Path(cfg.out) / env

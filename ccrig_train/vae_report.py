@@ -18,15 +18,14 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
 
+from ccrig_data.dataset import CONTEXT_PREFIX, STATE_KEY, Dataset
+from ccrig_data.frames import load_frames, split_episodes
 from ccrig_data.io import write_json
-
-if TYPE_CHECKING:
-    from ccrig_data.dataset import Dataset
+from ccrig_train.encoder import load_encoder
 
 SATURATION = 0.2
 MIN_OBJECT_PIXELS = 4
@@ -58,8 +57,6 @@ def ridge_r2(*args: np.ndarray, lam: float = 1e-3) -> float:
 
 
 def _targets(ds: Dataset) -> dict[str, np.ndarray]:
-    from ccrig_data.dataset import CONTEXT_PREFIX, STATE_KEY
-
     names = [k for k in ds.features if k.startswith(CONTEXT_PREFIX)]
     names += [STATE_KEY] if STATE_KEY in ds.features else []
     if not names:
@@ -112,10 +109,6 @@ def vae_report(
     run_dir: str | Path, dataset: str | Path, device: str = "auto", seed: int = 0
 ) -> dict:
     """Compute the report, write RUN_DIR/report.json and return it."""
-    from ccrig_data.dataset import STATE_KEY, Dataset
-    from ccrig_data.frames import load_frames, split_episodes
-    from ccrig_train.encoder import load_encoder
-
     run_dir = Path(run_dir)
     encoder = load_encoder(run_dir, device)
     ds = Dataset.open(dataset)

@@ -27,12 +27,16 @@ import warnings
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torchvision.transforms import v2
 
+from ccrig_data.dataset import Dataset, record_run_dataset
 from ccrig_data.errors import CcrigError
+from ccrig_data.frames import load_frames, pair_rows, split_episodes
 from ccrig_data.io import (
     check_batch_size,
     check_out_dir,
@@ -41,8 +45,10 @@ from ccrig_data.io import (
     save_config,
     write_atomic,
 )
+from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
 from ccrig_train.configs import VAETrainConfig
-from ccrig_train.distributed import ProcessGroup
+from ccrig_train.device import seed_everything
+from ccrig_train.distributed import ProcessGroup, process_group
 from ccrig_train.loop import Cadence, TrainingLoop
 from ccrig_train.models import build_model
 
@@ -153,8 +159,6 @@ def image_grid(rows: list[np.ndarray], scale: int = 2) -> np.ndarray:
 
 
 def write_png(path: Path, rgb: np.ndarray) -> None:
-    import cv2
-
     _, data = cv2.imencode(".png", rgb[:, :, ::-1])
     write_atomic(path, data.tobytes())
 
@@ -202,8 +206,6 @@ def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETr
 
 def _split_rows(frames, config: VAETrainConfig, ds) -> tuple[np.ndarray, np.ndarray]:
     """(training rows, sorted validation rows): the seeded episode split, then the pairs."""
-    from ccrig_data.frames import pair_rows, split_episodes
-
     train_eps, val_eps = split_episodes(frames.episode_index, config.val_fraction, config.seed)
     train_rows = pair_rows(frames, train_eps)
     short = np.setdiff1d(train_eps, frames.episode_index[train_rows])
@@ -276,12 +278,6 @@ def train_vae(
     config: VAETrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = False
 ) -> Path:
     """Train and return the run directory (config.json, checkpoints/, tb/, figures/)."""
-    from ccrig_data.dataset import Dataset, record_run_dataset
-    from ccrig_data.frames import load_frames
-    from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
-    from ccrig_train.device import seed_everything
-    from ccrig_train.distributed import process_group
-
     group, device = process_group(config.device)  # one process, or one of a launcher's
     run_dir = Path(config.out)
     ds = Dataset.open(config.dataset)  # fail on a bad dataset before touching the run dir
@@ -308,8 +304,6 @@ def train_vae(
     )
     jitter = None
     if any(config.color_jitter):
-        from torchvision.transforms import v2
-
         jitter = v2.ColorJitter(*config.color_jitter)  # brightness, contrast, saturation, hue
 
     start = 0

@@ -13,6 +13,11 @@ from typer.core import TyperGroup
 
 from ccrig_data.errors import CcrigError
 
+try:  # newer typer runs its own copy of click
+    from typer._click.exceptions import UsageError
+except ImportError:
+    from click.exceptions import UsageError
+
 # `ccrig --help` lists the commands in the order a user runs them, not in import order.
 PIPELINE = (
     "collect", "merge", "info", "train-vae", "vae-report", "offline-rl", "eval", "finetune",
@@ -30,10 +35,6 @@ class _CcrigGroup(TyperGroup):
         return sorted(names, key=lambda n: PIPELINE.index(n) if n in PIPELINE else len(PIPELINE))
 
     def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
-        try:  # newer typer runs its own copy of click
-            from typer._click.exceptions import UsageError
-        except ImportError:
-            from click.exceptions import UsageError
         try:
             code = super().main(*args, standalone_mode=False, **kwargs)
         except UsageError as exc:

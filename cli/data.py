@@ -19,6 +19,7 @@ def collect(
     quiet: bool = typer.Option(False, help="no progress bar"),
 ) -> None:
     """Collect random-interaction episodes into a LeRobot v3 dataset."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_data.collect import collect as run_collect
     from ccrig_data.info import dataset_summary
 
@@ -34,6 +35,7 @@ def merge(
     overwrite: bool = typer.Option(False, help="replace an existing dataset at OUT"),
 ) -> None:
     """Merge shards of one collection (or compatible LeRobot v3 datasets) into one dataset."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_data.info import dataset_summary
     from ccrig_data.merge import merge as run_merge
 
@@ -48,6 +50,7 @@ def info(
     as_json: bool = typer.Option(False, "--json", help="print JSON"),
 ) -> None:
     """Summarise any LeRobot v3 dataset: episodes, features, tasks, contexts, size."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_data.info import dataset_summary, format_summary
 
     summary = dataset_summary(dataset)

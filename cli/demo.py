@@ -1,4 +1,5 @@
-"""`ccrig reproduce` (does CC-RIG beat RIG here?) and `ccrig demo` (the whole pipeline, small)."""
+"""`ccrig reproduce` (does CC-RIG beat RIG here?) and `ccrig demo` (the whole pipeline, small);
+the pipeline loads inside the commands: fast CLI start."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ from pathlib import Path
 import typer
 
 from ccrig_train.configs import ReproduceConfig
-from ccrig_train.reproduce import reproduce as run
 from cli.app import DEVICE_HELP, command
 from cli.options import config_command
 
@@ -16,6 +16,9 @@ from cli.options import config_command
 def reproduce(config: ReproduceConfig) -> None:
     """Collect, train CC-VAE/VAE, offline-rl and finetune every method and seed, eval: tables +
     figures. Every stage resumes: the same command again continues where it stopped."""
+    # the stages load here, not at `ccrig --help` (torch, lerobot: seconds)
+    from ccrig_train.reproduce import reproduce as run
+
     typer.echo(f"results in {run(config)}")
 
 
@@ -26,6 +29,9 @@ def demo(
     device: str = typer.Option("auto", help=DEVICE_HELP),
 ) -> None:
     """The main job on a small default: collect -> train-vae -> offline-rl -> eval, all methods."""
+    # the stages load here, not at `ccrig --help` (torch, lerobot: seconds)
+    from ccrig_train.reproduce import reproduce as run
+
     # both cores: the two VAEs, then the three methods, train side by side (one thread each)
     config = ReproduceConfig(
         out=str(out), envs=(env,), scale="demo", device=device, jobs=2, threads=1

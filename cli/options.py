@@ -23,6 +23,7 @@ import typer
 from typer.models import ArgumentInfo
 
 from ccrig_data.errors import CcrigError
+from ccrig_data.io import read_json_file, typed
 from cli.app import command
 
 CONFIG_OPTION = "config_file"
@@ -115,8 +116,6 @@ def _flatten(cls: type, raw: dict[str, Any], path: tuple[str, ...] = ()) -> dict
 def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
     """A saved config.json as flat field values, each checked against its field's type (an
     unknown key, a wrong type or a null nested config is one line naming it)."""
-    from ccrig_data.io import read_json_file, typed
-
     fix = "fix that key in the file, or pass the setting as a flag"
     raw = read_json_file(path, "pass a config.json that ccrig saved")
     typed(cls, raw, f"--config {path}", fix)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import typer
 
 from ccrig_train.configs import EvalConfig, FinetuneConfig, OfflineRLConfig
@@ -16,6 +18,7 @@ def offline_rl(
     quiet: bool = typer.Option(False, help="no progress bar"),
 ) -> None:
     """Train goal-conditioned TD3 from a dataset alone (the paper's off-policy experiment)."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_train.offline import train_offline
 
     run_dir = train_offline(config, resume=resume, overwrite=overwrite, progress=not quiet)
@@ -27,8 +30,7 @@ def eval_(
     config: EvalConfig, run: str = typer.Argument(..., help="an offline-rl or finetune run")
 ) -> None:
     """Evaluate a policy on goal images (metrics JSON in the run dir, random baseline beside)."""
-    import json
-
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_train.evaluate import evaluate
 
     path = evaluate(config)
@@ -50,6 +52,7 @@ def finetune_(
     quiet: bool = typer.Option(False, help="no progress bar"),
 ) -> None:
     """Finetune a policy online; its rollouts are appended to the dataset as new episodes."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_train.finetune import CURVE_CSV, CURVE_PNG, finetune
 
     out_dir = finetune(config, resume=resume, overwrite=overwrite, progress=not quiet)

@@ -20,6 +20,7 @@ def train_vae(
     quiet: bool = typer.Option(False, help="no progress bar"),
 ) -> None:
     """Train a CC-VAE or VAE on (s0, s_t) pairs of a dataset's episodes."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_train.vae_train import train_vae as run_train
 
     run_dir = run_train(config, resume=resume, overwrite=overwrite, progress=not quiet)
@@ -34,6 +35,7 @@ def vae_report(
     as_json: bool = typer.Option(False, "--json", help="print JSON instead of the table"),
 ) -> None:
     """Linear probes of context and positions from z_t / z_c, and sample colour fidelity."""
+    # the stage loads here, not at `ccrig --help` (torch, lerobot: seconds)
     from ccrig_train.vae_report import format_report
     from ccrig_train.vae_report import vae_report as run_report
 
