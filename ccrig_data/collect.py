@@ -14,19 +14,37 @@ keeps the dataset readable at every moment.
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import dataclasses
 import multiprocessing as mp
 import os
+import signal
+import time
 from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import FIRST_EXCEPTION, Executor, wait
+from concurrent.futures import FIRST_EXCEPTION, Executor, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
 
 import numpy as np
+from tqdm import tqdm
 
 from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
+from ccrig_data.envs import env_fps, goal_dim, make_env
 from ccrig_data.errors import CcrigError
+from ccrig_data.io import (
+    check_deletable,
+    check_out_dir,
+    read_json,
+    remove_dir,
+    write_json,
+    writer_lock,
+)
+
+# ccrig_data.dataset and ccrig_data.merge (lerobot: seconds and ~0.9 GB to import) are imported
+# inside the functions that write: the env worker processes (spawned) import this module to step
+# episodes and never need them, and a bad config is refused before lerobot loads.
 
 IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker process
 
@@ -84,8 +102,6 @@ _worker: dict = {}  # an env worker process's env and config, set by _init_worke
 
 
 def _make_env(config: CollectConfig):
-    from ccrig_data.envs import make_env
-
     return make_env(config.env, image_size=config.image_size, horizon=config.horizon)
 
 
@@ -124,9 +140,6 @@ def _worker_pool(workers: int, initializer: Any, initargs: tuple = ()) -> Iterat
     with this one. A worker that dies (kill -9, out of memory) breaks the pool at once, and that
     is a one-line error instead of waiting forever for its task; leaving the block early (an
     error, Ctrl-C) stops the workers instead of waiting for their tasks."""
-    from concurrent.futures import ProcessPoolExecutor
-    from concurrent.futures.process import BrokenProcessPool
-
     ctx = mp.get_context("spawn")
     pool = ProcessPoolExecutor(workers, ctx, initializer=initializer, initargs=initargs)
     try:
@@ -148,8 +161,7 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
     """Check the output path and return the number of episodes already collected. Nothing is
     deleted before every check has passed, and the parts of an interrupted parallel collection
     only go once their merge has committed (`merged`) or with --overwrite."""
-    from ccrig_data.dataset import check_version, is_lerobot_dataset, recover
-    from ccrig_data.io import check_deletable, check_out_dir, remove_dir
+    from ccrig_data.dataset import check_version, is_lerobot_dataset, recover  # lerobot: see above
 
     root = Path(config.out)
     check_out_dir(root)
@@ -233,9 +245,7 @@ def _collect(
     config: CollectConfig, resume: bool, overwrite: bool, progress: bool, part_worker: bool
 ) -> Path:
     config.validate()  # before importing lerobot (seconds): bad input fails fast
-    from ccrig_data.dataset import dataset_features
-    from ccrig_data.envs import env_fps, goal_dim
-    from ccrig_data.io import writer_lock
+    from ccrig_data.dataset import dataset_features  # lerobot: see the imports above
 
     with contextlib.closing(_make_env(config)) as probe:
         features = dataset_features(probe)
@@ -261,8 +271,6 @@ def _collect(
 
 
 def _progress_bar(config: CollectConfig, done: int, progress: bool):
-    from tqdm import tqdm
-
     return tqdm(
         total=len(config.episode_range()),
         initial=done,
@@ -276,9 +284,6 @@ def _progress_bar(config: CollectConfig, done: int, progress: bool):
 def _die_with_parent() -> None:
     """Pool initializer: a worker dies with its parent (kill -9 included), so no orphan goes on
     writing its part, and holding its lock, against the next `--resume` (Linux)."""
-    import ctypes
-    import signal
-
     with contextlib.suppress(OSError, AttributeError):
         ctypes.CDLL(None).prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
 
@@ -287,10 +292,7 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     """Shard i/K of the collection into its parts directory by K workers at once, then merge
     them into `config.out`. Every part resumes on its own, so a killed collection continues where
     each part stopped; the parts' K is the one they were started with (`parts/workers`)."""
-    import time
-
-    from ccrig_data.io import read_json, remove_dir, write_json
-    from ccrig_data.merge import merge_into
+    from ccrig_data.merge import merge_into  # lerobot: see the imports above
 
     root = Path(config.out)
     parts = parts_dir(root)
@@ -340,7 +342,7 @@ def _append_episodes(
     workers: int,
     progress: bool,
 ) -> None:
-    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender
+    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender  # lerobot: see the imports above
 
     appender = DatasetAppender(
         Path(config.out),

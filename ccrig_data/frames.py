@@ -20,8 +20,15 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import av
 import cv2
 import numpy as np
+import pyarrow as pa
+import pyarrow.compute as pc
+import pyarrow.parquet as pq
+import torch
+from torchvision.io import ImageReadMode, decode_image
+from tqdm import tqdm
 
 from ccrig_data.dataset import Dataset, data_files, episode_spans
 from ccrig_data.errors import CcrigError
@@ -86,8 +93,6 @@ def _decode_run():
     bench/vae.py's 48x48 PNGs (median 28.5k -> 39.5k frames/s, 10 alternating rounds).
     torch.jit.script is deprecated as of torch 2.11 but in every torch lerobot 0.6.1 accepts.
     """
-    import torch
-    from torchvision.io import ImageReadMode, decode_image
 
     def decode_run(
         data: torch.Tensor, offsets: list[int], out: torch.Tensor, start: int
@@ -110,8 +115,6 @@ def _decode_run():
 def _decode_into(data: np.ndarray, offsets: np.ndarray, out: np.ndarray, where: str) -> None:
     """Decode image i = data[offsets[i]:offsets[i + 1]] into out[i], resized to out's size
     (`where`: the images' file and frames, for the message when one is not an image)."""
-    import torch
-
     low = int(offsets[0])
     blob = torch.from_numpy(data[low : int(offsets[-1])].copy())  # writable: torch warns if not
     bounds = (offsets - low).tolist()
@@ -133,9 +136,6 @@ def _png_buffer(col, root: Path, where: str) -> tuple[np.ndarray, np.ndarray]:
     """The PNG bytes of an image struct column as one uint8 buffer plus offsets, zero-copy; rows
     stored as paths next to the data (no embedded bytes) are read from disk instead; a row with
     neither is refused, naming `where` (its file and frames)."""
-    import pyarrow as pa
-    import pyarrow.compute as pc
-
     blobs, paths = pc.struct_field(col, "bytes"), pc.struct_field(col, "path")
     if blobs.null_count:
         rows = list(zip(blobs.to_pylist(), paths.to_pylist(), strict=True))
@@ -156,8 +156,6 @@ def _row_group_tasks(files: list[Path]) -> tuple[list[tuple[Path, list[int], int
     Row counts come from the parquet footers, so every task knows where its rows go before
     anything is decoded, and the tasks can run in any order, in parallel.
     """
-    import pyarrow.parquet as pq
-
     tasks, row = [], 0
     for path in files:
         meta = pq.ParquetFile(path).metadata
@@ -216,8 +214,6 @@ def _decode_image_feature(
     buffer and `pwrite`s it at the rows' place in the file: a fresh memmap costs a page fault per
     4 KiB plus an msync (10k 48x48 frames, 20 rounds: median 23.7k frames/s, pwrite 24.7k).
     """
-    import pyarrow.parquet as pq
-
     tasks, total = _row_group_tasks(data_files(root))
     if total != shape[0]:
         raise CcrigError(f"{root}: the data files hold {total} rows but info.json lists {shape[0]}")
@@ -256,9 +252,6 @@ def _decode_video_feature(
     root: Path, key: str, info: dict, index: np.ndarray, out: np.ndarray, bar
 ) -> None:
     """Decode each mp4 once, in order, placing frames by their timestamp within each episode."""
-    import av
-    import pyarrow.parquet as pq
-
     fps, size = info["fps"], out.shape[1]
     video_cols = [f"videos/{key}/{c}" for c in ("chunk_index", "file_index", "from_timestamp")]
     cols = ["length", "dataset_from_index", *video_cols]
@@ -309,8 +302,6 @@ def load_frames(
     progress: bool = False,
 ) -> Frames:
     """Open a v3.0 dataset's images as a memory-mapped uint8 array, decoding on first use."""
-    from tqdm import tqdm
-
     ds = Dataset.open(dataset)
     root, info = ds.root, ds.info
     key = pick_image_key(info["features"], image_key)
