@@ -112,6 +112,31 @@ def _check_inputs(config: OfflineRLConfig, ds) -> tuple[np.ndarray, np.ndarray] 
     return _env_action_bounds(config.eval_env, dim, config.method, ds.image_size, ds.horizon)
 
 
+def _split(latents: DatasetLatents, config: OfflineRLConfig) -> tuple[np.ndarray, np.ndarray]:
+    """(training, held-out) episodes: the seeded split, or all for training with --holdout 0."""
+    train_eps, heldout_eps = split_episodes(latents.episode_index, config.holdout, config.seed)
+    if config.holdout == 0.0:
+        train_eps, heldout_eps = np.unique(latents.episode_index), np.zeros(0, np.int64)
+    return train_eps, heldout_eps
+
+
+def _start_agent(
+    config: OfflineRLConfig,
+    out: Path,
+    resume: bool,
+    device: torch.device,
+    buffer: ReplayBuffer,
+    bounds: tuple[np.ndarray, np.ndarray],
+) -> tuple[TD3, int]:
+    """The agent and the update to go on from: the run's checkpoint on --resume (the buffer's
+    generator restored with it), else fresh networks acting in the action box `bounds`."""
+    if resume and (out / "agent.json").is_file():
+        agent, state = TD3.load(out, device, rng=buffer.rng)
+        return agent, state["step"]
+    dim = buffer.obs_dim  # observations and goals live in the same space
+    return TD3(dim, dim, *bounds, config.td3, device, seed=config.seed), 0
+
+
 def train_offline(
     config: OfflineRLConfig, resume: bool = False, overwrite: bool = False, progress: bool = True
 ) -> Path:
@@ -134,23 +159,12 @@ def train_offline(
 
     cache_dir = Path(config.cache_dir) if config.cache_dir else None
     latents = dataset_latents(ds, config.method, encoder, vae_dir, cache_dir, progress)
-    obs_dim, action_dim = latents.obs.shape[1], latents.action.shape[1]
-    if eval_bounds is not None:  # the env's box, else the dataset's record or stats
-        low, high = eval_bounds
-    else:
-        low, high = action_bounds(ds.root, action_dim)
-    train_eps, heldout_eps = split_episodes(latents.episode_index, config.holdout, config.seed)
-    if config.holdout == 0.0:
-        train_eps, heldout_eps = np.unique(latents.episode_index), np.zeros(0, np.int64)
+    # the action box: the eval env's, else the dataset's record or stats
+    bounds = eval_bounds or action_bounds(ds.root, latents.action.shape[1])
+    train_eps, heldout_eps = _split(latents, config)
     buffer = build_buffer(latents, train_eps, config.method, config.relabel, config.seed, device)
     check_batch_size(config.td3.batch_size, buffer.num_transitions, "transitions")
-
-    if resume and (out / "agent.json").is_file():
-        agent, state = TD3.load(out, device, rng=buffer.rng)
-        start = state["step"]
-    else:
-        agent = TD3(obs_dim, obs_dim, low, high, config.td3, device, seed=config.seed)
-        start = 0
+    agent, start = _start_agent(config, out, resume, device, buffer, bounds)
     save_config(config, out)
     record_run_dataset(out, ds)
     write_json(

@@ -36,7 +36,7 @@ from torchvision.transforms import v2
 
 from ccrig_data.dataset import Dataset, record_run_dataset
 from ccrig_data.errors import CcrigError
-from ccrig_data.frames import load_frames, pair_rows, split_episodes
+from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
 from ccrig_data.io import (
     check_batch_size,
     check_out_dir,
@@ -274,6 +274,96 @@ class Evaluator:
         write_png(figures / "samples.png", image_grid([to_uint8(x) for x in samples]))
 
 
+def _shared_frames(
+    config: VAETrainConfig, ds: Dataset, group: ProcessGroup, progress: bool
+) -> Frames:
+    """The dataset's frames at the model's size: in a process group rank 0 decodes the frame cache
+    first, and the others then read it."""
+    if not group.main:
+        group.barrier()
+    cache_dir = Path(config.cache_dir) if config.cache_dir else None
+    frames = load_frames(ds, config.image_key, config.image_size, cache_dir, progress=progress)
+    if group.main:
+        group.barrier()
+    return frames
+
+
+@dataclasses.dataclass(eq=False)
+class Checkpoints:
+    """The model, optimizer and both generators (numpy's for batches, torch's for noise, dropout
+    and jitter; CUDA's on a GPU) saved and restored together, so `--resume` equals an
+    uninterrupted run."""
+
+    run_dir: Path
+    model: nn.Module
+    opt: torch.optim.Optimizer
+    rng: np.random.Generator
+    device: torch.device
+
+    def restore(self) -> int:
+        """The step of the newest checkpoint, restored into the run; 0 when there is none."""
+        if latest_step(self.run_dir) is None:
+            return 0
+        state = load_checkpoint(
+            self.run_dir, {"model": self.model}, {"opt": self.opt}, self.rng, device=self.device
+        )
+        if self.device.type == "cuda" and state.get("cuda_rng"):
+            torch.cuda.set_rng_state(torch.tensor(state["cuda_rng"], dtype=torch.uint8))
+        return state["step"]
+
+    def save(self, step: int) -> None:
+        extra = {}
+        if self.device.type == "cuda":
+            extra["cuda_rng"] = torch.cuda.get_rng_state().tolist()
+        modules, optimizers = {"model": self.model}, {"opt": self.opt}
+        save_checkpoint(self.run_dir, step, modules, optimizers, extra=extra, rng=self.rng)
+
+
+@dataclasses.dataclass(eq=False)
+class VAEUpdate:
+    """One training step: a batch of (s_t, s0) pairs (colour-jittered alike with --color-jitter),
+    `vae_loss` at the step's beta, one Adam update. A non-finite loss stops the run before the
+    update, with the same verdict in every process of a group."""
+
+    model: nn.Module  # the module to call: DDP-wrapped in a process group (`group.prepare`)
+    opt: torch.optim.Optimizer
+    kind: str  # the model's: ccvae or vae
+    frames: Frames
+    rows: np.ndarray  # the training pairs' rows
+    rng: np.random.Generator
+    config: VAETrainConfig
+    device: torch.device
+    group: ProcessGroup
+    run_dir: Path
+
+    def __post_init__(self) -> None:
+        jitter = self.config.color_jitter  # brightness, contrast, saturation, hue
+        self.jitter = v2.ColorJitter(*jitter) if any(jitter) else None
+
+    def __call__(self, done: int) -> dict[str, torch.Tensor | float]:
+        config = self.config
+        s_t, s0 = sample_batch(
+            self.frames, self.rows, self.rng, config.batch_size, self.device, self.kind, self.group
+        )
+        if self.jitter is not None:  # one draw of parameters per pair, shared by s_t and its s0
+            pairs = torch.stack([self.jitter(pair) for pair in torch.stack([s_t, s0], dim=1)])
+            s_t, s0 = pairs[:, 0], pairs[:, 1]
+        beta = beta_at(config, done - 1)
+        terms = vae_loss(self.model(s_t, s0), s_t, s0, beta, config.context_weight)
+        self.opt.zero_grad(set_to_none=True)
+        terms["loss"].backward()  # DDP all-reduces the gradients here
+        terms = self.group.mean({k: v.detach() for k, v in terms.items()})
+        if not torch.isfinite(terms["loss"]):  # the same verdict in every process
+            kept = latest_step(self.run_dir)
+            raise CcrigError(
+                f"loss became {terms['loss'].item()} at step {done - 1}; "
+                f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
+                "lower --lr or --beta-end and --resume or --overwrite"
+            )
+        self.opt.step()
+        return {**terms, "beta": beta}
+
+
 def train_vae(
     config: VAETrainConfig, resume: bool = False, overwrite: bool = False, progress: bool = False
 ) -> Path:
@@ -283,12 +373,7 @@ def train_vae(
     ds = Dataset.open(config.dataset)  # fail on a bad dataset before touching the run dir
     resuming = group.share(_prepare_run_dir(run_dir, resume, overwrite, ds) if group.main else None)
     config = _run_config(config, ds, resuming, group.world)
-    if not group.main:
-        group.barrier()  # rank 0 decodes the frame cache first; the others then read it
-    cache_dir = Path(config.cache_dir) if config.cache_dir else None
-    frames = load_frames(ds, config.image_key, config.image_size, cache_dir, progress=progress)
-    if group.main:
-        group.barrier()
+    frames = _shared_frames(config, ds, group, progress)
     config = dataclasses.replace(config, image_key=frames.image_key)
 
     seed_everything(config.seed)
@@ -302,49 +387,14 @@ def train_vae(
     evaluator = (
         Evaluator(model, frames, val_rows, config, device, run_dir) if len(val_rows) else None
     )
-    jitter = None
-    if any(config.color_jitter):
-        jitter = v2.ColorJitter(*config.color_jitter)  # brightness, contrast, saturation, hue
-
-    start = 0
-    if resuming and latest_step(run_dir) is not None:
-        state = load_checkpoint(run_dir, {"model": model}, {"opt": opt}, rng, device=device)
-        start = state["step"]
-        if device.type == "cuda" and state.get("cuda_rng"):
-            torch.cuda.set_rng_state(torch.tensor(state["cuda_rng"], dtype=torch.uint8))
-
-    def checkpoint(step: int) -> None:
-        extra = {}
-        if device.type == "cuda":
-            extra["cuda_rng"] = torch.cuda.get_rng_state().tolist()
-        save_checkpoint(run_dir, step, {"model": model}, {"opt": opt}, extra=extra, rng=rng)
-
+    checkpoints = Checkpoints(run_dir, model, opt, rng, device)
+    start = checkpoints.restore() if resuming else 0
     if group.rank:  # the other processes' noise and dropout must differ from rank 0's
         torch.manual_seed(hash((config.seed, group.rank, start)) % 2**63)
     train_model, train_opt = group.prepare(model, opt)
-
-    def step(done: int) -> dict[str, torch.Tensor | float]:
-        s_t, s0 = sample_batch(
-            frames, train_rows, rng, config.batch_size, device, model.kind, group
-        )
-        if jitter is not None:  # one draw of parameters per pair, shared by s_t and its s0
-            pairs = torch.stack([jitter(pair) for pair in torch.stack([s_t, s0], dim=1)])
-            s_t, s0 = pairs[:, 0], pairs[:, 1]
-        beta = beta_at(config, done - 1)
-        terms = vae_loss(train_model(s_t, s0), s_t, s0, beta, config.context_weight)
-        train_opt.zero_grad(set_to_none=True)
-        terms["loss"].backward()  # DDP all-reduces the gradients here
-        terms = group.mean({k: v.detach() for k, v in terms.items()})
-        if not torch.isfinite(terms["loss"]):  # the same verdict in every process
-            kept = latest_step(run_dir)
-            raise CcrigError(
-                f"loss became {terms['loss'].item()} at step {done - 1}; "
-                f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
-                "lower --lr or --beta-end and --resume or --overwrite"
-            )
-        train_opt.step()
-        return {**terms, "beta": beta}
-
+    update = VAEUpdate(
+        train_model, train_opt, model.kind, frames, train_rows, rng, config, device, group, run_dir
+    )
     loop = TrainingLoop(
         run_dir,
         config,
@@ -360,7 +410,7 @@ def train_vae(
     if config.threads > 0:  # on a busy CPU, 1 thread can be several times faster than 2
         torch.set_num_threads(config.threads)
     try:
-        loop.fit(step, save=checkpoint, evaluate=evaluator, postfix=("loss",))
+        loop.fit(update, save=checkpoints.save, evaluate=evaluator, postfix=("loss",))
     finally:
         torch.set_num_threads(threads)
     return run_dir
