@@ -1,5 +1,6 @@
 """The house's rules, checked on the source: the configs load without the training stack, each
-name is defined once, and pyproject declares every package the code imports."""
+name is defined once, pyproject declares every package the code imports, and every function
+is short and keeps its state in sight."""
 
 from __future__ import annotations
 
@@ -14,6 +15,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("ccrig_data", "ccrig_train", "cli")
+MAX_FUNCTION_LINES = 80  # from `def` to the last line, docstring included (decorators aside)
 
 
 def _sources() -> list[Path]:
@@ -47,6 +49,24 @@ def test_the_configs_load_and_validate_without_torch_or_lerobot():
     assert "ccrig_train.configs" in modules
     heavy = sorted(m for m in modules if m.split(".")[0] in ("torch", "lerobot", "numpy"))
     assert not heavy, f"importing/validating the configs loaded {heavy[:5]}"
+
+
+def test_no_function_is_longer_than_80_lines_or_uses_nonlocal():
+    """A reader takes a function in at once: none of ccrig_data, ccrig_train and cli is over
+    `MAX_FUNCTION_LINES` lines, and none rebinds an enclosing function's variable (`nonlocal`:
+    closures sharing mutable state, which a class would name instead)."""
+    long, nonlocal_ = [], []
+    for path in _sources():
+        where = path.relative_to(ROOT)
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.FunctionDef | ast.AsyncFunctionDef):
+                lines = node.end_lineno - node.lineno + 1
+                if lines > MAX_FUNCTION_LINES:
+                    long.append(f"{where}:{node.lineno} {node.name} ({lines} lines)")
+            if isinstance(node, ast.Nonlocal):
+                nonlocal_.append(f"{where}:{node.lineno} nonlocal {', '.join(node.names)}")
+    assert not long, f"functions over {MAX_FUNCTION_LINES} lines: {long}"
+    assert not nonlocal_, f"nonlocal state: {nonlocal_}"
 
 
 def test_methods_are_defined_once():
