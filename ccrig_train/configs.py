@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, get_args
+from typing import Any, Literal, Protocol, TypedDict, get_args
 
 from ccrig_data.config import CollectConfig, Device, option
 from ccrig_data.errors import CcrigError, check_range
@@ -46,6 +46,14 @@ ENCODER_HIDDEN = (500, 300, 150)
 # Larger inputs cost gigabytes before the first step (the frame cache holds every frame at this
 # size; the encoder's first dense layer grows with its square): 4096 tried to allocate 48 GiB.
 MAX_IMAGE_SIZE = 256
+
+
+def resolved[T](value: T | None, flag: str) -> T:
+    """A setting that has a default per env (None until `vae_train.resolve_defaults` fills it);
+    refused while it is still None."""
+    if value is None:
+        raise CcrigError(f"{flag} is unset: resolve the config's defaults first")
+    return value
 
 
 @dataclass
@@ -95,15 +103,15 @@ class VAETrainConfig:
             value = getattr(self, name)
             if value <= 0:
                 raise CcrigError(f"--{name.replace('_', '-')} must be positive, got {value}")
-        if self.model == "ccvae" and self.context_dim <= 0:
+        if self.model == "ccvae" and resolved(self.context_dim, "--context-dim") <= 0:
             raise CcrigError(f"--context-dim must be positive for a CC-VAE, got {self.context_dim}")
         check_range("--image-size", self.image_size, 32, MAX_IMAGE_SIZE)
         if len(self.color_jitter) != 4:
             raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {self.color_jitter}")
         check_range("--steps", self.steps, 1, 100_000_000)
-        check_range("--lr", self.lr, 1e-12, 1.0)
-        check_range("--weight-decay", self.weight_decay, 0.0, 1.0)
-        check_range("--z-dim", self.z_dim, 1, 4096)
+        check_range("--lr", resolved(self.lr, "--lr"), 1e-12, 1.0)
+        check_range("--weight-decay", resolved(self.weight_decay, "--weight-decay"), 0.0, 1.0)
+        check_range("--z-dim", resolved(self.z_dim, "--z-dim"), 1, 4096)
         check_range("--seed", self.seed, 0, 2**32 - 1)
         if self.beta_start < 0 or self.beta_end < 0:
             raise CcrigError("--beta-start and --beta-end must be >= 0")
@@ -345,9 +353,22 @@ class Scale:
     task_horizon: int | None = None
 
 
+class _Shared(TypedDict):
+    """The `Scale` keywords that both envs of a profile share."""
+
+    vae_steps: int
+    rl_steps: int
+    eval_episodes: int
+    seeds: tuple[int, ...]
+    curve_points: int
+    curve_episodes: int
+
+
 # The cpu profile's settings for both envs (why: the comment at "cpu" below).
-CPU = dict(vae_steps=7500, rl_steps=10_000, eval_episodes=200, seeds=(0, 1, 2), curve_points=2)
-CPU |= dict(curve_episodes=25)
+CPU = _Shared(
+    vae_steps=7500, rl_steps=10_000, eval_episodes=200, seeds=(0, 1, 2), curve_points=2,
+    curve_episodes=25,
+)  # fmt: skip
 SCALES: dict[str, dict[str, Scale]] = {
     "demo": {
         "nav2d": Scale(
@@ -387,7 +408,7 @@ SCALES: dict[str, dict[str, Scale]] = {
             bc_alpha=10.0,
             critic_layer_norm=True,
             relabel=(0.2, 0.0, 0.8),
-            **(CPU | dict(rl_steps=20_000)),
+            **(CPU | {"rl_steps": 20_000}),
         ),
     },
     "paper": {

@@ -10,7 +10,9 @@ from __future__ import annotations
 
 import copy
 import hashlib
+from collections.abc import Iterator
 from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 import torch
@@ -21,8 +23,9 @@ from ccrig_data.errors import CcrigError
 from ccrig_data.frames import resize_images
 from ccrig_data.io import load_config
 from ccrig_train.checkpoint import checkpoint_dir, latest_step, load_weights
-from ccrig_train.configs import VAETrainConfig
+from ccrig_train.configs import VAETrainConfig, resolved
 from ccrig_train.device import resolve_device
+from ccrig_train.models import CCVAE, VAE
 from ccrig_train.vae_train import make_model, to_tensor, to_uint8
 
 BATCH = 1024
@@ -31,7 +34,25 @@ Array = np.ndarray | torch.Tensor
 ENCODING_VERSION = b"bn-folded"
 
 
-def fold_batch_norm(model: nn.Module) -> nn.Module:
+class LatentEncoder(Protocol):
+    """What the stages need of an encoder (`Encoder`, or a stand-in with the same surface): the
+    latents of images (with their s0 for a CC-VAE), the context alone, and back to images."""
+
+    kind: str  # "ccvae" or "vae" (configs.ENCODER_KIND)
+    z_dim: int
+    context_dim: int  # the trailing z_c entries of a latent; 0 for a plain VAE
+    latent_dim: int
+    image_size: int  # the size it encodes at (other sizes are resized)
+    fingerprint: str  # of its weights: keys latent caches and finetune's records
+
+    def context(self, context_images: Array) -> torch.Tensor: ...
+    def encode(
+        self, images: Array, context_images: Array | None = None, z_c: torch.Tensor | None = None
+    ) -> torch.Tensor: ...
+    def decode(self, zbar: Array) -> np.ndarray: ...
+
+
+def fold_batch_norm[M: nn.Module](model: M) -> M:
     """An eval-mode copy of `model` with every BatchNorm that follows a conv, transposed conv or
     linear layer in an `nn.Sequential` folded into that layer (torch's own fusion utilities).
     At batch 1 the per-layer dispatch, not the arithmetic, is the cost: half the layers go."""
@@ -58,13 +79,13 @@ class Encoder:
     """Batched, no-grad, eval-mode encoding with a trained CC-VAE or VAE."""
 
     def __init__(
-        self, model: torch.nn.Module, config: VAETrainConfig, device: torch.device, fingerprint: str
+        self, model: CCVAE | VAE, config: VAETrainConfig, device: torch.device, fingerprint: str
     ) -> None:
         self.model = fold_batch_norm(model)
         self.config = config
         self.kind: str = config.model
-        self.z_dim: int = config.z_dim
-        self.context_dim: int = config.context_dim
+        self.z_dim: int = resolved(config.z_dim, "z_dim")
+        self.context_dim: int = resolved(config.context_dim, "context_dim")
         self.latent_dim: int = self.z_dim + self.context_dim
         self.image_size: int = config.image_size
         self.device, self.fingerprint = device, fingerprint
@@ -79,17 +100,20 @@ class Encoder:
             )
         return resize_images(images, self.image_size)
 
+    def _batches(self, images: np.ndarray) -> Iterator[tuple[slice, torch.Tensor]]:
+        """Each BATCH of `images` as a float tensor on the device, with its rows."""
+        for i in range(0, len(images), BATCH):
+            # np.array copies: memmaps are read-only
+            yield slice(i, i + BATCH), to_tensor(np.array(images[i : i + BATCH]), self.device)
+
     @torch.inference_mode()
     def context(self, context_images: Array) -> torch.Tensor:
         """uint8 (N, H, W, 3) episode first frames -> z_c = e0(s0), float32 (N, context_dim):
         what a rollout computes once per episode and passes to every `encode` after it."""
-        if self.kind != "ccvae":
+        if not isinstance(self.model, CCVAE):
             raise CcrigError(f"a {self.kind} encoder has no context; only a CC-VAE does")
         s0 = self._prepare(context_images)
-        out = [
-            self.model.encode_context(to_tensor(np.array(s0[i : i + BATCH]), self.device))
-            for i in range(0, len(s0), BATCH)
-        ]
+        out = [self.model.encode_context(s) for _, s in self._batches(s0)]
         return torch.cat(out) if out else torch.zeros(0, self.context_dim, device=self.device)
 
     @torch.inference_mode()
@@ -102,25 +126,24 @@ class Encoder:
         """uint8 (N, H, W, 3) -> float32 (N, latent_dim) on self.device; a CC-VAE needs each row's
         s0 as `context_images` or its `context(s0)` as `z_c` (one row is broadcast to all)."""
         images = self._prepare(images)
-        if self.kind == "ccvae":
-            if z_c is None and context_images is None:
-                raise CcrigError(
-                    "a CC-VAE encoder needs context_images (the episode's first frame)"
-                )
-            z_c = self.context(context_images) if z_c is None else z_c.to(self.device)
+        if isinstance(self.model, CCVAE):
+            if z_c is None:
+                if context_images is None:
+                    raise CcrigError(
+                        "a CC-VAE encoder needs context_images (the episode's first frame)"
+                    )
+                z_c = self.context(context_images)
+            z_c = z_c.to(self.device)
             if len(z_c) == 1 and len(images) > 1:
                 z_c = z_c.expand(len(images), -1)
             if len(z_c) != len(images):
                 raise CcrigError(f"{len(images)} images but {len(z_c)} context images")
-        out = []
-        for i in range(0, len(images), BATCH):
-            # np.array copies: memmaps are read-only
-            s_t = to_tensor(np.array(images[i : i + BATCH]), self.device)
-            if self.kind == "ccvae":
-                mu, _ = self.model.encode(s_t, z_c[i : i + BATCH])
-                out.append(torch.cat([mu, z_c[i : i + BATCH]], dim=1))
-            else:
-                out.append(self.model.encode(s_t)[0])
+            out = [
+                torch.cat([self.model.encode(s_t, z_c[rows])[0], z_c[rows]], dim=1)
+                for rows, s_t in self._batches(images)
+            ]
+        else:
+            out = [self.model.encode(s_t)[0] for _, s_t in self._batches(images)]
         return torch.cat(out) if out else torch.zeros(0, self.latent_dim, device=self.device)
 
     @torch.no_grad()
@@ -128,7 +151,7 @@ class Encoder:
         """(N, latent_dim) -> uint8 (N, S, S, 3) images (goal pictures, sample figures)."""
         zbar = torch.as_tensor(zbar, dtype=torch.float32, device=self.device)
         zbar = zbar.reshape(-1, self.latent_dim)
-        if self.kind == "ccvae":
+        if isinstance(self.model, CCVAE):
             return to_uint8(self.model.decode(zbar[:, : self.z_dim], zbar[:, self.z_dim :]))
         return to_uint8(self.model.decode(zbar))
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import dataclasses
 import warnings
 from pathlib import Path
-from typing import Any
+from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -46,15 +46,24 @@ from ccrig_data.io import (
     write_atomic,
 )
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
-from ccrig_train.configs import VAETrainConfig
+from ccrig_train.configs import VAETrainConfig, resolved
 from ccrig_train.device import seed_everything
 from ccrig_train.distributed import ProcessGroup, process_group
 from ccrig_train.loop import Cadence, TrainingLoop
-from ccrig_train.models import build_model
+from ccrig_train.models import CCVAE, VAE, build_model
+
 
 # Keyed by the dataset's robot_type: the authors' latent sizes (but nav2d's z_c), lr and weight
 # decay as measured (module docstring); any other dataset gets the pusher's, the richer scene.
-ENV_DEFAULTS = {
+class EnvDefaults(TypedDict):
+    z_dim: int
+    context_dim: int
+    vae_z_dim: int
+    lr: float
+    wd: float
+
+
+ENV_DEFAULTS: dict[str, EnvDefaults] = {
     "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 0.0},
     "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
 }
@@ -63,7 +72,7 @@ FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
 
 def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfig:
     """Fill the None fields from the dataset's robot type (its env) and the run length."""
-    env = ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
+    env = FALLBACK_DEFAULTS if robot is None else ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
     vae = config.model == "vae"
     z_dim = config.z_dim if config.z_dim is not None else env["vae_z_dim" if vae else "z_dim"]
     context_dim = 0 if vae else config.context_dim
@@ -78,12 +87,12 @@ def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfi
     )
 
 
-def make_model(config: VAETrainConfig) -> nn.Module:
+def make_model(config: VAETrainConfig) -> CCVAE | VAE:
     return build_model(
         config.model,
         config.image_size,
-        config.z_dim,
-        config.context_dim,
+        resolved(config.z_dim, "z_dim"),
+        resolved(config.context_dim, "context_dim"),
         channels=config.channels,
         hidden=config.hidden,
         context_dropout=config.context_dropout,
@@ -92,7 +101,7 @@ def make_model(config: VAETrainConfig) -> nn.Module:
 
 def beta_at(config: VAETrainConfig, step: int) -> float:
     """Linear beta schedule from beta_start to beta_end over beta_steps updates."""
-    frac = min(1.0, step / max(1, config.beta_steps))
+    frac = min(1.0, step / max(1, resolved(config.beta_steps, "beta_steps")))
     return config.beta_start + (config.beta_end - config.beta_start) * frac
 
 
@@ -222,8 +231,8 @@ def _split_rows(frames, config: VAETrainConfig, ds) -> tuple[np.ndarray, np.ndar
 class Evaluator:
     """Validation loss and figures on fixed pairs, with its own RNG (never the training one)."""
 
-    model: nn.Module
-    frames: Any
+    model: CCVAE | VAE
+    frames: Frames
     rows: np.ndarray
     config: VAETrainConfig
     device: torch.device
@@ -256,7 +265,7 @@ class Evaluator:
         def noise(n: int) -> torch.Tensor:
             return torch.randn(n, model.z_dim, device=self.device, generator=gen)
 
-        if model.kind == "ccvae":
+        if isinstance(model, CCVAE):
             z_c = model.encode_context(s0)
             mu, _ = model.encode(s_t, z_c)
             recons = [s_t, model.decode(mu, z_c), s0, model.context_decoder(z_c)]
@@ -378,7 +387,8 @@ def train_vae(
 
     seed_everything(config.seed)
     model = make_model(config).to(device)
-    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
+    lr, weight_decay = resolved(config.lr, "lr"), resolved(config.weight_decay, "weight_decay")
+    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
     rng = np.random.default_rng(config.seed)
     train_rows, val_rows = _split_rows(frames, config, ds)
     if group.main:

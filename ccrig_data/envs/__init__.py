@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import inspect
 import os
+from typing import Any, cast
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
@@ -33,11 +34,13 @@ for _name, _env_id in ENV_IDS.items():
 CONSTRUCTOR_KEYWORDS = ("image_size", "horizon")
 
 
-def _accepted(env_id: str, given: dict) -> dict:
+def _accepted(env_id: str, given: dict[str, Any]) -> dict[str, Any]:
     """The given (not None) arguments that the env's constructor takes: ours take image_size and
     horizon; a user's env gets them only if its signature names them."""
     entry = gym.spec(env_id).entry_point
     creator = gym.envs.registration.load_env_creator(entry) if isinstance(entry, str) else entry
+    if not callable(creator):  # a spec with no entry point: inspect would say the same
+        raise TypeError(f"{creator!r} is not a callable object")
     params = inspect.signature(creator).parameters
     anything = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params.values())
     return {k: v for k, v in given.items() if v is not None and (anything or k in params)}
@@ -52,7 +55,7 @@ GOAL_API = (
 )
 
 
-def env_fps(env: gym.Env) -> int | None:
+def env_fps(env: GoalEnv | gym.Env) -> int | None:
     """The env's control rate in Hz, the dataset's fps: its `fps` attribute, else gymnasium's
     `metadata["render_fps"]`; None when it has neither."""
     fps = getattr(env, "fps", None)
@@ -61,9 +64,9 @@ def env_fps(env: gym.Env) -> int | None:
     return fps
 
 
-def _check_fps(name: str, fps) -> None:
-    whole = isinstance(fps, int | float) and not isinstance(fps, bool) and float(fps).is_integer()
-    if not whole or not 1 <= fps <= 100_000:
+def _check_fps(name: str, fps: object) -> None:
+    number = fps if isinstance(fps, int | float) and not isinstance(fps, bool) else None
+    if number is None or not float(number).is_integer() or not 1 <= number <= 100_000:
         raise CcrigError(
             f"env {name!r} has fps {fps!r}: an env needs `fps` (or metadata['render_fps']), a "
             "whole number of steps per second (LeRobot datasets store an integer fps); see "
@@ -71,7 +74,7 @@ def _check_fps(name: str, fps) -> None:
         )
 
 
-def goal_dim(env: gym.Env) -> int | None:
+def goal_dim(env: GoalEnv) -> int | None:
     """The size of the env's goal space (`desired_goal`), None when its observation space does
     not say."""
     spaces = getattr(env.observation_space, "spaces", None) or {}
@@ -79,15 +82,15 @@ def goal_dim(env: gym.Env) -> int | None:
     return int(np.prod(space.shape)) if space is not None and space.shape is not None else None
 
 
-def state_dim(env: gym.Env) -> int | None:
+def state_dim(env: GoalEnv) -> int | None:
     spaces = getattr(env.observation_space, "spaces", None) or {}
     space = spaces.get("state")
     return int(np.prod(space.shape)) if space is not None and space.shape is not None else None
 
 
 def make_env(
-    name: str, image_size: int | None = None, horizon: int | None = None, **kwargs
-) -> gym.Env:
+    name: str, image_size: int | None = None, horizon: int | None = None, **kwargs: Any
+) -> GoalEnv:
     """The one env factory: a short name ("pusher", "nav2d") or any gymnasium id, checked
     against the goal API of `protocol.py`; `image_size` / `horizon` are passed only when given
     (and only to a constructor that takes them: `CONSTRUCTOR_KEYWORDS`). An env whose `horizon`
@@ -103,7 +106,7 @@ def make_env(
             module, env_id = env_id.split(":", 1)
             importlib.import_module(module)
         kwargs.update(_accepted(env_id, {"image_size": image_size, "horizon": horizon}))
-        env = gym.make(env_id, **kwargs).unwrapped
+        made = gym.make(env_id, **kwargs).unwrapped
     except (gym.error.Error, ModuleNotFoundError) as exc:
         known = ", ".join([*ENV_IDS, *ENV_IDS.values()])
         raise CcrigError(
@@ -111,15 +114,17 @@ def make_env(
         ) from None
     except TypeError as exc:
         raise CcrigError(f"env {name!r} does not take {sorted(kwargs)} ({exc})") from None
-    missing = [attr for attr in GOAL_API if not hasattr(env, attr)]
-    if env_fps(env) is None:
+    missing = [attr for attr in GOAL_API if not hasattr(made, attr)]
+    if env_fps(made) is None:
         missing.append("fps (or metadata['render_fps'])")
     if missing:
-        env.close()
+        made.close()
         raise CcrigError(
             f"env {name!r} lacks part of the goal API: {', '.join(missing)}; "
             "see ccrig_data/envs/protocol.py"
         )
+    # checked: it has the goal API (gymnasium types an env only as `Env`)
+    env = cast(GoalEnv, made)
     try:
         _check_fps(name, env_fps(env))
         if horizon is not None and env.horizon != horizon:

@@ -138,7 +138,8 @@ class MultiColorNav2DEnv(ImageGoalEnv):
         for wall in walls:
             segment = WALL_SEGMENTS[wall]
             ends = [self._to_pixels(np.array(xy)) for xy in (segment[:2], segment[2:])]
-            cv2.line(image, *[(round(x), round(y)) for x, y in ends], (0, 0, 0), thickness)
+            start, end = [(round(x), round(y)) for x, y in ends]
+            cv2.line(image, start, end, (0, 0, 0), thickness)
         return image
 
     def _draw(self, pos: np.ndarray) -> np.ndarray:

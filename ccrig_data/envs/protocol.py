@@ -68,14 +68,23 @@ Evaluation and finetuning use only this protocol, so a real-robot env that imple
 
 from __future__ import annotations
 
-from typing import Any, Protocol, runtime_checkable
+from typing import Any, Protocol, SupportsFloat, runtime_checkable
 
 import gymnasium as gym
 import numpy as np
+from numpy.typing import NDArray
+
+Frame = NDArray[np.uint8]  # one H x W x 3 image
+Observation = dict[str, np.ndarray]  # `image`, `state`, `achieved_goal`, `desired_goal`
 
 
 @runtime_checkable
 class GoalEnv(Protocol):
+    """The env every stage takes (the text above); `make_env` checks an env has each attribute
+    and method of the goal API before it hands one out. Its annotated attributes are the goal
+    API's (`envs.GOAL_API`); gymnasium's own members are properties and methods, read-only here
+    because ccrig only reads them."""
+
     horizon: int
     fps: int
     robot_type: str
@@ -83,9 +92,23 @@ class GoalEnv(Protocol):
     metric_names: tuple[str, ...]
     context_names: tuple[str, ...]
 
+    @property
+    def action_space(self) -> gym.spaces.Box: ...
+    @property
+    def observation_space(self) -> gym.spaces.Dict: ...
+    @property
+    def unwrapped(self) -> gym.Env: ...
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Observation, dict[str, Any]]: ...
+    def step(
+        self, action: np.ndarray
+    ) -> tuple[Observation, SupportsFloat, bool, bool, dict[str, Any]]: ...
+    def close(self) -> None: ...
     def sample_goal(self) -> np.ndarray: ...
     def set_goal(self, goal: np.ndarray) -> None: ...
-    def render_goal(self, goal: np.ndarray) -> np.ndarray: ...
+    def render_goal(self, goal: np.ndarray) -> Frame: ...
 
 
 class ImageGoalEnv(gym.Env):
@@ -95,23 +118,25 @@ class ImageGoalEnv(gym.Env):
 
     metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
     fps = 10
+    _image: Frame  # the latest observation's, which `render` returns
+    _goal: np.ndarray
+    _color: np.ndarray  # the episode's context
 
     def __init__(
-        self, image_size: int, horizon: int, render_mode: str | None, state_space: gym.Space
+        self, image_size: int, horizon: int, render_mode: str | None, state_space: gym.spaces.Box
     ) -> None:
         self.image_size, self.horizon, self.render_mode = image_size, horizon, render_mode
         self.action_space = gym.spaces.Box(-1.0, 1.0, (2,), np.float32)
         image_space = gym.spaces.Box(0, 255, (image_size, image_size, 3), np.uint8)
         goal_keys = ("state", "achieved_goal", "desired_goal")
-        spaces = {"image": image_space, **dict.fromkeys(goal_keys, state_space)}
+        spaces: dict[str, gym.Space] = {"image": image_space}
+        spaces |= dict.fromkeys(goal_keys, state_space)
         self.observation_space = gym.spaces.Dict(spaces)
         self._goal = np.zeros(state_space.shape, np.float32)
         self._color = np.zeros(3, np.float32)
         self._steps = 0
 
-    def step(
-        self, action: np.ndarray
-    ) -> tuple[dict[str, np.ndarray], float, bool, bool, dict[str, Any]]:
+    def step(self, action: np.ndarray) -> tuple[Observation, float, bool, bool, dict[str, Any]]:
         self._act(np.clip(np.asarray(action, np.float64), -1.0, 1.0))
         self._steps += 1
         obs = self._observe()
@@ -119,13 +144,13 @@ class ImageGoalEnv(gym.Env):
         truncated = self._steps >= self.horizon
         return obs, reward, False, truncated, self._info(obs["state"])
 
-    def render(self) -> np.ndarray:
+    def render(self) -> Frame:
         return self._image.copy()
 
     def set_goal(self, goal: np.ndarray) -> None:
         self._goal = np.asarray(goal, np.float32).reshape(self._goal.shape).copy()
 
-    def _observe(self) -> dict[str, np.ndarray]:
+    def _observe(self) -> Observation:
         state = self._state()
         self._image = self._render()
         return {
@@ -134,3 +159,16 @@ class ImageGoalEnv(gym.Env):
             "achieved_goal": state.copy(),
             "desired_goal": self._goal.copy(),
         }
+
+    # the subclass's part: move, read the true state, draw the scene, the metrics at `state`
+    def _act(self, action: np.ndarray) -> None:
+        raise NotImplementedError
+
+    def _state(self) -> np.ndarray:
+        raise NotImplementedError
+
+    def _render(self) -> Frame:
+        raise NotImplementedError
+
+    def _info(self, state: np.ndarray) -> dict[str, Any]:
+        raise NotImplementedError
