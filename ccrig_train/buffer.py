@@ -69,13 +69,14 @@ class ReplayBuffer:
         self.device = torch.device(device)
         self.rng = np.random.default_rng(seed)
         self._size = 0
-        self._obs = np.zeros((0, obs_dim), np.float32)
-        self._action = np.zeros((0, action_dim), np.float32)
-        self._episode = np.zeros(0, np.int64)  # row -> episode slot
-        self._end = np.zeros(0, np.int64)  # row -> row of its episode's last frame
-        self._goal = np.zeros((0, obs_dim), np.float32)  # episode slot -> rollout goal
-        self._has_goal = np.zeros(0, bool)
-        self._online = np.zeros(0, bool)
+        # np.ndarray: the arrays grow (np.concatenate, np.append), numpy types those any-shaped
+        self._obs: np.ndarray = np.zeros((0, obs_dim), np.float32)
+        self._action: np.ndarray = np.zeros((0, action_dim), np.float32)
+        self._episode: np.ndarray = np.zeros(0, np.int64)  # row -> episode slot
+        self._end: np.ndarray = np.zeros(0, np.int64)  # row -> row of its episode's last frame
+        self._goal: np.ndarray = np.zeros((0, obs_dim), np.float32)  # episode slot -> rollout goal
+        self._has_goal: np.ndarray = np.zeros(0, bool)
+        self._online: np.ndarray = np.zeros(0, bool)
         self._rows: tuple[np.ndarray, np.ndarray] | None = None  # (offline, online) transitions
 
     def add_episode(

@@ -39,6 +39,7 @@ __all__ = [
 ]
 
 Method = Literal["ccrig", "rig", "oracle"]
+VAEKind = Literal["ccvae", "vae"]
 METHODS: tuple[str, ...] = get_args(Method)  # the one tuple of method names (tests/test_layout.py)
 ENCODER_KIND = {"ccrig": "ccvae", "rig": "vae"}  # the VAE kind each image method needs
 CONV_CHANNELS = (16, 32, 64)  # the authors' encoder (docs/original-settings.md)
@@ -62,7 +63,7 @@ class VAETrainConfig:
 
     dataset: str = option("datasets/pusher", "dataset directory or repo id", required=True)
     out: str = option("runs/vae", "run directory to write", required=True)
-    model: Literal["ccvae", "vae"] = option("ccvae", "ccvae (CC-RIG) or vae (the RIG baseline)")
+    model: VAEKind = option("ccvae", "ccvae (CC-RIG) or vae (the RIG baseline)")
     steps: int = option(10_000, "gradient steps")
     batch_size: int = option(128, "(s_t, s0) pairs per step")
     seed: int = option(0, "seed of initialisation, batches and noise")

@@ -37,7 +37,7 @@ def dataset_diagnostics(
     latents = dataset_latents(ds, policy.method, policy.observer.encoder, vae_dir)
     split_path = Path(run_dir) / "split.json"
     split = read_json(split_path) if split_path.is_file() else None
-    keep = slice(None)
+    keep: slice | np.ndarray = slice(None)  # every row, or the held-out episodes' (a mask)
     if split is not None and Path(split["dataset"]).resolve() == ds.root.resolve():
         heldout = np.asarray(split["heldout_episodes"], np.int64)
         if len(heldout) == 0:

@@ -75,5 +75,5 @@ def process_group(device: str) -> tuple[ProcessGroup, torch.device]:
         ) from None
     accelerator = Accelerator(cpu=device == "cpu")
     group = ProcessGroup(accelerator.process_index, accelerator.num_processes, accelerator)
-    device = accelerator.device  # "cpu:0" under a launcher; safetensors wants plain "cpu"
-    return group, torch.device("cpu") if device.type == "cpu" else device
+    own: torch.device = accelerator.device  # "cpu:0" under a launcher; safetensors wants "cpu"
+    return group, torch.device("cpu") if own.type == "cpu" else own

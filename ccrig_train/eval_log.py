@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from ccrig_data.errors import CcrigError
 from ccrig_train.configs import BASELINES
 from ccrig_train.policy import GoalReachingPolicy
 from ccrig_train.rollouts import evaluate_env
@@ -66,7 +67,7 @@ class PeriodicEval:
     def __init__(
         self,
         policy: GoalReachingPolicy,
-        env: str,
+        env: str | None,  # None: never called (offline-rl without --eval-env)
         episodes: int,
         seed: int,
         csv: Path,
@@ -79,6 +80,8 @@ class PeriodicEval:
         self.baselines: dict[str, Any] | None = None
 
     def __call__(self, step: int, extra: dict[str, Any] | None = None) -> dict[str, float]:
+        if self.env is None:
+            raise CcrigError("periodic evaluation needs an env (--eval-env)")
         first = self.baselines is None
         result = evaluate_env(
             self.policy, self.env, self.episodes, self.seed, self.horizon, baseline=first

@@ -44,17 +44,20 @@ def evaluate(config: EvalConfig) -> Path:
         result = dataset_diagnostics(run_dir, policy, config.dataset, config.seed)
         path = run_dir / "eval_dataset.json"
     else:
+        env = config.env
+        assert env is not None  # validate: exactly one of --env and --dataset
         goal = None
         if config.goal_image is not None:
-            if policy.method == "oracle":
+            encoder = policy.observer.encoder
+            if encoder is None:  # the oracle (every other method has one)
                 raise CcrigError("an oracle policy takes goal states, not --goal-image")
-            goal = _load_goal_image(config.goal_image, policy.observer.encoder.image_size)
+            goal = _load_goal_image(config.goal_image, encoder.image_size)
         suffix = "_goal_image" if goal is not None else ""
-        name = file_name_part(config.env)
+        name = file_name_part(env)
         video_dir = run_dir / f"videos_{name}{suffix}" if config.video else None
         result = evaluate_env(
             policy,
-            config.env,
+            env,
             config.episodes,
             config.seed,
             config.horizon,

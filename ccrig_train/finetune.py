@@ -39,9 +39,10 @@ from ccrig_data.dataset import (
     dataset_features,
     resolve_root,
 )
-from ccrig_data.envs import env_fps, goal_dim, make_env, state_dim
+from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import load_config, prepare_run_dir, save_config, writer_lock
+from ccrig_train.buffer import ReplayBuffer
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
 from ccrig_train.device import resolve_device, seed_everything
 from ccrig_train.encoder import load_encoder
@@ -63,7 +64,7 @@ RESUMABLE = frozenset(  # allow_other_horizon: a run saved before it existed res
 _INDEX_FEATURES = {"timestamp", "frame_index", "episode_index", "index", "task_index"}
 
 
-def _check_features(env: Any, info: dict) -> None:
+def _check_features(env: GoalEnv, info: dict) -> None:
     """The env must produce exactly the dataset's features, or lerobot would refuse the frames:
     one line naming each key that differs (its shape in the env and in the dataset), and the
     ones only one side has."""
@@ -88,7 +89,7 @@ def _check_features(env: Any, info: dict) -> None:
         )
 
 
-def _horizon(config: FinetuneConfig, ds: Any, resume: bool) -> int | None:
+def _horizon(config: FinetuneConfig, ds: Dataset, resume: bool) -> int | None:
     """The episode length: --horizon, else the dataset's (collect recorded it), else the env's
     (None); a resumed run keeps its own. Another than the data's is refused unless
     --allow-other-horizon: the rollouts join the dataset, which would then mix episode lengths."""
@@ -104,10 +105,12 @@ def _horizon(config: FinetuneConfig, ds: Any, resume: bool) -> int | None:
     return config.horizon
 
 
-def _check_env(env: Any, name: str, ds: Any, method: str) -> None:
+def _check_env(env: GoalEnv, name: str, ds: Dataset, method: str) -> None:
     """The env's frames, rate and (oracle) goals against the dataset's, before anything is written."""
     _check_features(env, ds.info)
-    if int(env_fps(env)) != ds.fps:
+    fps = env_fps(env)
+    assert fps is not None  # make_env refuses an env without one
+    if int(fps) != ds.fps:
         raise CcrigError(
             f"env {name!r} runs at {env_fps(env)} fps but {ds.root} was recorded at {ds.fps} fps;"
             " finetune in the env the data came from"
@@ -117,8 +120,8 @@ def _check_env(env: Any, name: str, ds: Any, method: str) -> None:
 
 
 def explore_episode(
-    policy: Any,
-    env: Any,
+    policy: GoalReachingPolicy,
+    env: GoalEnv,
     method: str,
     context_dim: int,
     sigma: float,
@@ -145,7 +148,7 @@ def explore_episode(
         action = policy.act_latent(latent, goal)
         action = action + sigma * (high - low) / 2 * rng.standard_normal(action.shape)
         if rng.random() < epsilon:
-            action = rng.uniform(low, high)
+            action = rng.uniform(low.astype(np.float64), high.astype(np.float64))  # as it draws
         actions.append(np.clip(action, low, high).astype(np.float32))
         obs, _, _, _, info = env.step(actions[-1])
         latent = policy.observer.observe(obs["image"], obs["state"])
@@ -173,10 +176,10 @@ class OnlineLoop:
         self,
         config: FinetuneConfig,
         out: Path,
-        policy: Any,
-        env: Any,
-        buffer: Any,
-        periodic: Any,
+        policy: GoalReachingPolicy,
+        env: GoalEnv,
+        buffer: ReplayBuffer,
+        periodic: PeriodicEval,
         context_dim: int,
         done: int,
         env_steps: int,
@@ -235,8 +238,8 @@ class OnlineLoop:
 
 
 def _start_agent(
-    config: FinetuneConfig, out: Path, resume: bool, device: torch.device, buffer: Any
-) -> tuple[Any, int]:
+    config: FinetuneConfig, out: Path, resume: bool, device: torch.device, buffer: ReplayBuffer
+) -> tuple[TD3, int]:
     """The agent and env steps to go on from: this run's checkpoint on --resume, else the
     offline run's (or, --from-scratch, its networks and settings initialised afresh)."""
     if resume and (out / "agent.json").is_file():

@@ -18,7 +18,7 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING
 
 import numpy as np
 from tqdm import tqdm
@@ -30,6 +30,11 @@ from ccrig_data.frames import load_frames, read_rows
 from ccrig_data.io import cache_dir as default_cache_dir
 from ccrig_data.io import read_json
 from ccrig_train.configs import check_method
+
+if TYPE_CHECKING:  # the encoder module loads the models; these only name its types
+    import torch
+
+    from ccrig_train.encoder import LatentEncoder
 
 ENCODE_BATCH = 4096  # frames per encode call: bounds memory, large enough to amortise overhead
 
@@ -77,9 +82,14 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """The action box: the env's, as collect recorded it; else from the dataset's stats
     (min/max); [-1, 1] when stats are missing."""
     collected = read_collect_config(root)
-    low, high = (collected.action_low, collected.action_high) if collected else (None, None)
-    if low is not None and high is not None and len(low) == len(high) == action_dim:
-        low, high = np.asarray(low, np.float32), np.asarray(high, np.float32)
+    box = (collected.action_low, collected.action_high) if collected else (None, None)
+    recorded_low, recorded_high = box
+    if (
+        recorded_low is not None
+        and recorded_high is not None
+        and len(recorded_low) == len(recorded_high) == action_dim
+    ):
+        low, high = np.asarray(recorded_low, np.float32), np.asarray(recorded_high, np.float32)
         if np.isfinite(low).all() and np.isfinite(high).all():
             return low, high
     stats_path = Path(root) / "meta" / "stats.json"
@@ -96,7 +106,7 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 def encode_frames(
-    encoder: Any,
+    encoder: LatentEncoder,
     dataset: Dataset | str | Path,
     vae_dir: Path | None = None,
     cache_dir: Path | None = None,
@@ -105,8 +115,10 @@ def encode_frames(
     """zbar of every frame of the dataset (dataset order), from the cache when it is there."""
     ds = Dataset.open(dataset)
     if cache_dir is None:  # $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents
-        in_run = vae_dir is not None and not os.environ.get("CCRIG_CACHE")
-        cache_dir = Path(vae_dir) / "latents" if in_run else default_cache_dir("latents")
+        if vae_dir is not None and not os.environ.get("CCRIG_CACHE"):
+            cache_dir = Path(vae_dir) / "latents"
+        else:
+            cache_dir = default_cache_dir("latents")
     path = Path(cache_dir) / f"{encoder.fingerprint}-{ds.fingerprint}.npy"
     if path.is_file():
         return np.load(path)
@@ -129,7 +141,7 @@ def encode_frames(
 
 def _rollout_goals(
     records: dict[int, dict], method: str, dim: int, fingerprint: str | None
-) -> dict:
+) -> dict[int, np.ndarray]:
     """Goals of on-policy episodes (meta/ccrig_episodes.jsonl) in this method's space: a latent
     goal only means something to the encoder whose fingerprint its record names."""
     goals = {}
@@ -144,7 +156,7 @@ def _rollout_goals(
 def dataset_latents(
     dataset: Dataset | str | Path,
     method: str,
-    encoder: Any | None = None,
+    encoder: LatentEncoder | None = None,
     vae_dir: Path | None = None,
     cache_dir: Path | None = None,
     progress: bool = False,
@@ -166,7 +178,7 @@ def dataset_latents(
     if CONTEXT_FRAME_KEY in features:
         columns.append(CONTEXT_FRAME_KEY)
     cols = ds.checked_columns(columns)
-    if method == "oracle":
+    if encoder is None:  # the oracle: check_method refused every other method without one
         obs = cols[STATE_KEY].astype(np.float32).reshape(len(cols[ACTION_KEY]), -1)
         context_dim, fingerprint = 0, None
     else:
@@ -210,28 +222,32 @@ class Observer:
     """Env observations, goal states and goal images -> the method's space, one episode at a time
     (`ccrig`: after `reset(s0)` with the episode's context image)."""
 
-    def __init__(self, method: str, encoder: Any | None = None) -> None:
+    def __init__(self, method: str, encoder: LatentEncoder | None = None) -> None:
         check_method(method, encoder)
         self.method = method
         self.encoder = encoder
-        self._z_c: Any | None = None  # the episode's z_c = e0(s0), encoded once at reset
+        self._z_c: torch.Tensor | None = None  # the episode's z_c = e0(s0), encoded once at reset
 
     def reset(self, context_image: np.ndarray) -> None:
         """Start an episode: encode its s0 (the image at reset) once for every step that follows."""
         if self.encoder is not None and self.encoder.context_dim:
             self._z_c = self.encoder.context(np.asarray(context_image, np.uint8)[None])
 
-    def _point(self, image: Any, state: np.ndarray | None, no_state: str) -> np.ndarray:
-        if self.method == "oracle":
+    def _point(
+        self, image: np.ndarray | None, state: np.ndarray | None, no_state: str
+    ) -> np.ndarray:
+        if self.encoder is None:  # the oracle (check_method)
             if state is None:
                 raise CcrigError(no_state)
             return np.asarray(state, np.float32).reshape(-1)
         if self.encoder.context_dim and self._z_c is None:
             raise CcrigError("Observer.reset(s0) must be called before encoding with a CC-VAE")
+        if image is None:
+            raise CcrigError(f"a {self.method} policy acts on images; pass the image")
         image = np.asarray(np.asarray(image)[None], np.uint8)
         return self.encoder.encode(image, z_c=self._z_c).cpu().numpy()[0]
 
-    def observe(self, image: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+    def observe(self, image: np.ndarray | None, state: np.ndarray | None = None) -> np.ndarray:
         """One observation (H, W, 3) image / true state -> (D,) float32."""
         return self._point(image, state, "an oracle policy acts on the true state; pass the state")
 

@@ -78,9 +78,9 @@ class TrainingLoop:
         if writes:
             purge = self.x() + 1 if start else None
             self.tb = SummaryWriter(str(Path(out) / "tb"), purge_step=purge)
-        if writes and not start:
-            text = json.dumps(dataclasses.asdict(config), indent=2, default=str)
-            self.tb.add_text("config", f"```\n{text}\n```", 0)
+            if not start:
+                text = json.dumps(dataclasses.asdict(config), indent=2, default=str)
+                self.tb.add_text("config", f"```\n{text}\n```", 0)
 
     def log(self, prefix: str, scalars: Mapping[str, float]) -> None:
         if self.tb is None:
@@ -91,7 +91,7 @@ class TrainingLoop:
     def fit(
         self,
         step: Callable[[int], Scalars],
-        save: Callable[[int], None],
+        save: Callable[[int], object],  # what it returns (a checkpoint's path) goes unused
         evaluate: Callable[[int], Mapping[str, float]] | None = None,
         postfix: tuple[str, ...] = (),
     ) -> None:

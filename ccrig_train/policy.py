@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import dataclasses
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -17,6 +18,9 @@ from ccrig_train.device import resolve_device
 from ccrig_train.encoder import load_encoder
 from ccrig_train.latents import Observer
 from ccrig_train.td3 import TD3
+
+if TYPE_CHECKING:  # importing ccrig_data.envs registers the envs: not needed for a robot loop
+    from ccrig_data.envs.protocol import Observation
 
 POLICY_FILE = "policy.json"
 
@@ -90,9 +94,7 @@ class GoalReachingPolicy:
         obs = self.observer.observe(image, state)
         return self.act_latent(obs, self.observer.goal(goal_image, goal_state))
 
-    def act_env(
-        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
-    ) -> np.ndarray:
+    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray:
         """Action for an env observation (`image`, `state`) and a goal `observer` encoded: the
         step of an evaluation rollout (`rollouts.rollout`)."""
         return self.act_latent(observer.observe(obs["image"], obs["state"]), goal)

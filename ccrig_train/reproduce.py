@@ -42,11 +42,13 @@ from ccrig_train.configs import (
     CollectConfig,
     EvalConfig,
     FinetuneConfig,
+    Method,
     OfflineRLConfig,
     RelabelConfig,
     ReproduceConfig,
     Scale,
     TD3Config,
+    VAEKind,
     VAETrainConfig,
 )
 from ccrig_train.encoder import load_encoder
@@ -98,7 +100,7 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
         return collect(config, resume=True, progress=False)  # starts it, or its parts, afresh
 
 
-def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
+def _train_vae(model: VAEKind, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
     run = work / model
     if latest_step(run) != scale.vae_steps:
         config = VAETrainConfig(
@@ -120,7 +122,7 @@ def _train_vae(model: str, data: Path, scale: Scale, work: Path, cfg: ReproduceC
 
 
 def _offline(
-    method: str,
+    method: Method,
     seed: int,
     env: str,
     data: Path,
@@ -273,7 +275,7 @@ def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -
 
 
 def _method_seed(
-    method: str, seed: int, env: str, data: Path, vaes: dict, cfg: ReproduceConfig
+    method: Method, seed: int, env: str, data: Path, vaes: dict, cfg: ReproduceConfig
 ) -> dict[str, Any]:
     """One method and seed, end to end: offline-rl, eval, then finetune, eval (and from scratch).
 

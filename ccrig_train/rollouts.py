@@ -21,7 +21,8 @@ import av
 import numpy as np
 from gymnasium.spaces import Box
 
-from ccrig_data.envs import env_fps, goal_dim, make_env
+from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env, state_dim
+from ccrig_data.envs.protocol import Frame, Observation
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import cache_dir, read_json, write_json
 from ccrig_train.configs import BASELINES
@@ -35,9 +36,7 @@ class Actor(Protocol):
     """What `rollout` runs: an action for each env observation, towards a goal that the
     episode's observer encoded (`GoalReachingPolicy` and the baselines)."""
 
-    def act_env(
-        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
-    ) -> np.ndarray: ...
+    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray: ...
 
 
 class RandomPolicy:
@@ -45,11 +44,11 @@ class RandomPolicy:
 
     def __init__(self, space: Box, rng: np.random.Generator) -> None:
         self.space, self.rng = space, rng
+        # float64, as uniform draws anyway (gymnasium types the bounds as no dtype numpy takes)
+        self.low, self.high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
 
-    def act_env(
-        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
-    ) -> np.ndarray:
-        return self.rng.uniform(self.space.low, self.space.high).astype(np.float32)
+    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray:
+        return self.rng.uniform(self.low, self.high).astype(np.float32)
 
 
 class StillPolicy:
@@ -59,9 +58,7 @@ class StillPolicy:
     def __init__(self, space: Box) -> None:
         self.space = space
 
-    def act_env(
-        self, obs: dict[str, np.ndarray], goal: np.ndarray, observer: Observer
-    ) -> np.ndarray:
+    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray:
         return np.zeros(self.space.shape, np.float32)
 
 
@@ -75,13 +72,13 @@ def baseline_policy(name: str, space: Box, seed: int) -> Actor:
     raise ValueError(f"no baseline {name!r}; the baselines are {BASELINES}")
 
 
-def _video_frame(frame: np.ndarray, goal: np.ndarray) -> np.ndarray:
+def _video_frame(frame: Frame, goal: Frame) -> Frame:
     """Current frame and goal image side by side, upscaled (nearest) for visibility."""
     both = np.concatenate([frame, goal], axis=1)
     return np.repeat(np.repeat(both, VIDEO_SCALE, axis=0), VIDEO_SCALE, axis=1)
 
 
-def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
+def write_video(path: Path, frames: list[Frame], fps: int = 10) -> None:
     """H.264 MP4 (yuv420p, plays everywhere) with PyAV."""
     path.parent.mkdir(parents=True, exist_ok=True)
     h, w = frames[0].shape[:2]
@@ -96,11 +93,11 @@ def write_video(path: Path, frames: list[np.ndarray], fps: int = 10) -> None:
 
 def rollout(
     policy: Actor,
-    env: Any,
+    env: GoalEnv,
     seed: int,
     horizon: int,
     observer: Observer,
-    goal_image: np.ndarray | None = None,
+    goal_image: Frame | None = None,
     record: bool = False,
 ) -> dict[str, Any]:
     """One evaluation episode of a policy or of a baseline (`baseline_policy`).
@@ -135,20 +132,20 @@ def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
     }
 
 
-def _check_env(env: Any, env_name: str, policy: GoalReachingPolicy) -> None:
+def _check_env(env: GoalEnv, env_name: str, policy: GoalReachingPolicy) -> None:
     """The env takes the policy's actions and (oracle) has its states and state goals."""
     if env.action_space.shape[0] != policy.agent.action_dim:
         raise CcrigError(
             f"the policy has {policy.agent.action_dim}-D actions but {env_name} takes "
             f"{env.action_space.shape[0]}-D; evaluate in the env the data came from"
         )
-    state_dim = env.observation_space["state"].shape[0]
+    states = state_dim(env)
     if policy.method == "oracle":
-        check_oracle_goal(f"env {env_name}", goal_dim(env), state_dim)
-    if policy.method == "oracle" and state_dim != policy.agent.obs_dim:
+        check_oracle_goal(f"env {env_name}", goal_dim(env), states)
+    if policy.method == "oracle" and states != policy.agent.obs_dim:
         raise CcrigError(
             f"the oracle policy was trained on {policy.agent.obs_dim}-D states but "
-            f"{env_name} has {state_dim}-D states; evaluate in the env the data came from"
+            f"{env_name} has {states}-D states; evaluate in the env the data came from"
         )
 
 
@@ -160,7 +157,7 @@ def evaluate_env(
     horizon: int | None = None,
     video_dir: Path | None = None,
     videos: int = 3,
-    goal_image: np.ndarray | None = None,
+    goal_image: Frame | None = None,
     baseline: bool = True,
 ) -> dict[str, Any]:
     """Policy and baseline metrics over `episodes` env episodes (seeds seed..seed+N-1).
@@ -172,6 +169,8 @@ def evaluate_env(
     env = make_env(env_name, image_size=policy.image_size, horizon=horizon)
     try:
         _check_env(env, env_name, policy)
+        fps = env_fps(env)
+        assert fps is not None  # make_env refuses an env without one
         steps = env.horizon
         results: dict[str, Any] = {}
         cache = _baseline_cache(env, policy, episodes, seed, goal_image) if baseline else None
@@ -186,9 +185,9 @@ def evaluate_env(
                 record = video_dir is not None and name == "policy" and i < videos
                 out = rollout(actor, env, seed + i, steps, policy.observer, goal_image, record)
                 per_episode.append(out["metrics"])
-                if record:
+                if record and video_dir is not None:
                     path = Path(video_dir) / f"episode_{i:03d}.mp4"
-                    write_video(path, out["frames"], env_fps(env))
+                    write_video(path, out["frames"], fps)
             results[name] = _summarise(per_episode)
         if todo and cache is not None:
             write_json(cache, {b: results[b] for b in BASELINES})
@@ -201,7 +200,7 @@ def evaluate_env(
 
 
 def _baseline_cache(
-    env: Any, policy: GoalReachingPolicy, episodes: int, seed: int, goal_image: np.ndarray | None
+    env: GoalEnv, policy: GoalReachingPolicy, episodes: int, seed: int, goal_image: Frame | None
 ) -> Path | None:
     """Where the baselines of one task set are cached: they depend on the env (its code, image
     size, horizon), the episodes' seeds and goal, and the observer (latent_distance), never on

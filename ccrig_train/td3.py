@@ -45,6 +45,9 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 class Actor(nn.Module):
     """Deterministic policy: MLP -> tanh, rescaled to the action box."""
 
+    action_scale: torch.Tensor  # buffers (register_buffer)
+    action_bias: torch.Tensor
+
     def __init__(self, in_dim: int, hidden: list[int], low: np.ndarray, high: np.ndarray) -> None:
         super().__init__()
         low_t, high_t = (torch.as_tensor(b, dtype=torch.float32) for b in (low, high))
@@ -138,8 +141,11 @@ class TD3:
         # run draws the same noise as an uninterrupted one (on CPU and on CUDA).
         self.generator = torch.Generator(self.device).manual_seed(seed)
         self.num_updates = 0
-        self._online = [*self.actor.parameters(), *self.critic.parameters()]
-        self._targets = [*self.actor_target.parameters(), *self.critic_target.parameters()]
+        self._online: list[torch.Tensor] = [*self.actor.parameters(), *self.critic.parameters()]
+        self._targets: list[torch.Tensor] = [
+            *self.actor_target.parameters(),
+            *self.critic_target.parameters(),
+        ]
 
     def update(self, batch: Batch) -> dict[str, torch.Tensor]:
         """One TD3 gradient step; returns detached scalar tensors (no device sync here)."""

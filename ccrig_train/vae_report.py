@@ -26,6 +26,7 @@ from ccrig_data.dataset import CONTEXT_PREFIX, STATE_KEY, Dataset
 from ccrig_data.frames import load_frames, split_episodes
 from ccrig_data.io import write_json
 from ccrig_train.encoder import load_encoder
+from ccrig_train.models import CCVAE
 
 SATURATION = 0.2
 MIN_OBJECT_PIXELS = 4
@@ -50,9 +51,15 @@ def ridge_r2_per_dim(
     return np.where(varies, 1 - ss_res / np.where(varies, ss_tot, 1.0), np.nan)
 
 
-def ridge_r2(*args: np.ndarray, lam: float = 1e-3) -> float:
+def ridge_r2(
+    x_train: np.ndarray,
+    y_train: np.ndarray,
+    x_test: np.ndarray,
+    y_test: np.ndarray,
+    lam: float = 1e-3,
+) -> float:
     """`ridge_r2_per_dim` averaged over the target dims that vary in the test set."""
-    r2 = ridge_r2_per_dim(*args, lam=lam)
+    r2 = ridge_r2_per_dim(x_train, y_train, x_test, y_test, lam=lam)
     return float(np.nanmean(r2)) if np.isfinite(r2).any() else float("nan")
 
 
@@ -121,7 +128,7 @@ def vae_report(
         parts.append(zbar.cpu().numpy().astype(np.float64))
         recon = encoder.decode(zbar).astype(np.float64)
         mse.append((((recon - s_t) / 255) ** 2).mean((1, 2, 3)))
-        if encoder.kind == "ccvae":
+        if isinstance(encoder.model, CCVAE):
             with torch.no_grad():
                 recon0 = encoder.model.context_decoder(zbar[:, encoder.z_dim :]).permute(0, 2, 3, 1)
             mse0.append(((recon0.cpu().numpy() - s0 / 255.0) ** 2).mean((1, 2, 3)))

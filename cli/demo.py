@@ -4,10 +4,11 @@ the pipeline loads inside the commands: fast CLI start."""
 from __future__ import annotations
 
 from pathlib import Path
+from typing import cast
 
 import typer
 
-from ccrig_train.configs import ReproduceConfig
+from ccrig_train.configs import Device, ReproduceConfig
 from cli.app import DEVICE_HELP, command
 from cli.options import config_command
 
@@ -33,8 +34,9 @@ def demo(
     from ccrig_train.reproduce import reproduce as run
 
     # both cores: the two VAEs, then the three methods, train side by side (one thread each)
+    # --device stays free text (cuda:1 too), as before; resolve_device refuses a bad one
     config = ReproduceConfig(
-        out=str(out), envs=(env,), scale="demo", device=device, jobs=2, threads=1
+        out=str(out), envs=(env,), scale="demo", device=cast(Device, device), jobs=2, threads=1
     )
     figures = run(config) / env
     typer.echo(f"figures: {figures / 'samples.png'}, {figures / 'curves.png'}")
