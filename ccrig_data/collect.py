@@ -22,7 +22,7 @@ import signal
 import time
 from collections import deque
 from collections.abc import Iterator
-from concurrent.futures import FIRST_EXCEPTION, Executor, ProcessPoolExecutor, wait
+from concurrent.futures import FIRST_EXCEPTION, Executor, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
 from pathlib import Path
 from typing import Any
@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
-from ccrig_data.envs import env_fps, goal_dim, make_env
+from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import (
     check_deletable,
@@ -77,7 +77,9 @@ def episode_frames(
     return episode
 
 
-def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, np.ndarray]:
+def rollout_random_episode(
+    env: GoalEnv, index: int, config: CollectConfig
+) -> dict[str, np.ndarray]:
     """One random-interaction episode seeded from (seed, index): `env.horizon` frames, after a
     context frame when the env returns the task start it moved from (`reset_observation`)."""
     env_seed, policy_seed = np.random.SeedSequence([config.seed, index]).generate_state(2)
@@ -91,7 +93,8 @@ def rollout_random_episode(env, index: int, config: CollectConfig) -> dict[str, 
         # a uniform random action plus Ornstein-Uhlenbeck noise, clipped to the box (rlkit's OU)
         step_noise = config.ou_sigma * rng.standard_normal(noise.shape)
         noise = noise + config.ou_theta * -noise + step_noise
-        action = np.clip(rng.uniform(low, high) + noise, low, high).astype(np.float32)
+        uniform = rng.uniform(low.astype(np.float64), high.astype(np.float64))  # as it draws
+        action = np.clip(uniform + noise, low, high).astype(np.float32)
         actions.append(action)
         observations.append(env.step(action)[0])
     context = info.get("context") or {}  # an env without context may leave it out
@@ -125,7 +128,7 @@ def _episodes(config: CollectConfig, todo: range, workers: int) -> Iterator[dict
             yield from (rollout_random_episode(env, i, config) for i in todo)
         return
     with _worker_pool(workers, _init_worker, (config,)) as pool:
-        ahead = deque()
+        ahead: deque[Future[dict[str, np.ndarray]]] = deque()
         for i in todo:
             ahead.append(pool.submit(_worker_rollout, i))
             if len(ahead) > IN_FLIGHT_PER_WORKER * workers:
@@ -249,7 +252,9 @@ def _collect(
 
     with contextlib.closing(_make_env(config)) as probe:
         features = dataset_features(probe)
-        robot_type, fps = probe.robot_type, int(env_fps(probe))
+        fps = env_fps(probe)
+        assert fps is not None  # make_env refuses an env without one
+        robot_type, fps = probe.robot_type, int(fps)
         space = probe.action_space
         config = dataclasses.replace(
             config,

@@ -84,7 +84,9 @@ class CollectConfig:
     def identity(self) -> dict:
         """The settings that must match for --resume to continue the same collection (a shard's
         block depends on --episodes too; a whole collection may grow)."""
-        keys = ("env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma", "shard")
+        keys: tuple[str, ...] = (
+            "env", "horizon", "seed", "image_size", "ou_theta", "ou_sigma", "shard",
+        )  # fmt: skip
         keys += ("episodes",) if self.shard else ()
         keys += ("task_start_fraction",) if self.task_start_fraction else ()  # older datasets
         return {k: getattr(self, k) for k in keys}

@@ -184,7 +184,7 @@ def read_rows(images: np.ndarray, rows: slice | np.ndarray) -> np.ndarray:
     (encoding 1M frames peaked at 7.74 GB RSS, the whole cache); read this way, only the chunk is.
     Even a few rows per episode through the map (the s0 of each) made the kernel map ~all of it.
     """
-    if not isinstance(images, np.memmap):
+    if not isinstance(images, np.memmap) or images.filename is None:  # None: no file behind it
         return np.array(images[rows])
     if isinstance(rows, slice):
         starts, counts, inverse = [rows.start], [rows.stop - rows.start], None
@@ -271,8 +271,11 @@ def _decode_video_feature(
         with av.open(str(root / rel)) as container:
             stream = container.streams.video[0]
             stream.thread_type = "AUTO"
+            time_base = stream.time_base
+            assert time_base is not None  # a stream lerobot encoded has one, and pts on each frame
             for frame in container.decode(stream):
-                t = float(frame.pts * stream.time_base)
+                assert frame.pts is not None
+                t = float(frame.pts * time_base)
                 e = int(np.searchsorted(starts, t + 0.5 / fps, side="right")) - 1
                 local = int(round((t - starts[e]) * fps)) if e >= 0 else -1
                 if 0 <= local < lengths[e]:
@@ -327,7 +330,8 @@ def load_frames(
                     offset = out.offset
                     del out
                     cols = _decode_image_feature(root, key, tmp, offset, shape, bar)
-            np.savez(tmp_index, **cols)
+            # numpy's stub: a **dict might name savez's allow_pickle; these keys are columns
+            np.savez(tmp_index, **cols)  # type: ignore[arg-type]
             os.replace(tmp_index, index_path)  # the images last: their presence marks completion
             os.replace(tmp, path)
         finally:

@@ -103,7 +103,7 @@ def typed(kind: Any, raw: Any, where: str, fix: str, extra: bool = False) -> Any
         origin, args = typing.get_origin(kind), typing.get_args(kind)
         if kind is Any:
             return value
-        if dataclasses.is_dataclass(kind):
+        if isinstance(kind, type) and dataclasses.is_dataclass(kind):
             if not isinstance(value, dict):
                 raise refuse(key, f"must be an object of settings, got {_show(value)}")
             hints, fields = typing.get_type_hints(kind), dataclasses.fields(kind)
@@ -257,7 +257,7 @@ def remove_dir(path: Path, last: str | None = None) -> None:
 
 
 def prepare_run_dir(
-    out: Path,
+    out: str | Path,
     config: Any,
     resume: bool,
     overwrite: bool,

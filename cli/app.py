@@ -15,8 +15,8 @@ from ccrig_data.errors import CcrigError
 
 try:  # newer typer runs its own copy of click
     from typer._click.exceptions import UsageError
-except ImportError:
-    from click.exceptions import UsageError
+except ImportError:  # an older typer's click: the same class, so one name for both
+    from click.exceptions import UsageError  # type: ignore[assignment]
 
 # `ccrig --help` lists the commands in the order a user runs them, not in import order.
 PIPELINE = (
@@ -36,7 +36,7 @@ class _CcrigGroup(TyperGroup):
 
     def main(self, *args: Any, standalone_mode: bool = True, **kwargs: Any) -> Any:
         try:
-            code = super().main(*args, standalone_mode=False, **kwargs)
+            code = super().main(*args, **{**kwargs, "standalone_mode": False})
         except UsageError as exc:
             where = f" {exc.ctx.info_name}" if exc.ctx is not None and exc.ctx.parent else ""
             typer.echo(f"error: {exc.format_message()} (see `ccrig{where} --help`)", err=True)

@@ -49,7 +49,7 @@ def _options(cls: type, prefix: str = "", path: tuple[str, ...] = ()) -> list[_O
         if f.metadata.get("cli") is False:
             continue
         kind = hints[f.name]
-        if dataclasses.is_dataclass(kind):
+        if isinstance(kind, type) and dataclasses.is_dataclass(kind):
             found += _options(kind, prefix + f.metadata.get("prefix", ""), (*path, f.name))
             continue
         args = typing.get_args(kind)

@@ -97,7 +97,7 @@ class GoalEnv(Protocol):
     @property
     def observation_space(self) -> gym.spaces.Dict: ...
     @property
-    def unwrapped(self) -> gym.Env: ...
+    def unwrapped(self) -> GoalEnv: ...  # the env under any wrappers: a goal env too
 
     def reset(
         self, *, seed: int | None = None, options: dict[str, Any] | None = None

@@ -236,7 +236,7 @@ class S3Store:
             results = await asyncio.gather(*jobs, return_exceptions=True)  # all end, then raise
             if failed := [r for r in results if isinstance(r, BaseException)]:
                 raise failed[0]
-            return results
+            return [r for r in results if not isinstance(r, BaseException)]  # every one
 
         with self._errors():
             try:
