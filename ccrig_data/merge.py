@@ -20,7 +20,7 @@ import io
 import itertools
 import json
 import shutil
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -92,8 +92,9 @@ def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> No
 def _shard_order(roots: list[Path], configs: list) -> tuple[list[int], CollectConfig | None]:
     """Input order for the merge, and the unsharded config when the inputs are exactly the N
     shards of one collection."""
-    blocks = [c.episode_range() if c is not None and c.shard else None for c in configs]
-    if not all(blocks):
+    maybe = [c.episode_range() if c is not None and c.shard else None for c in configs]
+    blocks = [b for b in maybe if b]  # all of them when every input is a shard with episodes
+    if len(blocks) != len(maybe):
         return list(range(len(roots))), None
     order = sorted(range(len(roots)), key=lambda i: blocks[i].start)
     for a, b in itertools.pairwise(order):
@@ -129,7 +130,7 @@ def _check_finished(root: Path, info: dict, config: CollectConfig | None) -> Non
 
 
 @contextlib.contextmanager
-def _inputs(inputs: list[Path]) -> Iterator[tuple[list[Path], list[dict], list, Any]]:
+def _inputs(inputs: Sequence[str | Path]) -> Iterator[tuple[list[Path], list[dict], list, Any]]:
     """The inputs checked and in `_shard_order`'s order, with its unsharded config or None,
     while holding every input's writer lock: none is being written now, and none starts until
     the merge is done."""
@@ -150,7 +151,7 @@ def _inputs(inputs: list[Path]) -> Iterator[tuple[list[Path], list[dict], list, 
         yield (*pick, whole)
 
 
-def merge(out: str | Path, inputs: list[str | Path], overwrite: bool = False) -> Path:
+def merge(out: str | Path, inputs: Sequence[str | Path], overwrite: bool = False) -> Path:
     """Merge `inputs` into a new dataset at `out` (see the module docstring); returns its root.
     `out` may be neither an input nor inside one."""
     if len(inputs) < 2:
