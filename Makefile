@@ -54,7 +54,7 @@ test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto -m "not slow"
 
 lint: $(STAMP)
-	$(BIN)/ruff check . && $(BIN)/ruff format --check .
+	$(BIN)/ruff check . && $(BIN)/ruff format --check . && $(BIN)/mypy
 
 bench: $(STAMP)
 	$(BIN)/python bench/run_all.py
