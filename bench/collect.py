@@ -75,7 +75,8 @@ def writer_breakdown(
     import lerobot.datasets.dataset_writer as writer_mod
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
-    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender, dataset_features
+    from ccrig_data.appender import DatasetAppender
+    from ccrig_data.schema import RANDOM_TASK, dataset_features
 
     env = _make_env(config)
     recorded = [rollout_random_episode(env, i, config) for i in range(min(episodes, 10))]

@@ -100,7 +100,7 @@ def build_inputs(work: Path, seed: int) -> tuple[Path, Path]:
 
 def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) -> Stopwatch:
     """One finetune (a copy of the dataset: finetune appends to it), its parts timed."""
-    from ccrig_data.dataset import DatasetAppender
+    from ccrig_data.appender import DatasetAppender
     from ccrig_data.envs.protocol import ImageGoalEnv
     from ccrig_train import eval_log, finetune, policy
     from ccrig_train.buffer import ReplayBuffer

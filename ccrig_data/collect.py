@@ -41,10 +41,12 @@ from ccrig_data.io import (
     write_json,
     writer_lock,
 )
+from ccrig_data.journal import recover
 
-# ccrig_data.dataset and ccrig_data.merge (lerobot: seconds and ~0.9 GB to import) are imported
-# inside the functions that write: the env worker processes (spawned) import this module to step
-# episodes and never need them, and a bad config is refused before lerobot loads.
+# ccrig_data.schema (pyarrow: ~40 MB), ccrig_data.appender and ccrig_data.merge (lerobot: seconds
+# and ~0.9 GB to import) are imported inside the functions that write: the env worker processes
+# (spawned) import this module to step episodes and never need them, and a bad config is refused
+# before lerobot loads.
 
 IN_FLIGHT_PER_WORKER = 2  # episodes submitted ahead of the writer, per worker process
 
@@ -164,7 +166,7 @@ def _prepare_out(config: CollectConfig, features: dict, resume: bool, overwrite:
     """Check the output path and return the number of episodes already collected. Nothing is
     deleted before every check has passed, and the parts of an interrupted parallel collection
     only go once their merge has committed (`merged`) or with --overwrite."""
-    from ccrig_data.dataset import check_version, is_lerobot_dataset, recover  # lerobot: see above
+    from ccrig_data.schema import check_version, is_lerobot_dataset  # pyarrow: see above
 
     root = Path(config.out)
     check_out_dir(root)
@@ -248,7 +250,7 @@ def _collect(
     config: CollectConfig, resume: bool, overwrite: bool, progress: bool, part_worker: bool
 ) -> Path:
     config.validate()  # before importing lerobot (seconds): bad input fails fast
-    from ccrig_data.dataset import dataset_features  # lerobot: see the imports above
+    from ccrig_data.schema import dataset_features  # pyarrow: see the imports above
 
     with contextlib.closing(_make_env(config)) as probe:
         features = dataset_features(probe)
@@ -347,7 +349,8 @@ def _append_episodes(
     workers: int,
     progress: bool,
 ) -> None:
-    from ccrig_data.dataset import RANDOM_TASK, DatasetAppender  # lerobot: see the imports above
+    from ccrig_data.appender import DatasetAppender  # lerobot: see the imports above
+    from ccrig_data.schema import RANDOM_TASK
 
     appender = DatasetAppender(
         Path(config.out),

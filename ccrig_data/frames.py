@@ -30,7 +30,8 @@ import torch
 from torchvision.io import ImageReadMode, decode_image
 from tqdm import tqdm
 
-from ccrig_data.dataset import Dataset, data_files, episode_spans
+from ccrig_data.columns import data_files, episode_spans
+from ccrig_data.dataset import Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import RESTORE_DATASET
 from ccrig_data.io import cache_dir as default_cache_dir

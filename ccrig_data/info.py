@@ -8,7 +8,8 @@ from pathlib import Path
 import numpy as np
 import pyarrow.parquet as pq
 
-from ccrig_data.dataset import CONTEXT_FRAME_KEY, CONTEXT_PREFIX, Dataset, non_finite
+from ccrig_data.dataset import Dataset
+from ccrig_data.schema import CONTEXT_FRAME_KEY, CONTEXT_PREFIX
 
 
 def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
@@ -36,7 +37,7 @@ def dataset_summary(path_or_repo_id: Dataset | str | Path) -> dict:
             }
             contexts[key]["distinct_per_episode"] = int(len(np.unique(per_episode, axis=0)))
     floats = [k for k, ft in info["features"].items() if ft["dtype"].startswith("float")]
-    bad = non_finite(root, ds.columns(floats)) if floats and info["total_frames"] else {}
+    bad = ds.non_finite(floats) if floats and info["total_frames"] else {}
     context_frames = 0
     if CONTEXT_FRAME_KEY in features and info["total_frames"]:
         context_frames = int(ds.columns([CONTEXT_FRAME_KEY])[CONTEXT_FRAME_KEY].sum())

@@ -24,8 +24,8 @@ on any other release lerobot's own code runs. Each replacement, and why it exist
 tests/test_lerobot_compat.py compares each against lerobot's own output on the installed
 lerobot (the speedups forced on), and docs/lerobot-upgrade.md is the procedure for moving to
 another lerobot release. Besides the swaps, this module quiets lerobot's import (it must be
-imported before lerobot) and `image_write_failures_named` names a full disk that lerobot's
-image-writer threads would only log.
+imported before lerobot) and `datasets`' progress bars, and `image_write_failures_named` names a
+full disk that lerobot's image-writer threads would only log.
 """
 
 from __future__ import annotations
@@ -56,6 +56,8 @@ import lerobot.datasets.io_utils as _lerobot_io  # noqa: E402
 from datasets.table import embed_table_storage  # noqa: E402
 
 import datasets  # noqa: E402
+
+datasets.disable_progress_bars()  # ccrig shows its own (see also ccrig_data/__init__.py)
 
 # The replacements below were verified (byte-identical tables, identical statistics; tests in
 # tests/test_lerobot_compat.py) against this lerobot release; any other runs lerobot's own code.

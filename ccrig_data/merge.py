@@ -26,15 +26,9 @@ from typing import Any
 
 import numpy as np
 
+from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
-from ccrig_data.dataset import (
-    EPISODE_RECORDS,
-    Dataset,
-    read_columns,
-    read_episode_records,
-    repo_id_for,
-    resolve_root,
-)
+from ccrig_data.dataset import Dataset, repo_id_for, resolve_root
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import (
     check_not_input,
@@ -46,18 +40,14 @@ from ccrig_data.io import (
     writer_lock,
 )
 from ccrig_data.lerobot_compat import lerobot_speedups
+from ccrig_data.schema import EPISODE_RECORDS, MERGED_FROM
+
+# isort: split
+# after ccrig_data.lerobot_compat, which quiets lerobot's import
+from lerobot.datasets.aggregate import aggregate_datasets
 
 COMPARED = ("fps", "robot_type")  # besides the features, as lerobot's aggregation demands
 GLOBAL_INDEX_COLUMNS = ("episode_index", "index")  # renumbered by the merge
-MERGED_FROM = "meta/ccrig_merged_from.json"  # the inputs of a merge that is not one collection
-
-
-@dataclasses.dataclass
-class MergedFrom:
-    """One input of a merge, as MERGED_FROM lists it."""
-
-    dataset: str
-    collect: CollectConfig | None
 
 
 def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> None:
@@ -183,8 +173,6 @@ def merge_into(out: Path, parts: list[Path], collection: CollectConfig) -> None:
 
 def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> None:
     """lerobot's aggregation into a staging dir beside `out`, ccrig's metadata, then a rename."""
-    from lerobot.datasets.aggregate import aggregate_datasets
-
     staging = out.parent / f".{out.name}.ccrig-merge"
     if staging.exists() or staging.is_symlink():  # a merge killed earlier (never a link)
         remove_dir(staging)

@@ -10,7 +10,8 @@ from typing import Any
 import numpy as np
 import torch
 
-from ccrig_data.dataset import Dataset, episode_spans
+from ccrig_data.columns import episode_spans
+from ccrig_data.dataset import Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json
 from ccrig_train.latents import dataset_latents

@@ -30,18 +30,13 @@ from typing import Any
 import numpy as np
 import torch
 
+from ccrig_data.appender import DatasetAppender
 from ccrig_data.collect import episode_frames
-from ccrig_data.dataset import (
-    CONTEXT_FRAME_KEY,
-    POLICY_TASK,
-    Dataset,
-    DatasetAppender,
-    dataset_features,
-    resolve_root,
-)
+from ccrig_data.dataset import Dataset, resolve_root
 from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import load_config, prepare_run_dir, save_config, writer_lock
+from ccrig_data.schema import CONTEXT_FRAME_KEY, POLICY_TASK, dataset_features
 from ccrig_train.buffer import ReplayBuffer
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
 from ccrig_train.device import resolve_device, seed_everything

@@ -23,12 +23,14 @@ from typing import TYPE_CHECKING
 import numpy as np
 from tqdm import tqdm
 
+from ccrig_data.columns import episode_spans
 from ccrig_data.config import read_collect_config
-from ccrig_data.dataset import ACTION_KEY, CONTEXT_FRAME_KEY, STATE_KEY, Dataset, episode_spans
+from ccrig_data.dataset import Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import load_frames, read_rows
 from ccrig_data.io import cache_dir as default_cache_dir
 from ccrig_data.io import read_json
+from ccrig_data.schema import ACTION_KEY, CONTEXT_FRAME_KEY, STATE_KEY
 from ccrig_train.configs import check_method
 
 if TYPE_CHECKING:  # the encoder module loads the models; these only name its types

@@ -17,17 +17,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccrig_data.dataset import (
-    ACTION_KEY,
-    STATE_KEY,
-    Dataset,
-    check_run_dataset,
-    record_run_dataset,
-)
+from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
 from ccrig_data.envs import goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import split_episodes
 from ccrig_data.io import check_batch_size, prepare_run_dir, save_config, write_json
+from ccrig_data.schema import ACTION_KEY, STATE_KEY
 from ccrig_train.buffer import ReplayBuffer
 from ccrig_train.configs import OfflineRLConfig, RelabelConfig, check_method
 from ccrig_train.device import resolve_device, seed_everything

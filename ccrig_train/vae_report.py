@@ -22,9 +22,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from ccrig_data.dataset import CONTEXT_PREFIX, STATE_KEY, Dataset
+from ccrig_data.dataset import Dataset
 from ccrig_data.frames import load_frames, split_episodes
 from ccrig_data.io import write_json
+from ccrig_data.schema import CONTEXT_PREFIX, STATE_KEY
 from ccrig_train.encoder import load_encoder
 from ccrig_train.models import CCVAE
 

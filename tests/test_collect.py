@@ -16,10 +16,13 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import ccrig_cli, collect_small
 
+from ccrig_data.appender import DatasetAppender
 from ccrig_data.collect import CollectConfig, rollout_random_episode
-from ccrig_data.dataset import DatasetAppender, open_dataset, read_columns
+from ccrig_data.columns import read_columns
+from ccrig_data.dataset import open_dataset
 from ccrig_data.envs import make_env
 from ccrig_data.info import dataset_summary
+from ccrig_data.journal import write_journal
 
 CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
 
@@ -235,7 +238,7 @@ def test_interrupted_commit_is_rolled_forward(tmp_path, nav2d_dataset):
     appender.add_episode(episode, "random interaction")
     appender._writer.finalize()
     appender._writer = None
-    appender._journal_commit()
+    write_journal(root, appender.staging)
     journal = json.loads((root / "meta/ccrig_commit.json").read_text())
     first = journal["files"][0]
     os.replace(appender.staging / first, root / first)  # crash after moving one file
@@ -356,8 +359,8 @@ def test_old_lerobot_versions_are_refused_with_conversion_advice(tmp_path, nav2d
 
 def test_lerobots_image_writer_threads_write_the_same_dataset(tmp_path):
     """bench/collect.py measures lerobot's image-writer knobs; each writes the same bytes."""
-    from ccrig_data.dataset import dataset_features
     from ccrig_data.errors import CcrigError
+    from ccrig_data.schema import dataset_features
 
     env = make_env("nav2d", horizon=10)
     config = CollectConfig(env="nav2d", horizon=10)
@@ -380,7 +383,7 @@ def test_lerobots_image_writer_threads_write_the_same_dataset(tmp_path):
 def test_a_background_writer_writes_the_same_dataset_and_raises_an_episodes_failure(tmp_path):
     """finetune's writer thread: the same bytes as writing in the caller's thread; an episode
     that fails there raises at the next call and commits nothing of itself."""
-    from ccrig_data.dataset import dataset_features
+    from ccrig_data.schema import dataset_features
 
     env = make_env("nav2d", horizon=10)
     config = CollectConfig(env="nav2d", horizon=10)

@@ -15,13 +15,9 @@ import pyarrow.parquet as pq
 import pytest
 from conftest import ccrig_cli, collect_small, train_tiny_ccvae
 
-from ccrig_data.dataset import (
-    POLICY_TASK,
-    RANDOM_TASK,
-    open_dataset,
-    read_columns,
-    read_episode_records,
-)
+from ccrig_data.columns import read_columns, read_episode_records
+from ccrig_data.dataset import open_dataset
+from ccrig_data.schema import POLICY_TASK, RANDOM_TASK
 from ccrig_train.finetune import FinetuneConfig, finetune
 from ccrig_train.latents import dataset_latents
 from ccrig_train.offline import OfflineRLConfig, train_offline

@@ -67,7 +67,7 @@ def test_images_match_lerobot_and_pairs_index(nav2d, tmp_path):
 
 def test_parallel_tasks_place_every_row(nav2d, tmp_path, monkeypatch):
     """Small tasks (several per file, decoded in any order) still land every row in place."""
-    from ccrig_data.dataset import data_files, read_columns
+    from ccrig_data.columns import data_files, read_columns
 
     whole = load_frames(nav2d, cache_dir=tmp_path / "whole")
     monkeypatch.setattr(frames_mod, "CHUNK", 7)  # tasks of 1-2 episodes, files split up

@@ -19,8 +19,8 @@ import cli.hub  # noqa: F401  (registers push and pull)
 import cli.rl  # noqa: F401  (registers offline-rl)
 import cli.vae  # noqa: F401  (registers train-vae)
 from ccrig_data import storage
-from ccrig_data.dataset import COMMIT_JOURNAL, _staging_dir
 from ccrig_data.errors import CcrigError
+from ccrig_data.journal import COMMIT_JOURNAL, staging_dir
 from ccrig_data.storage.manifest import FileEntry, encode_manifest
 from cli.app import app
 
@@ -65,7 +65,7 @@ def test_a_planted_journal_is_refused_and_moves_nothing(victim, tmp_path, journa
     if isinstance(journal, dict) and journal.get("staging") == "ELSEWHERE":
         journal["staging"] = str(tmp_path / "elsewhere")
     # the dataset's own staging copy holds the attacker's files too, so a move would happen
-    staging = _staging_dir(victim)
+    staging = staging_dir(victim)
     staging.mkdir()
     (staging / "neighbour.txt").write_text("attacker")
     (staging / "meta").mkdir()
@@ -81,7 +81,7 @@ def test_a_planted_journal_is_refused_and_moves_nothing(victim, tmp_path, journa
 
 
 def test_a_journal_cannot_follow_a_link_out_of_the_dataset(victim, tmp_path):
-    staging = _staging_dir(victim)
+    staging = staging_dir(victim)
     staging.mkdir()
     (staging / "out").mkdir()
     (staging / "out" / "neighbour.txt").write_text("attacker")
@@ -94,7 +94,7 @@ def test_a_journal_cannot_follow_a_link_out_of_the_dataset(victim, tmp_path):
 
 def test_an_interrupted_commit_of_our_own_still_rolls_forward(victim):
     """The check refuses only foreign journals: a real crash mid-commit is still recovered."""
-    staging = _staging_dir(victim)
+    staging = staging_dir(victim)
     info = json.loads((victim / "meta" / "info.json").read_text())
     (staging / "meta").mkdir(parents=True)
     (staging / "meta" / "info.json").write_text(json.dumps(info))

@@ -17,7 +17,8 @@ import numpy as np
 import pytest
 from conftest import ccrig_cli, collect_small
 
-from ccrig_data.dataset import DatasetAppender, read_columns, read_episode_records
+from ccrig_data.appender import DatasetAppender
+from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.errors import CcrigError
 from ccrig_data.merge import merge
 

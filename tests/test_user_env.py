@@ -13,7 +13,8 @@ import numpy as np
 import pytest
 from conftest import ccrig_cli, collect_small
 
-from ccrig_data.dataset import open_dataset, read_columns, read_episode_records
+from ccrig_data.columns import read_columns, read_episode_records
+from ccrig_data.dataset import open_dataset
 from ccrig_data.errors import CcrigError
 from ccrig_train.configs import EvalConfig
 from ccrig_train.evaluate import evaluate

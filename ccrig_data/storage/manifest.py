@@ -18,12 +18,11 @@ from pathlib import Path, PurePosixPath
 
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import safe_join
+from ccrig_data.journal import COMMIT_JOURNAL  # a dataset's: never pushed, never pulled
 
 FORMAT = "ccrig-revision/1"
 _SHA256 = re.compile(r"[0-9a-f]{64}")
 _REF = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]{0,127}")
-# A dataset's commit journal (ccrig_data.dataset.COMMIT_JOURNAL): never pushed, never pulled.
-PENDING_JOURNAL = "meta/ccrig_commit.json"
 
 
 @dataclass(frozen=True)
@@ -63,9 +62,9 @@ def scan_tree(root: Path) -> list[tuple[str, Path]]:
     """Every regular file under `root` as (relative POSIX path, absolute path), sorted by path."""
     if not root.is_dir():
         raise CcrigError(f"{root} is not a directory; push takes a dataset or run directory")
-    if (root / PENDING_JOURNAL).exists():
+    if (root / COMMIT_JOURNAL).exists():
         raise CcrigError(
-            f"{root} has an unfinished commit ({PENDING_JOURNAL}): open it once "
+            f"{root} has an unfinished commit ({COMMIT_JOURNAL}): open it once "
             f"(`ccrig info {root}`) to finish the commit, then push"
         )
     real_root = root.resolve()
@@ -163,13 +162,13 @@ def _deliverable(files: tuple[FileEntry, ...], revision: str, where: str) -> tup
         for parent in PurePosixPath(name).parents:
             if str(parent) in seen:
                 raise CcrigError(f"{parent} is both a file and a folder in revision {revision}")
-    if PENDING_JOURNAL in seen:
+    if COMMIT_JOURNAL in seen:
         print(
             f"ccrig: revision {revision} at {where} holds a pending commit journal "
-            f"({PENDING_JOURNAL}); not delivering it",
+            f"({COMMIT_JOURNAL}); not delivering it",
             file=sys.stderr,
         )
-    return tuple(entry for name, entry in seen.items() if name != PENDING_JOURNAL)
+    return tuple(entry for name, entry in seen.items() if name != COMMIT_JOURNAL)
 
 
 def check_ref(name: str, what: str = "tag") -> str:
