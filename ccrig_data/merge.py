@@ -22,12 +22,11 @@ import json
 import shutil
 from collections.abc import Iterator, Sequence
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
-from ccrig_data.columns import read_columns, read_episode_records
-from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
+from ccrig_data.columns import read_columns
+from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir
 from ccrig_data.dataset import Dataset, repo_id_for, resolve_root
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import (
@@ -50,11 +49,11 @@ COMPARED = ("fps", "robot_type")  # besides the features, as lerobot's aggregati
 GLOBAL_INDEX_COLUMNS = ("episode_index", "index")  # renumbered by the merge
 
 
-def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> None:
+def _check_compatible(inputs: list[Dataset]) -> None:
     """One line naming the first input that differs from the first one, and how."""
-    first, first_info = roots[0], infos[0]
+    first, first_info = inputs[0].root, inputs[0].info
     shapes = {k: (v["dtype"], list(v["shape"])) for k, v in first_info["features"].items()}
-    for root, info in zip(roots[1:], infos[1:], strict=True):
+    for root, info in ((d.root, d.info) for d in inputs[1:]):
         theirs = {k: (v["dtype"], list(v["shape"])) for k, v in info["features"].items()}
         if theirs != shapes:
             key = next(k for k in sorted({*shapes, *theirs}) if shapes.get(k) != theirs.get(k))
@@ -68,7 +67,7 @@ def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> No
                     f"cannot merge {root} with {first}: {key} {info.get(key)!r} vs "
                     f"{first_info.get(key)!r}"
                 )
-    collected = [(r, c.identity()) for r, c in zip(roots, configs, strict=True) if c is not None]
+    collected = [(d.root, d.collection.identity()) for d in inputs if d.collection is not None]
     for root, theirs in collected[1:]:
         base, mine = collected[0]
         diff = [k for k in ("env", "image_size") if mine[k] != theirs[k]]
@@ -79,12 +78,13 @@ def _check_compatible(roots: list[Path], infos: list[dict], configs: list) -> No
             )
 
 
-def _shard_order(roots: list[Path], configs: list) -> tuple[list[int], CollectConfig | None]:
+def _shard_order(inputs: list[Dataset]) -> tuple[list[int], CollectConfig | None]:
     """Input order for the merge, and the unsharded config when the inputs are exactly the N
     shards of one collection."""
-    maybe = [c.episode_range() if c is not None and c.shard else None for c in configs]
-    blocks = [b for b in maybe if b]  # all of them when every input is a shard with episodes
-    if len(blocks) != len(maybe):
+    roots = [d.root for d in inputs]
+    configs = [d.collection for d in inputs if d.collection is not None and d.collection.shard]
+    blocks = [b for b in (c.episode_range() for c in configs) if b]
+    if len(blocks) != len(inputs):  # not every input is a shard with episodes
         return list(range(len(roots))), None
     order = sorted(range(len(roots)), key=lambda i: blocks[i].start)
     for a, b in itertools.pairwise(order):
@@ -99,9 +99,10 @@ def _shard_order(roots: list[Path], configs: list) -> tuple[list[int], CollectCo
     return order, dataclasses.replace(first, shard=None) if whole else None
 
 
-def _check_finished(root: Path, info: dict, config: CollectConfig | None) -> None:
+def _check_finished(ds: Dataset) -> None:
     """Refuse an input that is still being collected: fewer episodes than its collection (or
     shard) names, or parallel parts not yet merged into it."""
+    root, info, config = ds.root, ds.info, ds.collection
     parts = parts_dir(root)
     if parts.exists() and not (parts / "merged").exists():
         raise CcrigError(
@@ -120,25 +121,21 @@ def _check_finished(root: Path, info: dict, config: CollectConfig | None) -> Non
 
 
 @contextlib.contextmanager
-def _inputs(inputs: Sequence[str | Path]) -> Iterator[tuple[list[Path], list[dict], list, Any]]:
-    """The inputs checked and in `_shard_order`'s order, with its unsharded config or None,
-    while holding every input's writer lock: none is being written now, and none starts until
-    the merge is done."""
-    roots = [resolve_root(p) for p in inputs]
+def _inputs(roots: list[Path]) -> Iterator[tuple[list[Dataset], CollectConfig | None]]:
+    """The inputs (resolved roots) opened, checked and in `_shard_order`'s order, with its
+    unsharded config or None, while holding every input's writer lock: none is being written
+    now, and none starts until the merge is done."""
     with contextlib.ExitStack() as locks:
         for root in roots:
             locks.enter_context(writer_lock(root))
         opened = [Dataset.open(root) for root in roots]
-        infos = [d.info for d in opened]
-        if len({r.resolve() for r in roots}) != len(roots):
+        if len({d.root.resolve() for d in opened}) != len(opened):
             raise CcrigError("cannot merge a dataset with itself: each input must be given once")
-        configs = [read_collect_config(root) for root in roots]
-        for root, info, config in zip(roots, infos, configs, strict=True):
-            _check_finished(root, info, config)
-        _check_compatible(roots, infos, configs)
-        order, whole = _shard_order(roots, configs)
-        pick = [roots[i] for i in order], [infos[i] for i in order], [configs[i] for i in order]
-        yield (*pick, whole)
+        for ds in opened:
+            _check_finished(ds)
+        _check_compatible(opened)
+        order, whole = _shard_order(opened)
+        yield [opened[i] for i in order], whole
 
 
 def merge(out: str | Path, inputs: Sequence[str | Path], overwrite: bool = False) -> Path:
@@ -148,31 +145,33 @@ def merge(out: str | Path, inputs: Sequence[str | Path], overwrite: bool = False
         raise CcrigError("ccrig merge needs at least two datasets to merge")
     out = Path(out)
     check_out_dir(out)
-    check_not_input(out, [resolve_root(p) for p in inputs])
+    roots = [resolve_root(p) for p in inputs]
+    check_not_input(out, roots)
     out.parent.mkdir(parents=True, exist_ok=True)
-    with writer_lock(out), _inputs(inputs) as (roots, infos, configs, whole):
+    with writer_lock(out), _inputs(roots) as (datasets, whole):
         if out.exists():
             if not overwrite:
                 raise CcrigError(f"{out} already exists; pass --overwrite to replace it")
-            replace_output(out, "dataset", tuple(roots))
-        _build(out, roots, infos, configs, whole)
+            replace_output(out, "dataset", tuple(d.root for d in datasets))
+        _build(out, datasets, whole)
     return out
 
 
 def merge_into(out: Path, parts: list[Path], collection: CollectConfig) -> None:
     """`ccrig collect --workers K`: merge its K complete parts into `out` (absent; the caller
     holds its lock), recording the user's `collection` config."""
-    with _inputs(parts) as (roots, infos, configs, whole):
+    with _inputs([resolve_root(p) for p in parts]) as (datasets, whole):
         if whole is None or whole.identity() != {**collection.identity(), "shard": None}:
             raise CcrigError(
                 f"the parts of {out} are not one whole collection; rerun with --overwrite"
             )
         with contextlib.redirect_stderr(io.StringIO()):  # lerobot's progress bars
-            _build(out, roots, infos, configs, collection)
+            _build(out, datasets, collection)
 
 
-def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> None:
+def _build(out: Path, datasets: list[Dataset], whole: CollectConfig | None) -> None:
     """lerobot's aggregation into a staging dir beside `out`, ccrig's metadata, then a rename."""
+    roots = [d.root for d in datasets]
     staging = out.parent / f".{out.name}.ccrig-merge"
     if staging.exists() or staging.is_symlink():  # a merge killed earlier (never a link)
         remove_dir(staging)
@@ -185,7 +184,7 @@ def _build(out: Path, roots: list[Path], infos: list, configs: list, whole) -> N
                 aggr_root=staging,
                 concatenate_data=False,  # appending re-reads the growing file: quadratic
             )
-        _write_metadata(staging, out, roots, infos, configs, whole)
+        _write_metadata(staging, out, datasets, whole)
         _fix_index_stats(staging)
         staging.replace(out)
     except BaseException:
@@ -207,20 +206,22 @@ def _fix_index_stats(root: Path) -> None:
 
 
 def _write_metadata(
-    staging: Path, out: Path, roots: list[Path], infos: list, configs: list, whole
+    staging: Path, out: Path, datasets: list[Dataset], whole: CollectConfig | None
 ) -> None:
+    """The merge's collect config (one whole collection) or its inputs, and the inputs' episode
+    records renumbered."""
     if whole is not None:
         write_json(staging / COLLECT_CONFIG, {**dataclasses.asdict(whole), "out": str(out)})
     else:
-        sources = [
-            {"dataset": str(r), "collect": None if c is None else dataclasses.asdict(c)}
-            for r, c in zip(roots, configs, strict=True)
-        ]
+        sources = []
+        for ds in datasets:
+            collect = None if ds.collection is None else dataclasses.asdict(ds.collection)
+            sources.append({"dataset": str(ds.root), "collect": collect})
         write_json(staging / MERGED_FROM, sources)
     offset, lines = 0, []
-    for root, info in zip(roots, infos, strict=True):
-        for index, record in sorted(read_episode_records(root).items()):
+    for ds in datasets:
+        for index, record in sorted(ds.records.items()):
             lines.append(json.dumps({**record, "episode_index": index + offset}))
-        offset += info["total_episodes"]
+        offset += ds.info["total_episodes"]
     if lines:
         (staging / EPISODE_RECORDS).write_text("\n".join(lines) + "\n")
