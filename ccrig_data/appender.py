@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from ccrig_data.dataset import repo_id_for
+from ccrig_data.dataset import Dataset, repo_id_for
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import write_json, writer_lock
 from ccrig_data.journal import recover, stage_metadata, staging_dir, write_journal
@@ -39,8 +39,11 @@ class DatasetAppender:
 
     A context manager; `add_episode` writes through lerobot into the staging copy and commits
     every `flush_episodes` episodes or `flush_seconds` seconds, whichever comes first (`math.inf`
-    for both: only on `flush()`, e.g. beside a training checkpoint). `metadata` maps a relative
-    path to a JSON object written into a newly created dataset (e.g. the collection config).
+    for both: only on `flush()`, e.g. beside a training checkpoint). `root` is the dataset's
+    directory (created by the first commit when absent) or a handle opened with
+    `Dataset.open_locked`, checked under the lock this process still holds (not checked again).
+    `metadata` maps a relative path to a JSON object written into a newly created dataset (e.g.
+    the collection config).
     `image_writer` is lerobot's (threads, processes) writing PNGs in the background ((0, 0): in
     `add_frame`; bench/collect.py measures both). `fps` is a new dataset's (the env's own; lerobot
     writes timestamps frame_index / fps); an existing dataset keeps its own. `background=True`
@@ -51,7 +54,7 @@ class DatasetAppender:
 
     def __init__(
         self,
-        root: Path,
+        root: Path | Dataset,
         features: dict[str, dict] | None = None,
         robot_type: str | None = None,
         flush_episodes: float = 10,
@@ -63,6 +66,9 @@ class DatasetAppender:
     ) -> None:
         if image_writer[1] and not image_writer[0]:  # its processes would start no thread
             raise CcrigError("lerobot's image-writer processes need at least one thread each")
+        handle = isinstance(root, Dataset)
+        if isinstance(root, Dataset) and not root.locked:
+            raise ValueError("append through a handle only inside `Dataset.open_locked`")
         self.root, self.image_writer = Path(root), image_writer
         self.staging = staging_dir(self.root)
         self.features, self.robot_type = features, robot_type
@@ -75,7 +81,9 @@ class DatasetAppender:
         self._lock = writer_lock(self.root)  # held until the appender closes
         self._lock.__enter__()
         try:
-            if self.root.exists():
+            if handle:
+                pass  # opened, recovered and checked under the lock this process holds
+            elif self.root.exists():
                 recover(self.root)
                 check_version(self.root)
             elif features is None:

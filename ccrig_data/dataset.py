@@ -9,8 +9,9 @@ the record of which dataset a training run trains on (`record_run_dataset`).
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
-from collections.abc import Iterable
+from collections.abc import Iterable, Iterator
 from functools import cached_property
 from pathlib import Path
 from typing import Any
@@ -22,7 +23,7 @@ from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.config import CollectConfig, read_collect_config
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import RESTORE_DATASET as _RESTORE
-from ccrig_data.io import read_json, read_json_file, typed, write_json
+from ccrig_data.io import read_json, read_json_file, typed, write_json, writer_lock
 from ccrig_data.journal import recover
 from ccrig_data.schema import (
     IMAGE_KEY,
@@ -82,11 +83,13 @@ class Dataset:
     Opening resolves the root (a directory, or a repo id in lerobot's cache), rolls an
     interrupted commit forward, checks the version and files and reads info.json; columns,
     episode records and the fingerprint (the key of frame and latent caches) are read on first
-    use and kept. It is os.PathLike. A handle describes the dataset as it was opened.
+    use and kept. It is os.PathLike. A handle describes the dataset as it was opened: a command
+    that appends to it (finetune) opens it with `open_locked` and reads it before appending.
     """
 
     def __init__(self, root: Path, info: dict) -> None:
         self.root, self.info = Path(root), info
+        self.locked = False  # inside `open_locked`: this process alone writes the dataset
         self._columns: dict[str, np.ndarray] = {}
 
     @classmethod
@@ -98,6 +101,21 @@ class Dataset:
         root = resolve_root(dataset)
         recover(root)
         return cls(root, check_version(root))
+
+    @classmethod
+    @contextlib.contextmanager
+    def open_locked(cls, dataset: str | Path) -> Iterator[Dataset]:
+        """`open` holding the dataset's one-writer lock until the block ends: no other process
+        writes it meanwhile, so a `DatasetAppender` given this handle appends without checking
+        the dataset again (finetune)."""
+        root = resolve_root(dataset)
+        with writer_lock(root):  # before opening: a concurrent collect or finetune is refused
+            ds = cls.open(root)
+            ds.locked = True
+            try:
+                yield ds
+            finally:
+                ds.locked = False
 
     def __fspath__(self) -> str:
         return str(self.root)

@@ -23,7 +23,7 @@ def _stats(x: np.ndarray) -> dict[str, float]:
 
 
 def dataset_diagnostics(
-    run_dir: Path, policy: GoalReachingPolicy, dataset: str, seed: int = 0, samples: int = 4096
+    run_dir: Path, policy: GoalReachingPolicy, ds: Dataset, seed: int = 0, samples: int = 4096
 ) -> dict[str, Any]:
     """Offline checks on held-out episodes, for data without a simulator.
 
@@ -33,7 +33,6 @@ def dataset_diagnostics(
     Held-out episodes are those the run set aside (`split.json`) when D is its training data,
     else all of D's episodes.
     """
-    ds = Dataset.open(dataset)
     vae_dir = Path(policy.vae_dir) if policy.vae_dir else None
     latents = dataset_latents(ds, policy.method, policy.observer.encoder, vae_dir)
     split_path = Path(run_dir) / "split.json"
@@ -42,14 +41,14 @@ def dataset_diagnostics(
     if split is not None and Path(split["dataset"]).resolve() == ds.root.resolve():
         heldout = np.asarray(split["heldout_episodes"], np.int64)
         if len(heldout) == 0:
-            raise CcrigError(f"{run_dir} was trained on every episode of {dataset}; none held out")
+            raise CcrigError(f"{run_dir} was trained on every episode of {ds}; none held out")
         keep = np.isin(latents.episode_index, heldout)
     obs, action, episode = latents.obs[keep], latents.action[keep], latents.episode_index[keep]
     starts, lengths = episode_spans(episode)
     end = np.repeat(starts + lengths - 1, lengths)  # row -> last row of its episode
     rows = np.flatnonzero(np.arange(len(episode)) < end)
     if len(rows) == 0:
-        raise CcrigError(f"{dataset} has no held-out transitions to diagnose")
+        raise CcrigError(f"{ds} has no held-out transitions to diagnose")
     rng = np.random.default_rng(seed)
     row = rows[rng.integers(len(rows), size=samples)]
     goal_row = row + 1 + (rng.random(samples) * (end[row] - row)).astype(np.int64)

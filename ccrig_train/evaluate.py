@@ -12,6 +12,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ccrig_data.dataset import Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import write_json
 from ccrig_train.configs import EvalConfig
@@ -41,7 +42,8 @@ def evaluate(config: EvalConfig) -> Path:
     run_dir = Path(config.run)
     policy = GoalReachingPolicy.load(run_dir, config.device)
     if config.dataset is not None:
-        result = dataset_diagnostics(run_dir, policy, config.dataset, config.seed)
+        ds = Dataset.open(config.dataset)  # the command's one handle
+        result = dataset_diagnostics(run_dir, policy, ds, config.seed)
         path = run_dir / "eval_dataset.json"
     else:
         env = config.env

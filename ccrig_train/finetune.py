@@ -32,10 +32,10 @@ import torch
 
 from ccrig_data.appender import DatasetAppender
 from ccrig_data.collect import episode_frames
-from ccrig_data.dataset import Dataset, resolve_root
+from ccrig_data.dataset import Dataset
 from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import load_config, prepare_run_dir, save_config, writer_lock
+from ccrig_data.io import load_config, prepare_run_dir, save_config
 from ccrig_data.schema import CONTEXT_FRAME_KEY, POLICY_TASK, dataset_features
 from ccrig_train.buffer import ReplayBuffer
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
@@ -256,12 +256,11 @@ def finetune(
     if not (run / "config.json").is_file() or not (run / "agent.json").is_file():
         raise CcrigError(f"{run} is not an offline-rl run (no config.json / agent.json)")
     offline = load_config(OfflineRLConfig, run / "config.json")
-    root = resolve_root(config.dataset)
     method = offline.method
     with ExitStack() as stack:
-        # one writer: a concurrent collect or finetune is refused
-        stack.enter_context(writer_lock(root))
-        ds = Dataset.open(root)
+        # the command's one handle, under the one-writer lock: a concurrent collect or finetune
+        # is refused, and the appender below appends through this handle
+        ds = stack.enter_context(Dataset.open_locked(config.dataset))
         horizon = _horizon(config, ds, resume)
         env = make_env(config.env, image_size=ds.image_size, horizon=horizon)
         env = stack.enter_context(closing(env))
@@ -312,7 +311,7 @@ def finetune(
         # the dataset with episodes the agent's checkpoint has not trained on: resume is exact;
         # the writer thread writes an episode while the agent trains on it
         with DatasetAppender(
-            ds.root, flush_episodes=math.inf, flush_seconds=math.inf, background=True
+            ds, flush_episodes=math.inf, flush_seconds=math.inf, background=True
         ) as appender:
             online.appender, online.log = appender, loop.log
             loop.fit(online.episode, online.save, online.evaluate)

@@ -24,7 +24,6 @@ import numpy as np
 from tqdm import tqdm
 
 from ccrig_data.columns import episode_spans
-from ccrig_data.config import read_collect_config
 from ccrig_data.dataset import Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import load_frames, read_rows
@@ -80,10 +79,10 @@ def check_oracle_goal(where: str, goal_dim: int | None, state_dim: int | None) -
         )
 
 
-def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
+def action_bounds(ds: Dataset, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
     """The action box: the env's, as collect recorded it; else from the dataset's stats
     (min/max); [-1, 1] when stats are missing."""
-    collected = read_collect_config(root)
+    collected = ds.collection
     box = (collected.action_low, collected.action_high) if collected else (None, None)
     recorded_low, recorded_high = box
     if (
@@ -94,7 +93,7 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
         low, high = np.asarray(recorded_low, np.float32), np.asarray(recorded_high, np.float32)
         if np.isfinite(low).all() and np.isfinite(high).all():
             return low, high
-    stats_path = Path(root) / "meta" / "stats.json"
+    stats_path = ds.root / "meta" / "stats.json"
     stats = read_json(stats_path).get(ACTION_KEY, {}) if stats_path.is_file() else {}
     if "min" not in stats or "max" not in stats:
         return -np.ones(action_dim, np.float32), np.ones(action_dim, np.float32)
@@ -109,13 +108,12 @@ def action_bounds(root: Path, action_dim: int) -> tuple[np.ndarray, np.ndarray]:
 
 def encode_frames(
     encoder: LatentEncoder,
-    dataset: Dataset | str | Path,
+    ds: Dataset,
     vae_dir: Path | None = None,
     cache_dir: Path | None = None,
     progress: bool = False,
 ) -> np.ndarray:
     """zbar of every frame of the dataset (dataset order), from the cache when it is there."""
-    ds = Dataset.open(dataset)
     if cache_dir is None:  # $CCRIG_CACHE/latents, else VAE_RUN/latents, else ~/.cache/ccrig/latents
         if vae_dir is not None and not os.environ.get("CCRIG_CACHE"):
             cache_dir = Path(vae_dir) / "latents"

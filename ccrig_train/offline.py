@@ -155,7 +155,7 @@ def train_offline(
     cache_dir = Path(config.cache_dir) if config.cache_dir else None
     latents = dataset_latents(ds, config.method, encoder, vae_dir, cache_dir, progress)
     # the action box: the eval env's, else the dataset's record or stats
-    bounds = eval_bounds or action_bounds(ds.root, latents.action.shape[1])
+    bounds = eval_bounds or action_bounds(ds, latents.action.shape[1])
     train_eps, heldout_eps = _split(latents, config)
     buffer = build_buffer(latents, train_eps, config.method, config.relabel, config.seed, device)
     check_batch_size(config.td3.batch_size, buffer.num_transitions, "transitions")

@@ -166,6 +166,7 @@ def test_readme_counts_the_slow_tests_and_names_the_functions_it_wraps():
                 slow += sum(ast.unparse(d) == "pytest.mark.slow" for d in node.decorator_list)
     assert f"skips the {slow} marked `slow`" in readme
     from ccrig_data import frames, lerobot_compat
+    from ccrig_data.dataset import Dataset
     from ccrig_data.storage import backends
     from ccrig_train import rollouts, vae_train
 
@@ -176,6 +177,7 @@ def test_readme_counts_the_slow_tests_and_names_the_functions_it_wraps():
         (frames, "CHUNK"),
         (backends.S3Store, "put_files"),
         (rollouts, "make_env"),
+        (Dataset, "open"),
         (lerobot_compat, "SPEEDUPS_VERIFIED_FOR"),
     ):
         assert hasattr(owner, name) and f"{name}`" in readme, name
