@@ -117,6 +117,28 @@ def test_default_horizons():
     assert make_env("nav2d").horizon == 20
 
 
+def test_the_built_in_envs_state_their_defaults_once_in_their_spec():
+    """Each built-in env's defaults live in its `EnvSpec` (ccrig_data/envs/__init__.py), which
+    the env class reads and every stage looks up by name, gymnasium id or the data's robot."""
+    from ccrig_data.envs import ENV_IDS, NAV2D, PUSHER, EnvSpec, env_spec
+
+    for name, spec in (("pusher", PUSHER), ("nav2d", NAV2D)):
+        env = make_env(name)
+        assert (env.horizon, env.fps, env.metadata["render_fps"]) == (spec.horizon, 10, 10)
+        assert (env.image_size, env.robot_type) == (spec.image_size, spec.robot_type)
+        assert spec.object_metric in env.metric_names
+        assert set(spec.other_metrics) <= set(env.metric_names)
+        assert env_spec(name) is env_spec(ENV_IDS[name]) is env_spec(None, env.robot_type) is spec
+        env.close()
+    assert (PUSHER.z_dim, PUSHER.context_dim, PUSHER.vae_z_dim, PUSHER.epsilon) == (6, 4, 4, 0.3)
+    assert (NAV2D.z_dim, NAV2D.context_dim, NAV2D.vae_z_dim, NAV2D.epsilon) == (2, 8, 6, 0.2)
+    assert (PUSHER.task_horizon, NAV2D.task_horizon) == (100, None)
+    unknown = EnvSpec()  # an env without a spec, or one whose module is not here: the defaults
+    assert env_spec("no_such_module:Robot-v0") == env_spec(None, "someone_elses_robot") == unknown
+    assert (unknown.z_dim, unknown.context_dim, unknown.vae_z_dim) == (6, 4, 4)  # the pusher's
+    assert (unknown.epsilon, unknown.image_size, unknown.horizon) == (0.2, 48, None)
+
+
 # --- pusher ------------------------------------------------------------------------------
 def _place(env: MultiColorPusherEnv, hand, puck) -> None:
     env._place(np.asarray(hand, float), np.asarray(puck, float))

@@ -1,4 +1,5 @@
-"""The simulated CC-RIG environments, registered with gymnasium on import.
+"""The simulated CC-RIG environments, registered with gymnasium and with their `EnvSpec` on
+import, and `make_env` / `env_spec`, through which every stage reaches an env and its defaults.
 
 `MUJOCO_GL` defaults to EGL (headless rendering) and must be set before mujoco is first
 imported, hence before the env modules are.
@@ -6,6 +7,7 @@ imported, hence before the env modules are.
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import inspect
 import os
@@ -17,14 +19,74 @@ import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
 
 from ccrig_data.envs.protocol import GoalEnv  # noqa: E402
+from ccrig_data.envs.spec import (  # noqa: E402
+    BuiltInSpec,
+    EnvSpec,
+    register_spec,
+    registered_spec,
+    spec_of_robot,
+)
 from ccrig_data.errors import CcrigError  # noqa: E402
 
-ENV_IDS = {"pusher": "ccrig/MultiColorPusher-v0", "nav2d": "ccrig/MultiColorNav2D-v0"}
-_CLASSES = {"pusher": "MultiColorPusherEnv", "nav2d": "MultiColorNav2DEnv"}
+__all__ = ["ENV_IDS", "NAV2D", "PUSHER", "EnvSpec", "env_spec", "make_env", "register_spec"]
 
-for _name, _env_id in ENV_IDS.items():
+# The built-in envs' defaults, each stated here once (the env classes read theirs from here):
+# the authors' latent sizes but nav2d's z_c (ccrig_train/vae_train.py's docstring), their TD3
+# exploration epsilon (docs/original-settings.md), the pusher's 100-step tasks.
+PUSHER = BuiltInSpec(
+    robot_type="ccrig_mocap_hand",
+    horizon=100,
+    task_horizon=100,
+    fps=10,
+    z_dim=6,
+    context_dim=4,
+    vae_z_dim=4,
+    epsilon=0.3,
+    object_metric="puck_distance",
+    other_metrics=("hand_distance",),
+)
+NAV2D = BuiltInSpec(
+    robot_type="ccrig_point_robot",
+    horizon=20,
+    fps=10,
+    z_dim=2,
+    context_dim=8,
+    vae_z_dim=6,
+    epsilon=0.2,
+    object_metric="distance",
+)
+_BUILT_IN = {  # short name: gymnasium id, class in ccrig_data/envs/<name>.py, spec
+    "pusher": ("ccrig/MultiColorPusher-v0", "MultiColorPusherEnv", PUSHER),
+    "nav2d": ("ccrig/MultiColorNav2D-v0", "MultiColorNav2DEnv", NAV2D),
+}
+ENV_IDS = {name: env_id for name, (env_id, _, _) in _BUILT_IN.items()}
+
+for _name, (_env_id, _class, _spec) in _BUILT_IN.items():
     if _env_id not in gym.registry:  # no TimeLimit wrapper: the envs truncate at their `horizon`
-        gym.register(_env_id, f"ccrig_data.envs.{_name}:{_CLASSES[_name]}", max_episode_steps=None)
+        gym.register(_env_id, f"ccrig_data.envs.{_name}:{_class}", max_episode_steps=None)
+    register_spec(_env_id, _spec)
+
+
+def _gym_id(name: str) -> str:
+    """The gymnasium id of an env as commands name it: a short name, an id, or `module:Id`, whose
+    module is imported first (gymnasium's convention: importing it registers the id)."""
+    env_id = ENV_IDS.get(name, name)
+    if ":" in env_id:
+        module, env_id = env_id.split(":", 1)
+        importlib.import_module(module)
+    return env_id
+
+
+def env_spec(name: str | None, robot_type: str | None = None) -> EnvSpec:
+    """The defaults of the env `name` (as every command names it), else of the registered env
+    whose datasets have `robot_type` (data that does not name its env), else `EnvSpec()`'s. An
+    env module that cannot be imported here (data from another machine) gets the latter two;
+    `make_env` is where a missing env is refused."""
+    spec = None
+    if name is not None:
+        with contextlib.suppress(ImportError):
+            spec = registered_spec(_gym_id(name))
+    return spec or spec_of_robot(robot_type) or EnvSpec()
 
 
 # The keywords ccrig passes to an env's constructor, each only when it has a value and only when
@@ -94,17 +156,15 @@ def make_env(
     """The one env factory: a short name ("pusher", "nav2d") or any gymnasium id, checked
     against the goal API of `protocol.py`; `image_size` / `horizon` are passed only when given
     (and only to a constructor that takes them: `CONSTRUCTOR_KEYWORDS`). An env whose `horizon`
-    then differs from the one asked for, or whose fps is not a whole number, is refused.
+    then differs from the one asked for, or whose fps is not a whole number, is refused; an env
+    that states no fps runs at its registered `EnvSpec`'s.
 
     A user's own goal env plugs in by id, registered or importable (`"my_pkg:MyRobot-v0"`
     imports my_pkg first, gymnasium's convention). Returns the bare env (`.unwrapped`):
     gymnasium 1.x wrappers no longer forward attributes, and callers need the goal API directly.
     """
-    env_id = ENV_IDS.get(name, name)
     try:
-        if ":" in env_id:  # gymnasium's "module:id": importing the module registers the id
-            module, env_id = env_id.split(":", 1)
-            importlib.import_module(module)
+        env_id = _gym_id(name)
         kwargs.update(_accepted(env_id, {"image_size": image_size, "horizon": horizon}))
         made = gym.make(env_id, **kwargs).unwrapped
     except (gym.error.Error, ModuleNotFoundError) as exc:
@@ -114,9 +174,12 @@ def make_env(
         ) from None
     except TypeError as exc:
         raise CcrigError(f"env {name!r} does not take {sorted(kwargs)} ({exc})") from None
+    spec = registered_spec(env_id)
+    if env_fps(made) is None and spec is not None and spec.fps is not None:
+        made.fps = spec.fps  # type: ignore[attr-defined]  # no rate of its own: its spec's
     missing = [attr for attr in GOAL_API if not hasattr(made, attr)]
     if env_fps(made) is None:
-        missing.append("fps (or metadata['render_fps'])")
+        missing.append("fps (or metadata['render_fps'], or its EnvSpec's fps)")
     if missing:
         made.close()
         raise CcrigError(

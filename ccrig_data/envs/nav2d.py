@@ -13,6 +13,7 @@ import cv2
 import gymnasium as gym
 import numpy as np
 
+from ccrig_data.envs import NAV2D as SPEC
 from ccrig_data.envs.protocol import ImageGoalEnv
 
 BOUND = 4.0
@@ -58,10 +59,15 @@ class MultiColorNav2DEnv(ImageGoalEnv):
     metric_names = ("distance", "success")
     context_names = ("color", "walls")
     state_names = ["x", "y"]
-    robot_type = "ccrig_point_robot"
+    robot_type = SPEC.robot_type
+    fps = SPEC.fps
+    metadata = {**ImageGoalEnv.metadata, "render_fps": SPEC.fps}
 
     def __init__(
-        self, image_size: int = 48, horizon: int = 20, render_mode: str | None = None
+        self,
+        image_size: int = SPEC.image_size,
+        horizon: int = SPEC.horizon,
+        render_mode: str | None = None,
     ) -> None:
         space = gym.spaces.Box(-BOUND, BOUND, (2,), np.float32)
         super().__init__(image_size, horizon, render_mode, space)

@@ -57,6 +57,10 @@ it takes the state, and its relabelled rewards compare states; an oracle with a 
 refused in one line before any work (offline-rl from the dataset's record, eval and finetune
 from the env).
 
+**Defaults.** What ccrig assumes about an env beyond this protocol (collect's horizon and
+image size, the latent sizes, finetune's epsilon, ...) is its `EnvSpec` (spec.py), registered
+beside the env with `register_spec`; an env without one gets `EnvSpec()`'s.
+
 **What ccrig writes.** `collect` records in `meta/ccrig_collect.json` the horizon, the goal size
 and the action box beside its settings; eval and finetune default to that horizon, and finetune
 refuses another unless `--allow-other-horizon`. `finetune` appends its rollouts to `--dataset`
@@ -114,10 +118,11 @@ class GoalEnv(Protocol):
 class ImageGoalEnv(gym.Env):
     """What the built-in envs share (a user's env need not derive from it): 2-D actions in [-1, 1],
     the observation dict, goals in state space, the distance reward, truncation at `horizon`.
-    A subclass provides `_act(action)`, `_state()`, `_render()` and `_info(state)`."""
+    A subclass provides `_act(action)`, `_state()`, `_render()` and `_info(state)`, and its
+    `fps` and `metadata["render_fps"]` from its `EnvSpec` (ccrig_data/envs/__init__.py)."""
 
-    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
-    fps = 10
+    metadata: dict[str, Any] = {"render_modes": ["rgb_array"]}
+    fps: int  # and metadata["render_fps"]: the subclass's EnvSpec's
     _image: Frame  # the latest observation's, which `render` returns
     _goal: np.ndarray
     _color: np.ndarray  # the episode's context

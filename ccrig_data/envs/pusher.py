@@ -12,6 +12,7 @@ import gymnasium as gym
 import mujoco
 import numpy as np
 
+from ccrig_data.envs import PUSHER as SPEC
 from ccrig_data.envs.protocol import ImageGoalEnv
 
 TIMESTEP = 0.002
@@ -85,10 +86,15 @@ class MultiColorPusherEnv(ImageGoalEnv):
     metric_names = ("hand_distance", "puck_distance", "hand_puck_distance", "success")
     context_names = ("color",)
     state_names = ["hand_x", "hand_y", "puck_x", "puck_y"]
-    robot_type = "ccrig_mocap_hand"
+    robot_type = SPEC.robot_type
+    fps = SPEC.fps
+    metadata = {**ImageGoalEnv.metadata, "render_fps": SPEC.fps}
 
     def __init__(
-        self, image_size: int = 48, horizon: int = 100, render_mode: str | None = None
+        self,
+        image_size: int = SPEC.image_size,
+        horizon: int = SPEC.horizon,
+        render_mode: str | None = None,
     ) -> None:
         state_low = np.concatenate([HAND_LOW, TABLE_LOW]).astype(np.float32)
         state_high = np.concatenate([HAND_HIGH, TABLE_HIGH]).astype(np.float32)
