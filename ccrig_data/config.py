@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from ccrig_data.errors import CcrigError, check_range
+from ccrig_data.io import RESTORE_DATASET, load_config
 
 COLLECT_CONFIG = "meta/ccrig_collect.json"
 Device = Literal["auto", "cpu", "cuda"]
@@ -113,10 +114,5 @@ class CollectConfig:
 
 def read_collect_config(root: Path) -> CollectConfig | None:
     """What `ccrig collect` recorded in a dataset (COLLECT_CONFIG), checked; None for others."""
-    from ccrig_data.io import RESTORE_DATASET, read_json_file, typed
-
     path = Path(root) / COLLECT_CONFIG
-    if not path.is_file():
-        return None
-    raw = read_json_file(path, RESTORE_DATASET)
-    return typed(CollectConfig, raw, str(path), RESTORE_DATASET, extra=True)
+    return load_config(CollectConfig, path, RESTORE_DATASET) if path.is_file() else None

@@ -12,7 +12,7 @@ import shutil
 import tempfile
 import types
 import typing
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any, Literal
 
@@ -53,20 +53,24 @@ def read_json(path: Path) -> Any:
 
 
 def save_config(config: Any, directory: Path) -> None:
-    """Save a config dataclass as config.json next to the outputs it produced."""
-    write_json(Path(directory) / "config.json", dataclasses.asdict(config))
+    """Save a config dataclass as config.json next to the outputs it produced, with the kind of
+    run it makes (its class's `run_kind`), which `output_kind` reads back."""
+    saved = dataclasses.asdict(config)
+    kind = getattr(config, "run_kind", None)
+    write_json(Path(directory) / "config.json", saved if kind is None else {"kind": kind, **saved})
 
 
 RESTORE_DATASET = "restore it from a copy (`ccrig pull`) or recollect"  # a dataset's damaged file
 _DAMAGED_RUN = "the run's config.json is damaged: restore it or start a new run"
 
 
-def load_config[T](cls: type[T], source: Path | dict) -> T:
+def load_config[T](cls: type[T], source: Path | dict, fix: str = _DAMAGED_RUN) -> T:
     """Rebuild a config dataclass (nested ones too) from its saved JSON, every value checked by
-    `typed` (keys it no longer has are ignored: runs of other ccrig versions load)."""
+    `typed` (keys it no longer has are ignored: runs of other ccrig versions load, and so does
+    the `kind` that `save_config` adds); a damaged file is refused naming `fix`."""
     where = "a saved config" if isinstance(source, dict) else str(source)
-    raw = source if isinstance(source, dict) else read_json_file(source, _DAMAGED_RUN)
-    return typed(cls, raw, where, _DAMAGED_RUN, extra=True)
+    raw = source if isinstance(source, dict) else read_json_file(source, fix)
+    return typed(cls, raw, where, fix, extra=True)
 
 
 def read_json_file(path: Path, fix: str) -> Any:
@@ -166,7 +170,8 @@ def safe_join(root: Path, relative: str) -> Path:
 
 
 def output_kind(path: Path) -> str | None:
-    """`dataset`, `vae-run`, `rl-run`, `finetune-run`, or None for anything else."""
+    """`dataset`, `vae-run`, `rl-run`, `finetune-run`, or None for anything else: the `kind` its
+    config.json names (`save_config`), told from the config's keys for a run saved before."""
     path = Path(path)
     if (path / "meta" / "info.json").is_file():
         return "dataset"
@@ -176,6 +181,8 @@ def output_kind(path: Path) -> str | None:
         return None
     if not isinstance(config, dict):
         return None
+    if isinstance(config.get("kind"), str):
+        return config["kind"]
     if "model" in config and "z_dim" in config:
         return "vae-run"
     if "run" in config and "env" in config:
@@ -262,28 +269,44 @@ def prepare_run_dir(
     resume: bool,
     overwrite: bool,
     resumable: frozenset[str] = frozenset(),
-    kind: str = "rl-run",
     inputs: tuple[Path, ...] = (),
+    resolve: Callable[[Any], Any] | None = None,
+    keep_saved: bool = False,
 ) -> Path:
-    """Make a stage's output directory, never clobbering earlier results unless asked.
+    """Make a stage's run directory, never clobbering earlier results unless asked; every stage's
+    run goes through here. The run's kind is its config class's `run_kind`.
 
-    `--resume` needs the run's config.json and the same settings (except `resumable` ones, such
-    as the step count); a non-empty directory is replaced only with `overwrite`, and only when it
-    is a run of the same `kind` that is none of `inputs` (`replace_output`).
+    `--resume` needs the run's config.json, of a run of the same kind, and the same settings
+    (except `resumable` ones, such as the step count): the saved config is read with `load_config`
+    and its unset defaults filled by `resolve` (the stage's own), so a run saved before a default
+    was written out (`null`) resumes with the command that started it. With `keep_saved` (train-
+    vae) the run goes on with its saved settings instead, whatever else the command says, and
+    --resume of an empty or absent directory starts the run. A non-empty directory is replaced
+    only with `overwrite`, and only when it is a run of the same kind that is none of `inputs`
+    (`replace_output`).
     """
-    out = Path(out)
+    out, kind = Path(out), type(config).run_kind
     check_out_dir(out)
-    if resume:
-        if not (out / "config.json").is_file():
-            raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
-        # load_config: a setting the run was saved without (an older ccrig) takes its default
-        saved = dataclasses.asdict(load_config(type(config), out / "config.json"))
-        mine = dataclasses.asdict(config)
-        diff = sorted(k for k in mine if k not in resumable and saved[k] != mine[k])
-        if diff:
-            raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
+    if resume and (out / "config.json").is_file():
+        found = output_kind(out)
+        if found != kind:
+            what = f"a {found}" if found else "not a ccrig run"
+            raise CcrigError(
+                f"cannot --resume {out}: it is {what}, and this command writes a {kind}"
+            )
+        saved = load_config(type(config), out / "config.json")  # a damaged one is refused
+        if not keep_saved:
+            saved = dataclasses.asdict(resolve(saved) if resolve is not None else saved)
+            mine = dataclasses.asdict(config)
+            diff = sorted(k for k in mine if k not in resumable and saved[k] != mine[k])
+            if diff:
+                raise CcrigError(f"--resume with different settings ({', '.join(diff)}) than {out}")
         return out
+    if resume and not keep_saved:
+        raise CcrigError(f"nothing to resume in {out} (no config.json); drop --resume")
     if out.exists() and any(out.iterdir()):
+        if resume:
+            raise CcrigError(f"{out} has no config.json; it is not a {kind} to --resume")
         if not overwrite:
             raise CcrigError(f"{out} exists and is not empty; pass --resume or --overwrite")
         replace_output(out, kind, inputs)

@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass, field
-from typing import Any, Literal, Protocol, TypedDict, get_args
+from typing import Any, ClassVar, Literal, Protocol, TypedDict, get_args
 
 from ccrig_data.config import CollectConfig, Device, option
 from ccrig_data.errors import CcrigError, check_range
@@ -61,6 +61,7 @@ def resolved[T](value: T | None, flag: str) -> T:
 class VAETrainConfig:
     """Everything a VAE run depends on; saved as RUN_DIR/config.json with defaults resolved."""
 
+    run_kind: ClassVar[str] = "vae-run"  # written in config.json (io.save_config)
     dataset: str = option("datasets/pusher", "dataset directory or repo id", required=True)
     out: str = option("runs/vae", "run directory to write", required=True)
     model: VAEKind = option("ccvae", "ccvae (CC-RIG) or vae (the RIG baseline)")
@@ -196,6 +197,7 @@ class RelabelConfig:
 class OfflineRLConfig:
     """Everything an offline-rl run depends on; saved as RL_DIR/config.json."""
 
+    run_kind: ClassVar[str] = "rl-run"  # written in config.json (io.save_config)
     dataset: str = option(help="dataset directory or repo id")
     out: str = option(help="RL run directory to write")
     method: Method = option("ccrig", "ccrig (CC-VAE), rig (VAE) or oracle (true state)")
@@ -244,6 +246,7 @@ class OfflineRLConfig:
 class FinetuneConfig:
     """Everything a finetune run depends on; saved as FT_DIR/config.json."""
 
+    run_kind: ClassVar[str] = "finetune-run"  # written in config.json (io.save_config)
     run: str = option(help="the offline-rl run to start from")
     dataset: str = option(
         help="the dataset the rollouts are appended to: it grows (copy it first to keep it as it is)"

@@ -276,9 +276,7 @@ def finetune(
             torch.set_num_threads(config.threads)
         vae_dir = Path(offline.vae) if offline.vae else None
         inputs = (ds.root, Path(config.run), *([vae_dir] if vae_dir else []))
-        out = prepare_run_dir(
-            config.out, config, resume, overwrite, RESUMABLE, "finetune-run", inputs
-        )
+        out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, inputs)
         seed_everything(config.seed)
         encoder = load_encoder(offline.vae, str(device)) if offline.vae is not None else None
         latents = dataset_latents(ds, method, encoder, vae_dir, progress=progress)

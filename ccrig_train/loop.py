@@ -34,6 +34,17 @@ from tqdm import tqdm
 from ccrig_data.errors import CcrigError
 
 Scalars = Mapping[str, "torch.Tensor | float"]
+_NON_FINITE_FIX = "lower the learning rate or check the data (`ccrig info`), then --resume"
+
+
+def check_finite(values: Mapping[str, float], when: str, kept: int | None, fix: str) -> None:
+    """The one NaN / inf check of every stage: a non-finite value stops the run in one line that
+    names it, `when`, the checkpoint `kept` (the last good one: nothing is saved after it; None
+    or 0 for none yet) and `fix`."""
+    bad = sorted(k for k, v in values.items() if not math.isfinite(v))
+    if bad:
+        kept_text = f"checkpoint {kept} kept (the last before it)" if kept else "no checkpoint yet"
+        raise CcrigError(f"{', '.join(bad)} became {values[bad[0]]} {when}; {kept_text}; {fix}")
 
 
 @dataclass
@@ -116,13 +127,7 @@ class TrainingLoop:
                 log_due, saving = i % c.log_every == 0 or last, i % c.save_every == 0 or last
                 if log_due or saving:
                     means = {k: float(v) / counts[k] for k, v in sums.items()}
-                    bad = sorted(k for k, v in means.items() if not math.isfinite(v))
-                    if bad:
-                        raise CcrigError(
-                            f"{', '.join(bad)} became {means[bad[0]]} by {self.unit} {i}; "
-                            f"checkpoint {saved or 'none'} kept (the last before it); lower the "
-                            "learning rate or check the data (`ccrig info`), then --resume"
-                        )
+                    check_finite(means, f"by {self.unit} {i}", saved, _NON_FINITE_FIX)
                     if log_due:
                         rate = (i - start) / max(time.perf_counter() - t0, 1e-9)
                         self.log("train", {**means, f"{self.unit}s_per_s": rate})

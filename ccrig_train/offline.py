@@ -153,7 +153,7 @@ def train_offline(
     check_method(config.method, encoder)
     vae_dir = Path(config.vae) if config.vae else None
     inputs = (ds.root, *([vae_dir] if vae_dir else []))
-    out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, "rl-run", inputs)
+    out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, inputs)
     check_run_dataset(out, ds, resume)
     seed_everything(config.seed)
 

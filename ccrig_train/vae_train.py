@@ -23,6 +23,7 @@ Defaults, and where they leave the authors' settings (docs/original-settings.md)
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 from pathlib import Path
 from typing import TypedDict
@@ -34,22 +35,15 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.transforms import v2
 
-from ccrig_data.dataset import Dataset, record_run_dataset
+from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
-from ccrig_data.io import (
-    check_batch_size,
-    check_out_dir,
-    load_config,
-    replace_output,
-    save_config,
-    write_atomic,
-)
+from ccrig_data.io import check_batch_size, load_config, prepare_run_dir, save_config, write_atomic
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
 from ccrig_train.configs import VAETrainConfig, resolved
 from ccrig_train.device import seed_everything
 from ccrig_train.distributed import ProcessGroup, process_group
-from ccrig_train.loop import Cadence, TrainingLoop
+from ccrig_train.loop import Cadence, TrainingLoop, check_finite
 from ccrig_train.models import CCVAE, VAE, build_model
 
 
@@ -176,23 +170,12 @@ def to_uint8(x: torch.Tensor) -> np.ndarray:
     return (x.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
-def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool, ds) -> bool:
-    """Return True when resuming an existing run (on the dataset it started on); refuse to mix
-    runs otherwise."""
-    from ccrig_data.dataset import check_run_dataset
-
-    check_out_dir(run_dir)
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if resume:
-            if not (run_dir / "config.json").is_file():
-                raise CcrigError(f"{run_dir} has no config.json; it is not a VAE run to --resume")
-            check_run_dataset(run_dir, ds, resume)
-            return True
-        if not overwrite:
-            raise CcrigError(f"{run_dir} is not empty; pass --resume to continue it or --overwrite")
-        replace_output(run_dir, "vae-run", (ds.root,))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return False
+def _open_run_dir(config: VAETrainConfig, resume: bool, overwrite: bool, ds: Dataset) -> bool:
+    """Whether the run resumes (on the dataset it started on, with its saved settings:
+    `_run_config`); `io.prepare_run_dir` makes the directory or refuses."""
+    out = prepare_run_dir(config.out, config, resume, overwrite, inputs=(ds.root,), keep_saved=True)
+    check_run_dataset(out, ds, resume)
+    return resume and (out / "config.json").is_file()
 
 
 def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETrainConfig:
@@ -362,13 +345,10 @@ class VAEUpdate:
         self.opt.zero_grad(set_to_none=True)
         terms["loss"].backward()  # DDP all-reduces the gradients here
         terms = self.group.mean({k: v.detach() for k, v in terms.items()})
-        if not torch.isfinite(terms["loss"]):  # the same verdict in every process
-            kept = latest_step(self.run_dir)
-            raise CcrigError(
-                f"loss became {terms['loss'].item()} at step {done - 1}; "
-                f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
-                "lower --lr or --beta-end and --resume or --overwrite"
-            )
+        loss = float(terms["loss"])  # every step, before the update: NaN never reaches the weights
+        if not math.isfinite(loss):  # the same verdict in every process, worded by check_finite
+            fix = "lower --lr or --beta-end and --resume or --overwrite"
+            check_finite({"loss": loss}, f"at step {done - 1}", latest_step(self.run_dir), fix)
         self.opt.step()
         return {**terms, "beta": beta}
 
@@ -380,7 +360,7 @@ def train_vae(
     group, device = process_group(config.device)  # one process, or one of a launcher's
     run_dir = Path(config.out)
     ds = Dataset.open(config.dataset)  # fail on a bad dataset before touching the run dir
-    resuming = group.share(_prepare_run_dir(run_dir, resume, overwrite, ds) if group.main else None)
+    resuming = group.share(_open_run_dir(config, resume, overwrite, ds) if group.main else None)
     config = _run_config(config, ds, resuming, group.world)
     frames = _shared_frames(config, ds, group, progress)
     config = dataclasses.replace(config, image_key=frames.image_key)

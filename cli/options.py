@@ -115,9 +115,18 @@ def _flatten(cls: type, raw: dict[str, Any], path: tuple[str, ...] = ()) -> dict
 
 def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
     """A saved config.json as flat field values, each checked against its field's type (an
-    unknown key, a wrong type or a null nested config is one line naming it)."""
+    unknown key, a wrong type or a null nested config is one line naming it), and the run kind
+    it names (`io.save_config`) against the command's."""
     fix = "fix that key in the file, or pass the setting as a flag"
     raw = read_json_file(path, "pass a config.json that ccrig saved")
+    if isinstance(raw, dict) and "kind" in raw:
+        raw = dict(raw)
+        kind, wanted = raw.pop("kind"), getattr(cls, "run_kind", None)
+        if kind != wanted:
+            raise CcrigError(
+                f"--config {path} is the config of a {kind}, not of a {wanted or 'run'}; pass the "
+                "config.json of a run of this command"
+            )
     typed(cls, raw, f"--config {path}", fix)
     return _flatten(cls, raw)
 

@@ -68,3 +68,18 @@ def test_a_broken_config_file_is_one_line(tmp_path, bad):
     result = CliRunner().invoke(app, ["offline-rl", "--config", str(path)])
     assert result.exit_code == 2 and result.stderr.startswith("error: ")
     assert str(path) in result.stderr
+
+
+def test_a_config_of_another_stage_is_refused_naming_its_kind(tmp_path):
+    """A config.json names its run's kind (io.save_config); `--config` of another stage's run is
+    one line naming both, before any work."""
+    from ccrig_data.io import save_config
+    from ccrig_train.configs import VAETrainConfig
+
+    save_config(VAETrainConfig(dataset="d", out=str(tmp_path / "vae")), tmp_path / "vae")
+    path = tmp_path / "vae" / "config.json"
+    out = tmp_path / "rl"
+    result = CliRunner().invoke(app, ["offline-rl", "--config", str(path), "--out", str(out)])
+    assert result.exit_code == 2 and result.stderr.startswith("error: ")
+    assert f"--config {path} is the config of a vae-run, not of a rl-run" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and not out.exists()
