@@ -31,7 +31,7 @@ import numpy as np
 from tqdm import tqdm
 
 from ccrig_data.config import COLLECT_CONFIG, CollectConfig, parts_dir, read_collect_config
-from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env
+from ccrig_data.envs import GoalEnv, env_fps, env_spec, goal_dim, make_env
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import (
     check_deletable,
@@ -250,6 +250,11 @@ def _collect(
     config.validate()  # before importing lerobot (seconds): bad input fails fast
     from ccrig_data.dataset import dataset_features  # lerobot: see the imports above
 
+    spec = env_spec(config.env)  # the env's defaults, so that what collect records is resolved
+    if config.image_size is None:
+        config = dataclasses.replace(config, image_size=spec.image_size)
+    if config.horizon is None:  # None here too: the env's own, read from it below
+        config = dataclasses.replace(config, horizon=spec.horizon)
     with contextlib.closing(_make_env(config)) as probe:
         features = dataset_features(probe)
         fps = env_fps(probe)

@@ -48,7 +48,9 @@ class CollectConfig:
     workers: int = option(
         0, "worker processes (0: one per CPU core); 2+ write a part each, merged at the end"
     )
-    image_size: int = option(48, "rendered image size in pixels (square)")
+    image_size: int | None = option(
+        None, "rendered image size in pixels, square (default: the env's, 48 for ours)"
+    )
     ou_theta: float = option(0.15, "Ornstein-Uhlenbeck noise: mean reversion (authors: 0.15)")
     ou_sigma: float = option(0.3, "Ornstein-Uhlenbeck noise: scale (authors: 0.3)")
     task_start_fraction: float = option(
@@ -71,7 +73,8 @@ class CollectConfig:
     def validate(self) -> None:
         check_range("--episodes", self.episodes, 1, 10_000_000)
         self.episode_range()
-        check_range("--image-size", self.image_size, 8, 1024)
+        if self.image_size is not None:
+            check_range("--image-size", self.image_size, 8, 1024)
         check_range("--seed", self.seed, 0, 2**32 - 1)
         check_range("flush_episodes", self.flush_episodes, 1, 1_000_000)
         check_range("--task-start-fraction", self.task_start_fraction, 0.0, 1.0)

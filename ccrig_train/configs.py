@@ -50,8 +50,8 @@ MAX_IMAGE_SIZE = 256
 
 
 def resolved[T](value: T | None, flag: str) -> T:
-    """A setting that has a default per env (None until `vae_train.resolve_defaults` fills it);
-    refused while it is still None."""
+    """A setting whose default depends on the env or the data (None until its stage's
+    `resolve_defaults` fills it); refused while it is still None."""
     if value is None:
         raise CcrigError(f"{flag} is unset: resolve the config's defaults first")
     return value
@@ -71,9 +71,11 @@ class VAETrainConfig:
     device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
     image_key: str | None = option(None, "image or video feature (default: the dataset's only one)")
     image_size: int = option(48, "model input size in pixels (48, 64, 84, ...)")
-    z_dim: int | None = option(None, "z_t size (VAE: latent size); default per env (pusher 6/4)")
+    z_dim: int | None = option(
+        None, "z_t size (VAE: latent size); default: the data's env's (pusher 6 / VAE 4)"
+    )
     context_dim: int | None = option(
-        None, "z_c size of the CC-VAE (default per env: pusher 4, nav2d 8)"
+        None, "z_c size of the CC-VAE (default: the data's env's, pusher 4, nav2d 8)"
     )
     channels: list[int] = option(list(CONV_CHANNELS), "conv channels of the encoders")
     hidden: list[int] = option(list(ENCODER_HIDDEN), "fully connected sizes after the convs")
@@ -82,8 +84,8 @@ class VAETrainConfig:
     beta_start: float = option(1e-5, "KL weight at step 0 (authors: 1; see vae_train's docstring)")
     beta_end: float = option(1e-5, "KL weight at --beta-steps (authors: 50)")
     beta_steps: int | None = option(None, "steps of the linear beta ramp (default: --steps)")
-    lr: float | None = option(None, "Adam learning rate (default 1e-3)")
-    weight_decay: float | None = option(None, "Adam weight decay (default 0)")
+    lr: float = option(1e-3, "Adam learning rate")
+    weight_decay: float = option(0.0, "Adam weight decay")
     val_fraction: float = option(0.1, "fraction of episodes held out for validation")
     val_pairs: int = option(1024, "fixed validation pairs scored every --eval-every")
     color_jitter: list[float] = option(
@@ -111,8 +113,8 @@ class VAETrainConfig:
         if len(self.color_jitter) != 4:
             raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {self.color_jitter}")
         check_range("--steps", self.steps, 1, 100_000_000)
-        check_range("--lr", resolved(self.lr, "--lr"), 1e-12, 1.0)
-        check_range("--weight-decay", resolved(self.weight_decay, "--weight-decay"), 0.0, 1.0)
+        check_range("--lr", self.lr, 1e-12, 1.0)
+        check_range("--weight-decay", self.weight_decay, 0.0, 1.0)
         check_range("--z-dim", resolved(self.z_dim, "--z-dim"), 1, 4096)
         check_range("--seed", self.seed, 0, 2**32 - 1)
         if self.beta_start < 0 or self.beta_end < 0:
@@ -195,7 +197,8 @@ class RelabelConfig:
 
 @dataclass
 class OfflineRLConfig:
-    """Everything an offline-rl run depends on; saved as RL_DIR/config.json."""
+    """Everything an offline-rl run depends on; saved as RL_DIR/config.json with defaults
+    resolved."""
 
     run_kind: ClassVar[str] = "rl-run"  # written in config.json (io.save_config)
     dataset: str = option(help="dataset directory or repo id")
@@ -216,7 +219,7 @@ class OfflineRLConfig:
     eval_every: int = option(0, "updates between evaluations (0: none)")
     eval_episodes: int = option(10, "episodes per evaluation")
     eval_horizon: int | None = option(
-        None, "steps per evaluation episode (default: the data's horizon)"
+        None, "steps per evaluation episode (default: the data's horizon, else the env's)"
     )
     cache_dir: str | None = option(
         None, "latent cache (default: $CCRIG_CACHE/latents, else VAE_RUN/latents)"
@@ -244,7 +247,8 @@ class OfflineRLConfig:
 
 @dataclass
 class FinetuneConfig:
-    """Everything a finetune run depends on; saved as FT_DIR/config.json."""
+    """Everything a finetune run depends on; saved as FT_DIR/config.json with defaults resolved
+    (`finetune.resolve_defaults`)."""
 
     run_kind: ClassVar[str] = "finetune-run"  # written in config.json (io.save_config)
     run: str = option(help="the offline-rl run to start from")
@@ -262,7 +266,7 @@ class FinetuneConfig:
     offline_fraction: float = option(0.5, "share of each batch from the offline (random) data")
     exploration_sigma: float = option(0.3, "Gaussian action noise (times the action scale)")
     epsilon: float | None = option(
-        None, "random-action probability (default: pusher 0.3, else 0.2)"
+        None, "random-action probability (default: the env's, pusher 0.3, nav2d 0.2)"
     )
     eval_every: int = option(10, "episodes between evaluations (0: only at the start and end)")
     eval_episodes: int = option(10, "episodes per evaluation")
@@ -352,8 +356,8 @@ class Scale:
     task_start_fraction: float = 0.0  # random episodes whose objects start at the task start
     bc_alpha: float = 0.0  # TD3+BC's alpha (0: plain TD3)
     critic_layer_norm: bool = False
-    # steps of an evaluation / finetune episode, when tasks are longer than the random episodes
-    # (pusher: 100-step tasks, 50-step random data); None: the data's horizon
+    # steps of an evaluation / finetune episode; None: the env's `EnvSpec.task_horizon` (the
+    # pusher's 100-step tasks, longer than its 50-step random data), else the data's horizon
     task_horizon: int | None = None
 
 
@@ -378,19 +382,17 @@ SCALES: dict[str, dict[str, Scale]] = {
         "nav2d": Scale(
             1000, 20, 2000, 4000, 20, (0,), curve_points=2, hidden=(256, 256), vae_batch=64
         ),
-        "pusher": Scale(
-            60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256), task_horizon=100
-        ),
+        "pusher": Scale(60, 50, 800, 2000, 10, (0,), curve_points=2, hidden=(256, 256)),
     },
     "small": {
         "nav2d": Scale(1000, 20, 2500, 6000, 30, (0, 1), finetune_episodes=20),
-        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10, task_horizon=100),
+        "pusher": Scale(400, 50, 2500, 6000, 20, (0, 1), finetune_episodes=10),
     },
     # small's data and RL with 3x the VAE training: does a better representation separate the
     # methods? (copying small's work dir in first resumes its VAE runs instead of starting over)
     "medium": {
         "nav2d": Scale(1000, 20, 7500, 6000, 30, (0, 1)),
-        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1), task_horizon=100),
+        "pusher": Scale(400, 50, 7500, 6000, 20, (0, 1)),
     },
     # The profile that shows the paper's effect on this 2-core CPU (docs/reproduction.md): enough
     # online finetuning for the oracle to push (60k env steps on the pusher), 3 seeds, 2 jobs.
@@ -407,7 +409,6 @@ SCALES: dict[str, dict[str, Scale]] = {
             50,
             finetune_episodes=600,
             finetune_evals=12,
-            task_horizon=100,
             task_start_fraction=1.0,
             bc_alpha=10.0,
             critic_layer_norm=True,
@@ -417,9 +418,7 @@ SCALES: dict[str, dict[str, Scale]] = {
     },
     "paper": {
         "nav2d": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=500),
-        "pusher": Scale(
-            1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000, task_horizon=100
-        ),
+        "pusher": Scale(1000, 100, 150_000, 100_000, 50, (0, 1, 2), finetune_episodes=1000),
     },
 }
 

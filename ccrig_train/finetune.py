@@ -22,8 +22,10 @@ never duplicates an episode; the agent restarts from its last checkpoint.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from contextlib import ExitStack, closing
+from functools import partial
 from pathlib import Path
 from typing import Any
 
@@ -39,11 +41,11 @@ from ccrig_data.dataset import (
     dataset_features,
     resolve_root,
 )
-from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env, state_dim
+from ccrig_data.envs import GoalEnv, env_fps, env_spec, goal_dim, make_env, state_dim
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import load_config, prepare_run_dir, save_config, writer_lock
 from ccrig_train.buffer import ReplayBuffer
-from ccrig_train.configs import FinetuneConfig, OfflineRLConfig
+from ccrig_train.configs import FinetuneConfig, OfflineRLConfig, resolved
 from ccrig_train.device import resolve_device, seed_everything
 from ccrig_train.encoder import load_encoder
 from ccrig_train.eval_log import PeriodicEval, plot_curves
@@ -55,7 +57,6 @@ from ccrig_train.td3 import TD3
 
 CURVE_CSV = "curve.csv"
 CURVE_PNG = "curve.png"
-DEFAULT_EPSILON = {"pusher": 0.3, "nav2d": 0.2}  # docs/original-settings.md (TD3)
 RESUMABLE = frozenset(  # allow_other_horizon: a run saved before it existed resumes too
     {"episodes", "eval_every", "eval_episodes", "save_every", "device", "threads"}
     | {"allow_other_horizon"}
@@ -103,6 +104,18 @@ def _horizon(config: FinetuneConfig, ds: Dataset, resume: bool) -> int | None:
             "of another length"
         )
     return config.horizon
+
+
+def resolve_defaults(config: FinetuneConfig, env: GoalEnv) -> FinetuneConfig:
+    """Fill the None fields from the env the run steps (made at `_horizon`'s horizon): its
+    spec's epsilon, its horizon, and one update per env step (the authors' schedule)."""
+    eps, updates = config.epsilon, config.updates_per_episode
+    return dataclasses.replace(
+        config,
+        epsilon=env_spec(config.env).epsilon if eps is None else eps,
+        horizon=env.horizon,
+        updates_per_episode=env.horizon if updates is None else updates,
+    )
 
 
 def _check_env(env: GoalEnv, name: str, ds: Dataset, method: str) -> None:
@@ -190,10 +203,8 @@ class OnlineLoop:
         self.done, self.env_steps = done, env_steps
         self.agent, self.encoder = policy.agent, policy.observer.encoder
         self.method, self.run_id = policy.method, str(out.resolve())
-        eps = config.epsilon
-        self.epsilon = DEFAULT_EPSILON.get(config.env, 0.2) if eps is None else eps
-        per_episode = config.updates_per_episode
-        self.updates = env.horizon if per_episode is None else per_episode
+        self.epsilon = resolved(config.epsilon, "epsilon")  # resolve_defaults filled them
+        self.updates = resolved(config.updates_per_episode, "updates_per_episode")
         self.appender: Any = None  # the dataset appender and the loop's logger, set by finetune
         self.log: Any = None
 
@@ -271,12 +282,14 @@ def finetune(
         env = make_env(config.env, image_size=ds.image_size, horizon=horizon)
         env = stack.enter_context(closing(env))
         _check_env(env, config.env, ds, method)
+        config = resolve_defaults(config, env)
         device = resolve_device(config.device)
         if config.threads:
             torch.set_num_threads(config.threads)
         vae_dir = Path(offline.vae) if offline.vae else None
         inputs = (ds.root, Path(config.run), *([vae_dir] if vae_dir else []))
-        out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, inputs)
+        resolve = partial(resolve_defaults, env=env)  # a saved null is the default it stood for
+        out = prepare_run_dir(config.out, config, resume, overwrite, RESUMABLE, inputs, resolve)
         seed_everything(config.seed)
         encoder = load_encoder(offline.vae, str(device)) if offline.vae is not None else None
         latents = dataset_latents(ds, method, encoder, vae_dir, progress=progress)

@@ -165,6 +165,9 @@ def train_offline(
     buffer = build_buffer(latents, train_eps, config.method, config.relabel, config.seed, device)
     check_batch_size(config.td3.batch_size, buffer.num_transitions, "transitions")
     agent, start = _start_agent(config, out, resume, device, buffer, bounds)
+    horizon = GoalReachingPolicy.resumed_horizon(out, ds.horizon) if resume else ds.horizon
+    if config.eval_env is not None and config.eval_horizon is None:  # resolved in config.json
+        config = dataclasses.replace(config, eval_horizon=horizon)
     save_config(config, out)
     record_run_dataset(out, ds)
     write_json(
@@ -176,7 +179,6 @@ def train_offline(
         },
     )
     observer = Observer(config.method, encoder)
-    horizon = GoalReachingPolicy.resumed_horizon(out, ds.horizon) if resume else ds.horizon
     policy = GoalReachingPolicy(agent, observer, config.vae, ds.image_size, horizon)
     policy.save_spec(out)
     evaluate = PeriodicEval(

@@ -34,6 +34,7 @@ import numpy as np
 import torch
 
 from ccrig_data.collect import COLLECT_CONFIG, collect
+from ccrig_data.envs import env_spec
 from ccrig_data.frames import load_frames
 from ccrig_data.io import read_json, write_json
 from ccrig_train.checkpoint import latest_step
@@ -58,8 +59,6 @@ from ccrig_train.finetune import CURVE_CSV, finetune
 from ccrig_train.offline import train_offline
 from ccrig_train.vae_report import vae_report
 from ccrig_train.vae_train import image_grid, train_vae, write_png
-
-OBJECT_METRIC = {"pusher": "puck_distance", "nav2d": "distance"}
 
 
 def _log(message: str) -> None:
@@ -233,10 +232,8 @@ def _mean_std(values: list[float]) -> str:
 
 
 def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int, ...]) -> str:
-    obj = OBJECT_METRIC[env]
-    columns = [obj, "success", "latent_distance"]
-    if env == "pusher":
-        columns.insert(1, "hand_distance")
+    spec = env_spec(env)
+    columns = [spec.object_metric, *spec.other_metrics, "success", "latent_distance"]
     lines = [
         f"# {env}: goal reaching from images ({scale_name} scale, seeds {list(seeds)})",
         "",
@@ -280,7 +277,7 @@ def _method_seed(
     """One method and seed, end to end: offline-rl, eval, then finetune, eval (and from scratch).
 
     Runs in its own process when `--jobs` > 1; everything it writes is under its own names."""
-    scale = cfg.scale_for(env)
+    scale = _scale_for(env, cfg)
     work = _work_dir(env, cfg)
     run = _offline(method, seed, env, data, vaes, scale, work, cfg)
     metrics = _evaluate(run, env, scale, seed, cfg)
@@ -327,13 +324,21 @@ def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
         signal.signal(signal.SIGTERM, previous)
 
 
+def _scale_for(env: str, cfg: ReproduceConfig) -> Scale:
+    """The profile's sizes for `env`, with the env's task horizon unless the profile sets one."""
+    scale = cfg.scale_for(env)
+    if scale.task_horizon is None:
+        scale = dataclasses.replace(scale, task_horizon=env_spec(env).task_horizon)
+    return scale
+
+
 def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
     return Path(cfg.work) / env if cfg.work else Path(cfg.out) / env / "work"
 
 
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
-    scale = cfg.scale_for(env)
+    scale = _scale_for(env, cfg)
     seeds = cfg.seeds or scale.seeds
     out = Path(cfg.out) / env
     work = _work_dir(env, cfg)
@@ -367,7 +372,7 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
     # curves.png: the online learning curves (the paper's figure) when the profile finetunes
-    names = [OBJECT_METRIC[env], "success"]
+    names = [env_spec(env).object_metric, "success"]
     offline_png = out / ("offline_curves.png" if ft_runs else "curves.png")
     plot_curves(runs, "eval.csv", offline_png, f"{env}: offline TD3 updates", names)
     if ft_runs:

@@ -7,10 +7,12 @@ jitter), and evaluation uses its own generator, so `--resume` equals an uninterr
 
 Defaults, and where they leave the authors' settings (docs/original-settings.md), measured on
 300-episode pusher/nav2d datasets, 48 px, batch 64, 500-2000 steps on CPU:
-- Latent sizes follow the dataset's `robot_type`: pusher (z_t, z_c) = (6, 4), VAE 4; nav2d
-  (2, 8), VAE 6 (the authors' z_c of 4 held the walls but not the ball's hue: docs/
-  reproduction.md, section 6); any other dataset (a real robot) gets the pusher's. `--z-dim/--context-dim`
-  override them. Adam lr 1e-3 for both envs (the pusher's 1e-4 barely moves in short runs).
+- Latent sizes are the dataset's env's (`EnvSpec`, ccrig_data/envs/__init__.py; found from the
+  env collect recorded, else the dataset's `robot_type`): pusher (z_t, z_c) = (6, 4), VAE 4;
+  nav2d (2, 8), VAE 6 (the authors' z_c of 4 held the walls but not the ball's hue: docs/
+  reproduction.md, section 6); an env without a spec (a real robot) gets `EnvSpec()`'s, the
+  pusher's. `--z-dim/--context-dim` override them. Adam lr 1e-3 for both envs (the pusher's 1e-4
+  barely moves in short runs).
 - The loss keeps the authors' form: per-pixel mean MSE plus beta times the KL summed over dims.
   With that scaling, their beta (1 -> 50) outweighs the reconstruction by orders of magnitude,
   and so does their L2 weight decay (1e-4 / 1e-3): on the pusher, whose puck covers ~3% of the
@@ -26,7 +28,6 @@ import dataclasses
 import math
 import warnings
 from pathlib import Path
-from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -36,6 +37,7 @@ from torch import nn
 from torchvision.transforms import v2
 
 from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
+from ccrig_data.envs import EnvSpec, env_spec
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
 from ccrig_data.io import check_batch_size, load_config, prepare_run_dir, save_config, write_atomic
@@ -47,38 +49,20 @@ from ccrig_train.loop import Cadence, TrainingLoop, check_finite
 from ccrig_train.models import CCVAE, VAE, build_model
 
 
-# Keyed by the dataset's robot_type: the authors' latent sizes (but nav2d's z_c), lr and weight
-# decay as measured (module docstring); any other dataset gets the pusher's, the richer scene.
-class EnvDefaults(TypedDict):
-    z_dim: int
-    context_dim: int
-    vae_z_dim: int
-    lr: float
-    wd: float
+def dataset_spec(ds: Dataset) -> EnvSpec:
+    """The spec of the env a dataset came from: the env collect recorded, else its robot type."""
+    env = ds.collection.env if ds.collection is not None else None
+    return env_spec(env, ds.info.get("robot_type"))
 
 
-ENV_DEFAULTS: dict[str, EnvDefaults] = {
-    "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 0.0},
-    "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
-}
-FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
-
-
-def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfig:
-    """Fill the None fields from the dataset's robot type (its env) and the run length."""
-    env = FALLBACK_DEFAULTS if robot is None else ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
+def resolve_defaults(config: VAETrainConfig, spec: EnvSpec) -> VAETrainConfig:
+    """Fill the None fields from the data's env (`dataset_spec`) and the run length."""
     vae = config.model == "vae"
-    z_dim = config.z_dim if config.z_dim is not None else env["vae_z_dim" if vae else "z_dim"]
+    z_dim = config.z_dim if config.z_dim is not None else spec.vae_z_dim if vae else spec.z_dim
     context_dim = 0 if vae else config.context_dim
-    context_dim = env["context_dim"] if context_dim is None else context_dim
-    return dataclasses.replace(
-        config,
-        z_dim=z_dim,
-        context_dim=context_dim,
-        beta_steps=config.beta_steps or config.steps,
-        lr=config.lr if config.lr is not None else env["lr"],
-        weight_decay=config.weight_decay if config.weight_decay is not None else env["wd"],
-    )
+    context_dim = spec.context_dim if context_dim is None else context_dim
+    beta_steps = config.beta_steps or config.steps
+    return dataclasses.replace(config, z_dim=z_dim, context_dim=context_dim, beta_steps=beta_steps)
 
 
 def make_model(config: VAETrainConfig) -> CCVAE | VAE:
@@ -187,7 +171,7 @@ def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETr
             saved, steps=config.steps, device=config.device, out=config.out
         )
     else:
-        config = resolve_defaults(config, ds.info.get("robot_type"))
+        config = resolve_defaults(config, dataset_spec(ds))
     config.validate()
     if config.batch_size % world:
         raise CcrigError(
@@ -367,8 +351,7 @@ def train_vae(
 
     seed_everything(config.seed)
     model = make_model(config).to(device)
-    lr, weight_decay = resolved(config.lr, "lr"), resolved(config.weight_decay, "weight_decay")
-    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     rng = np.random.default_rng(config.seed)
     train_rows, val_rows = _split_rows(frames, config, ds)
     if group.main:

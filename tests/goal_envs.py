@@ -9,6 +9,8 @@ import time
 import gymnasium as gym
 import numpy as np
 
+from ccrig_data.envs import EnvSpec, register_spec
+
 
 class NoGoalsEnv(gym.Env):
     """A coloured dot on a white square; actions move it. Lacks `set_goal` and `render_goal`."""
@@ -205,3 +207,21 @@ for _id, _cls, _kwargs in (
 ):
     if _id not in gym.registry:
         gym.register(id=_id, entry_point=_cls, kwargs=_kwargs)
+
+
+class RatelessDotEnv(DotEnv):
+    """DotEnv that states no rate (no `fps`, no metadata["render_fps"]): its EnvSpec gives one."""
+
+    fps = None
+    robot_type = "ccrig_test_rateless_dot"
+
+
+# A user's env with ccrig defaults of its own, registered beside it (ccrig_data/envs/spec.py):
+# collect renders it at 24 px for 5 steps, at 7 Hz; train-vae gives it (z_t, z_c) = (3, 2) and
+# the VAE 2; finetune explores with epsilon 0.5. The fields left out keep EnvSpec()'s.
+DOT_SPEC = EnvSpec(
+    horizon=5, fps=7, image_size=24, z_dim=3, context_dim=2, vae_z_dim=2, epsilon=0.5
+)
+if "ccrig_test/SpecDot-v0" not in gym.registry:
+    gym.register(id="ccrig_test/SpecDot-v0", entry_point=RatelessDotEnv)
+register_spec("ccrig_test/SpecDot-v0", DOT_SPEC)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -22,6 +23,7 @@ from ccrig_data.dataset import (
     read_columns,
     read_episode_records,
 )
+from ccrig_data.errors import CcrigError
 from ccrig_train.finetune import FinetuneConfig, finetune
 from ccrig_train.latents import dataset_latents
 from ccrig_train.offline import OfflineRLConfig, train_offline
@@ -268,6 +270,31 @@ def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, m
         )
     a, b = weights["straight"], weights["resumed"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
+def test_a_run_saved_with_null_defaults_resumes_and_its_config_shows_them_resolved(
+    offline_run, tmp_path
+):
+    """config.json shows the defaults resolved (the env's epsilon, the data's horizon, one
+    update per step) and names its kind; a run saved before, with nulls and no kind (as users
+    have them), resumes with the same command: io.prepare_run_dir reads a null as its default."""
+    data, rl = offline_run
+    out = tmp_path / "ft"
+    config = FinetuneConfig(
+        run=str(rl), dataset=str(fresh_copy(data, tmp_path)), env="nav2d", out=str(out),
+        episodes=1, eval_every=0, eval_episodes=1, save_every=1, device="cpu",
+    )  # fmt: skip
+    finetune(config, progress=False)
+    saved = json.loads((out / "config.json").read_text())
+    assert saved["kind"] == "finetune-run"
+    assert (saved["epsilon"], saved["horizon"], saved["updates_per_episode"]) == (0.2, 10, 10)
+    old = {k: v for k, v in saved.items() if k != "kind"}
+    old.update(epsilon=None, horizon=None, updates_per_episode=None)
+    (out / "config.json").write_text(json.dumps(old))
+    finetune(dataclasses.replace(config, episodes=2), resume=True, progress=False)
+    assert json.loads((out / "config.json").read_text()) == {**saved, "episodes": 2}
+    with pytest.raises(CcrigError, match=r"different settings \(epsilon\)"):
+        finetune(dataclasses.replace(config, episodes=3, epsilon=0.5), resume=True, progress=False)
 
 
 def test_from_scratch_starts_from_fresh_networks_with_the_same_buffer(offline_run, tmp_path):

@@ -98,6 +98,23 @@ def test_methods_are_defined_once():
                 assert module.METHODS is configs.METHODS, name
 
 
+def test_env_defaults_are_stated_once_in_the_env_specs():
+    """What ccrig assumes about an env is its `EnvSpec` (ccrig_data/envs/): no other module
+    compares a name with a built-in env's or keys a table by them, but the specs' registration
+    (envs/__init__.py) and reproduce's per-env profiles (`SCALES`, configs.py)."""
+    envs = {"pusher", "nav2d"}
+    allowed = {ROOT / "ccrig_data/envs/__init__.py", ROOT / "ccrig_train/configs.py"}
+    for path in _sources():
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.Compare):
+                sides = [node.left, *node.comparators]
+                named = {s.value for s in sides if isinstance(s, ast.Constant)}
+                assert not named & envs, f"{path}:{node.lineno} compares with an env's name"
+            if isinstance(node, ast.Dict) and path not in allowed:
+                keys = {k.value for k in node.keys if isinstance(k, ast.Constant)}
+                assert not keys & envs, f"{path}:{node.lineno} keys a table by env names"
+
+
 def _imports() -> dict[str, bool]:
     """Third-party top-level name -> whether some import of it runs at module import (False:
     every import of it sits inside a function, run only when that function is)."""

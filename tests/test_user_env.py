@@ -23,6 +23,7 @@ from ccrig_train.policy import GoalReachingPolicy
 from ccrig_train.td3 import TD3Config
 
 SLIDE = "goal_envs:ccrig_test/Slide-v0"
+SPEC_DOT = "goal_envs:ccrig_test/SpecDot-v0"  # a user's env with an EnvSpec of its own
 BARE = "goal_envs:ccrig_test/SlideNoContext-v0"
 ROOT = Path(__file__).parent.parent
 TINY = TD3Config(hidden=[16, 16], batch_size=8)
@@ -222,3 +223,49 @@ def test_the_contract_is_written_where_users_read():
         for needle in ("render_fps", "module:Id", "appends", "copy", "not show the goal"):
             assert needle in flat, needle
         assert "leave the state unchanged" in flat or "without changing the current state" in flat
+
+
+def test_a_users_env_states_its_defaults_in_its_spec_and_every_stage_reads_them(tmp_path):
+    """An `EnvSpec` registered beside a user's env (tests/goal_envs.py) is what ccrig defaults
+    to: collect's image size and horizon, the rate of an env that states none, train-vae's
+    latent sizes (found from the env the dataset records), finetune's epsilon, each written
+    resolved in the configs; a field it leaves out is `EnvSpec()`'s."""
+    from goal_envs import DOT_SPEC
+
+    from ccrig_data.collect import CollectConfig, collect
+    from ccrig_data.envs import EnvSpec, env_spec, make_env
+    from ccrig_train.finetune import resolve_defaults
+    from ccrig_train.vae_train import VAETrainConfig, train_vae
+
+    assert env_spec(SPEC_DOT) is DOT_SPEC and env_spec(SLIDE) == EnvSpec()
+    assert DOT_SPEC.object_metric == EnvSpec().object_metric
+    env = make_env(SPEC_DOT)
+    assert env.fps == 7 and env.horizon == 8  # its own horizon; collect asks for the spec's
+    config = CollectConfig(env=SPEC_DOT, episodes=4, out=str(tmp_path / "dot"), workers=1)
+    data = collect(config, progress=False)
+    info = json.loads((data / "meta/info.json").read_text())
+    assert info["fps"] == 7 and info["features"]["observation.image"]["shape"][:2] == [24, 24]
+    recorded = json.loads((data / "meta/ccrig_collect.json").read_text())
+    assert (recorded["image_size"], recorded["horizon"]) == (24, 5)
+    vae = train_vae(
+        VAETrainConfig(
+            dataset=str(data),
+            out=str(tmp_path / "vae"),
+            image_size=32,
+            steps=2,
+            batch_size=4,
+            eval_every=2,
+            save_every=2,
+            log_every=2,
+            val_pairs=4,
+            cache_dir=str(tmp_path / "cache"),
+            device="cpu",
+            threads=1,
+        ),  # fmt: skip
+        progress=False,
+    )
+    saved = json.loads((vae / "config.json").read_text())
+    assert (saved["z_dim"], saved["context_dim"], saved["kind"]) == (3, 2, "vae-run")
+    plain = FinetuneConfig(run="r", dataset=str(data), env=SPEC_DOT, out=str(tmp_path / "ft"))
+    resolved = resolve_defaults(plain, make_env(SPEC_DOT, horizon=5))
+    assert (resolved.epsilon, resolved.horizon, resolved.updates_per_episode) == (0.5, 5, 5)
