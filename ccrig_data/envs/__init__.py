@@ -28,8 +28,6 @@ from ccrig_data.envs.spec import (  # noqa: E402
 )
 from ccrig_data.errors import CcrigError  # noqa: E402
 
-__all__ = ["ENV_IDS", "NAV2D", "PUSHER", "EnvSpec", "env_spec", "make_env", "register_spec"]
-
 # The built-in envs' defaults, each stated here once (the env classes read theirs from here):
 # the authors' latent sizes but nav2d's z_c (ccrig_train/vae_train.py's docstring), their TD3
 # exploration epsilon (docs/original-settings.md), the pusher's 100-step tasks.
