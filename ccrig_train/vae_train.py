@@ -7,10 +7,12 @@ jitter), and evaluation uses its own generator, so `--resume` equals an uninterr
 
 Defaults, and where they leave the authors' settings (docs/original-settings.md), measured on
 300-episode pusher/nav2d datasets, 48 px, batch 64, 500-2000 steps on CPU:
-- Latent sizes follow the dataset's `robot_type`: pusher (z_t, z_c) = (6, 4), VAE 4; nav2d
-  (2, 8), VAE 6 (the authors' z_c of 4 held the walls but not the ball's hue: docs/
-  reproduction.md, section 6); any other dataset (a real robot) gets the pusher's. `--z-dim/--context-dim`
-  override them. Adam lr 1e-3 for both envs (the pusher's 1e-4 barely moves in short runs).
+- Latent sizes are the dataset's env's (`EnvSpec`, ccrig_data/envs/__init__.py; found from the
+  env collect recorded, else the dataset's `robot_type`): pusher (z_t, z_c) = (6, 4), VAE 4;
+  nav2d (2, 8), VAE 6 (the authors' z_c of 4 held the walls but not the ball's hue: docs/
+  reproduction.md, section 6); an env without a spec (a real robot) gets `EnvSpec()`'s, the
+  pusher's. `--z-dim/--context-dim` override them. Adam lr 1e-3 for both envs (the pusher's 1e-4
+  barely moves in short runs).
 - The loss keeps the authors' form: per-pixel mean MSE plus beta times the KL summed over dims.
   With that scaling, their beta (1 -> 50) outweighs the reconstruction by orders of magnitude,
   and so does their L2 weight decay (1e-4 / 1e-3): on the pusher, whose puck covers ~3% of the
@@ -23,9 +25,9 @@ Defaults, and where they leave the authors' settings (docs/original-settings.md)
 from __future__ import annotations
 
 import dataclasses
+import math
 import warnings
 from pathlib import Path
-from typing import TypedDict
 
 import cv2
 import numpy as np
@@ -34,57 +36,33 @@ import torch.nn.functional as F
 from torch import nn
 from torchvision.transforms import v2
 
-from ccrig_data.dataset import Dataset, record_run_dataset
+from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
+from ccrig_data.envs import EnvSpec, env_spec
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
-from ccrig_data.io import (
-    check_batch_size,
-    check_out_dir,
-    load_config,
-    replace_output,
-    save_config,
-    write_atomic,
-)
+from ccrig_data.io import check_batch_size, load_config, prepare_run_dir, save_config, write_atomic
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
 from ccrig_train.configs import VAETrainConfig, resolved
 from ccrig_train.device import seed_everything
 from ccrig_train.distributed import ProcessGroup, process_group
-from ccrig_train.loop import Cadence, TrainingLoop
+from ccrig_train.loop import Cadence, TrainingLoop, check_finite
 from ccrig_train.models import CCVAE, VAE, build_model
 
 
-# Keyed by the dataset's robot_type: the authors' latent sizes (but nav2d's z_c), lr and weight
-# decay as measured (module docstring); any other dataset gets the pusher's, the richer scene.
-class EnvDefaults(TypedDict):
-    z_dim: int
-    context_dim: int
-    vae_z_dim: int
-    lr: float
-    wd: float
+def dataset_spec(ds: Dataset) -> EnvSpec:
+    """The spec of the env a dataset came from: the env collect recorded, else its robot type."""
+    env = ds.collection.env if ds.collection is not None else None
+    return env_spec(env, ds.info.get("robot_type"))
 
 
-ENV_DEFAULTS: dict[str, EnvDefaults] = {
-    "ccrig_mocap_hand": {"z_dim": 6, "context_dim": 4, "vae_z_dim": 4, "lr": 1e-3, "wd": 0.0},
-    "ccrig_point_robot": {"z_dim": 2, "context_dim": 8, "vae_z_dim": 6, "lr": 1e-3, "wd": 0.0},
-}
-FALLBACK_DEFAULTS = ENV_DEFAULTS["ccrig_mocap_hand"]
-
-
-def resolve_defaults(config: VAETrainConfig, robot: str | None) -> VAETrainConfig:
-    """Fill the None fields from the dataset's robot type (its env) and the run length."""
-    env = FALLBACK_DEFAULTS if robot is None else ENV_DEFAULTS.get(robot, FALLBACK_DEFAULTS)
+def resolve_defaults(config: VAETrainConfig, spec: EnvSpec) -> VAETrainConfig:
+    """Fill the None fields from the data's env (`dataset_spec`) and the run length."""
     vae = config.model == "vae"
-    z_dim = config.z_dim if config.z_dim is not None else env["vae_z_dim" if vae else "z_dim"]
+    z_dim = config.z_dim if config.z_dim is not None else spec.vae_z_dim if vae else spec.z_dim
     context_dim = 0 if vae else config.context_dim
-    context_dim = env["context_dim"] if context_dim is None else context_dim
-    return dataclasses.replace(
-        config,
-        z_dim=z_dim,
-        context_dim=context_dim,
-        beta_steps=config.beta_steps or config.steps,
-        lr=config.lr if config.lr is not None else env["lr"],
-        weight_decay=config.weight_decay if config.weight_decay is not None else env["wd"],
-    )
+    context_dim = spec.context_dim if context_dim is None else context_dim
+    beta_steps = config.beta_steps or config.steps
+    return dataclasses.replace(config, z_dim=z_dim, context_dim=context_dim, beta_steps=beta_steps)
 
 
 def make_model(config: VAETrainConfig) -> CCVAE | VAE:
@@ -176,23 +154,12 @@ def to_uint8(x: torch.Tensor) -> np.ndarray:
     return (x.clamp(0, 1) * 255).round().byte().permute(0, 2, 3, 1).cpu().numpy()
 
 
-def _prepare_run_dir(run_dir: Path, resume: bool, overwrite: bool, ds) -> bool:
-    """Return True when resuming an existing run (on the dataset it started on); refuse to mix
-    runs otherwise."""
-    from ccrig_data.dataset import check_run_dataset
-
-    check_out_dir(run_dir)
-    if run_dir.exists() and any(run_dir.iterdir()):
-        if resume:
-            if not (run_dir / "config.json").is_file():
-                raise CcrigError(f"{run_dir} has no config.json; it is not a VAE run to --resume")
-            check_run_dataset(run_dir, ds, resume)
-            return True
-        if not overwrite:
-            raise CcrigError(f"{run_dir} is not empty; pass --resume to continue it or --overwrite")
-        replace_output(run_dir, "vae-run", (ds.root,))
-    run_dir.mkdir(parents=True, exist_ok=True)
-    return False
+def _open_run_dir(config: VAETrainConfig, resume: bool, overwrite: bool, ds: Dataset) -> bool:
+    """Whether the run resumes (on the dataset it started on, with its saved settings:
+    `_run_config`); `io.prepare_run_dir` makes the directory or refuses."""
+    out = prepare_run_dir(config.out, config, resume, overwrite, inputs=(ds.root,), keep_saved=True)
+    check_run_dataset(out, ds, resume)
+    return resume and (out / "config.json").is_file()
 
 
 def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETrainConfig:
@@ -204,7 +171,7 @@ def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETr
             saved, steps=config.steps, device=config.device, out=config.out
         )
     else:
-        config = resolve_defaults(config, ds.info.get("robot_type"))
+        config = resolve_defaults(config, dataset_spec(ds))
     config.validate()
     if config.batch_size % world:
         raise CcrigError(
@@ -362,13 +329,10 @@ class VAEUpdate:
         self.opt.zero_grad(set_to_none=True)
         terms["loss"].backward()  # DDP all-reduces the gradients here
         terms = self.group.mean({k: v.detach() for k, v in terms.items()})
-        if not torch.isfinite(terms["loss"]):  # the same verdict in every process
-            kept = latest_step(self.run_dir)
-            raise CcrigError(
-                f"loss became {terms['loss'].item()} at step {done - 1}; "
-                f"{f'checkpoint {kept} kept' if kept is not None else 'no checkpoint yet'}; "
-                "lower --lr or --beta-end and --resume or --overwrite"
-            )
+        loss = float(terms["loss"])  # every step, before the update: NaN never reaches the weights
+        if not math.isfinite(loss):  # the same verdict in every process, worded by check_finite
+            fix = "lower --lr or --beta-end and --resume or --overwrite"
+            check_finite({"loss": loss}, f"at step {done - 1}", latest_step(self.run_dir), fix)
         self.opt.step()
         return {**terms, "beta": beta}
 
@@ -380,15 +344,14 @@ def train_vae(
     group, device = process_group(config.device)  # one process, or one of a launcher's
     run_dir = Path(config.out)
     ds = Dataset.open(config.dataset)  # fail on a bad dataset before touching the run dir
-    resuming = group.share(_prepare_run_dir(run_dir, resume, overwrite, ds) if group.main else None)
+    resuming = group.share(_open_run_dir(config, resume, overwrite, ds) if group.main else None)
     config = _run_config(config, ds, resuming, group.world)
     frames = _shared_frames(config, ds, group, progress)
     config = dataclasses.replace(config, image_key=frames.image_key)
 
     seed_everything(config.seed)
     model = make_model(config).to(device)
-    lr, weight_decay = resolved(config.lr, "lr"), resolved(config.weight_decay, "weight_decay")
-    opt = torch.optim.Adam(model.parameters(), lr=lr, weight_decay=weight_decay)
+    opt = torch.optim.Adam(model.parameters(), lr=config.lr, weight_decay=config.weight_decay)
     rng = np.random.default_rng(config.seed)
     train_rows, val_rows = _split_rows(frames, config, ds)
     if group.main:
