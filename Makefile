@@ -46,8 +46,11 @@ demo: $(STAMP)
 
 # Tests run in parallel workers (pytest-xdist, one per core): most of a test's time is process
 # start-up, imports and waiting on subprocesses, which overlap well.
+# mypy runs before the tests, not as one of them: cold (a fresh clone) it takes ~1 min of one
+# core, which as a test was the suite's longest tail (264 s beside the other worker).
 test: $(STAMP)
 	$(BIN)/ruff check .
+	$(BIN)/mypy
 	$(BIN)/python -m pytest -q -n auto
 
 test-fast: $(STAMP)

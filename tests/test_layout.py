@@ -198,12 +198,3 @@ def test_readme_counts_the_slow_tests_and_names_the_functions_it_wraps():
         (lerobot_compat, "SPEEDUPS_VERIFIED_FOR"),
     ):
         assert hasattr(owner, name) and f"{name}`" in readme, name
-
-
-def test_mypy_is_clean_on_the_packages():
-    """The type checker `make lint` runs ([tool.mypy] in pyproject.toml), so a type error fails
-    the suite too."""
-    out = subprocess.run(
-        [sys.executable, "-m", "mypy"], cwd=ROOT, capture_output=True, text=True, check=False
-    )
-    assert out.returncode == 0, out.stdout + out.stderr
