@@ -42,8 +42,8 @@ class DatasetAppender:
     for both: only on `flush()`, e.g. beside a training checkpoint). `root` is the dataset's
     directory (created by the first commit when absent) or a handle opened with
     `Dataset.open_locked`, checked under the lock this process still holds (not checked again).
-    `metadata` maps a relative path to a JSON object written into a newly created dataset (e.g.
-    the collection config).
+    `metadata` maps a relative path to a JSON object written into the dataset with each commit
+    (e.g. the collection config, which `collect --resume` may have grown).
     `image_writer` is lerobot's (threads, processes) writing PNGs in the background ((0, 0): in
     `add_frame`; bench/collect.py measures both). `fps` is a new dataset's (the env's own; lerobot
     writes timestamps frame_index / fps); an existing dataset keeps its own. `background=True`
@@ -116,11 +116,12 @@ class DatasetAppender:
                 use_videos=False,
                 **knobs,
             )
-            for rel, obj in self.metadata.items():
-                write_json(self.staging / rel, obj)
-            return writer
-        stage_metadata(self.root, self.staging)
-        return LeRobotDataset.resume(repo_id_for(self.root), root=self.staging, **knobs)
+        else:
+            stage_metadata(self.root, self.staging)
+            writer = LeRobotDataset.resume(repo_id_for(self.root), root=self.staging, **knobs)
+        for rel, obj in self.metadata.items():  # a grown collection records its new size
+            write_json(self.staging / rel, obj)
+        return writer
 
     def add_episode(
         self, frames: dict[str, np.ndarray], task: str, record: dict[str, Any] | None = None

@@ -310,11 +310,17 @@ def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
     """
     if jobs == 1 or len(calls) == 1:
         return [fn(*args) for fn, *args in calls]
-    previous = signal.signal(signal.SIGTERM, _interrupt)
+    # A SIGTERM while the pool starts its workers is held until the pool exists: raised inside
+    # Pool() it would leave the workers started so far running with nobody to terminate them.
+    held: list[int] = []
+    previous = signal.signal(signal.SIGTERM, lambda signum, frame: held.append(signum))
     try:
         with mp.get_context("spawn").Pool(
             min(jobs, len(calls)), signal.signal, (signal.SIGTERM, _interrupt)
         ) as pool:
+            signal.signal(signal.SIGTERM, _interrupt)
+            if held:
+                raise KeyboardInterrupt
             pending = [pool.apply_async(fn, args) for fn, *args in calls]
             results = [p.get() for p in pending]
             pool.close()  # done: let the workers exit on their own (terminate is for errors)

@@ -125,6 +125,8 @@ def test_resume_equals_uninterrupted_and_commits_every_flush(tmp_path, nav2d_dat
     for key in a:
         np.testing.assert_array_equal(a[key], b[key])
     assert not (tmp_path / ".resumed.ccrig-staging").exists()
+    recorded = json.loads((root / "meta" / "ccrig_collect.json").read_text())
+    assert recorded["episodes"] == 24 and recorded["flush_episodes"] == 5  # not the first 7's
 
 
 def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):

@@ -75,33 +75,78 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     assert "| ccrig | finetuned from scratch |" in (out / "table.md").read_text()
 
 
-def test_killing_reproduce_stops_its_worker_processes():
+def _processes_with(token: str) -> list[int]:
+    """The live processes whose environment holds `token` (children inherit it, orphans too)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if (
+                proc.name.isdigit()
+                and f"CCRIG_TEST_MARK={token}".encode() in (proc / "environ").read_bytes()
+            ):
+                found.append(int(proc.name))
+        except OSError:  # gone, or not ours
+            pass
+    return found
+
+
+# `kill` while the pool is still starting its workers: the SIGTERM is sent from inside the start
+# of the second worker (the standard library's spawn, wrapped).
+KILL_WHILE_STARTING = """
+import os, signal, multiprocessing.context as context
+start = context.SpawnProcess._Popen
+def popen(process, started=[]):
+    started.append(process)
+    if len(started) == 2:
+        os.kill(os.getpid(), signal.SIGTERM)
+    return start(process)
+context.SpawnProcess._Popen = staticmethod(popen)
+"""
+
+
+@pytest.mark.parametrize("when", ["starting", "running"])
+def test_killing_reproduce_stops_its_worker_processes(when):
     """`kill` of a reproduce running stages in parallel must not leave orphans behind (they
-    would hold their datasets' writer locks against the next run)."""
+    would hold their datasets' writer locks against the next run), also when it comes while
+    the pool is still starting its workers."""
     import os
+    import secrets
     import signal
     import subprocess
     import sys
     import time
 
-    code = "import time; from ccrig_train.reproduce import _in_processes as run; "
+    code = KILL_WHILE_STARTING if when == "starting" else ""
+    code += "import time; from ccrig_train.reproduce import _in_processes as run\n"
     code += "run(2, [(time.sleep, 120), (time.sleep, 120)])"
-    proc = subprocess.Popen([sys.executable, "-c", code])
-    children_file = Path(f"/proc/{proc.pid}/task/{proc.pid}/children")
-    deadline, workers = time.monotonic() + 60, []
-    while len(workers) < 2 and time.monotonic() < deadline:
-        time.sleep(0.2)
-        children = [int(c) for c in children_file.read_text().split()]
-        # spawn's resource tracker is a child too; the pool workers run spawn_main
-        workers = [c for c in children if b"spawn_main" in Path(f"/proc/{c}/cmdline").read_bytes()]
-    assert len(workers) == 2
-    proc.send_signal(signal.SIGTERM)
+    token = secrets.token_hex(8)
+    env = os.environ | {"CCRIG_TEST_MARK": token}
+    proc = subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.DEVNULL)
+    if when == "running":
+        deadline, workers = time.monotonic() + 60, []
+        while len(workers) < 2 and time.monotonic() < deadline:
+            time.sleep(0.2)
+            # spawn's resource tracker is a child too; the pool workers run spawn_main
+            workers = [p for p in _processes_with(token) if b"spawn_main" in _cmdline(p)]
+        assert len(workers) == 2
+        proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) != 0
-    time.sleep(0.5)
-    alive = [w for w in workers if Path(f"/proc/{w}").exists()]
+    # a worker stopped while it imports torch runs torch's atexit hooks: give it time (CI, under
+    # load, still had one 0.5 s after reproduce had exited)
+    deadline = time.monotonic() + 10
+    while _processes_with(token) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    alive = _processes_with(token)
     for pid in alive:  # leave no sleeper behind when this fails
         os.kill(pid, signal.SIGKILL)
-    assert not alive, f"worker processes {alive} outlived their reproduce"
+    assert not alive, f"processes {alive} outlived their reproduce"
+
+
+def _cmdline(pid: int) -> bytes:
+    try:
+        return Path(f"/proc/{pid}/cmdline").read_bytes()
+    except OSError:
+        return b""
 
 
 def test_parallel_stages_that_finish_leave_no_traceback():
