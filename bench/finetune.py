@@ -12,7 +12,8 @@ steps with rendering (random actions, a reset per episode), each timed alone. Pr
 - finetune wall time without evaluation / (pure updates + pure env steps)   (target <= 1.3)
 - the on-policy step's encoding + action + dataset buffering / its env step (target <= 0.3)
 - evaluation on its own line: the start one (computes the baselines) and the end one (reuses
-  them), against the policy's own rollouts of the same tasks timed alone    (target <= 1.2)
+  them), against the policy's own rollouts of the same tasks timed alone    (target <= 1.2),
+  and those rollouts stepped together (`rollouts.LOCKSTEP` at a time) against one at a time
 """
 
 from __future__ import annotations
@@ -195,6 +196,10 @@ def time_references(
     policy = GoalReachingPolicy.load(run, str(device))
     with timed(seconds, "policy rollouts alone"):
         evaluate_env(policy, "pusher", args.eval_episodes, 0, args.horizon, baseline=False)
+    with timed(seconds, "policy rollouts one at a time"):
+        evaluate_env(
+            policy, "pusher", args.eval_episodes, 0, args.horizon, baseline=False, lockstep=1
+        )
     return seconds
 
 
@@ -202,7 +207,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--episodes", type=int, default=20, help="finetune episodes")
     parser.add_argument("--horizon", type=int, default=100, help="steps per episode (pusher: 100)")
-    parser.add_argument("--eval-episodes", type=int, default=10)
+    parser.add_argument("--eval-episodes", type=int, default=20)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
@@ -266,6 +271,14 @@ def report(watch: Stopwatch, ref: dict[str, float], steps: int, args: argparse.N
         f"baselines), {end:.2f} s at the end (reuses them); the policy's rollouts alone {alone:.2f} s"
     )
     print(f"evaluation ratio: {end / alone:.2f}x (target <= 1.2)")
+    from ccrig_train.rollouts import LOCKSTEP
+
+    one = ref["policy rollouts one at a time"]
+    together = min(LOCKSTEP, args.eval_episodes)
+    print(
+        f"the policy's rollouts, {together} episodes stepped together: {alone:.2f} s; one at a "
+        f"time: {one:.2f} s; ratio {alone / one:.2f}x"
+    )
 
 
 if __name__ == "__main__":

@@ -219,44 +219,66 @@ def _use_recorded_latents(
 
 
 class Observer:
-    """Env observations, goal states and goal images -> the method's space, one episode at a time
-    (`ccrig`: after `reset(s0)` with the episode's context image)."""
+    """Env observations, goal states and goal images -> the method's space, for one episode or a
+    batch of episodes stepped together (`ccrig`: after `reset(s0)` / `reset_batch(s0s)` with
+    each episode's context image). The batch methods take and return one row per episode."""
 
     def __init__(self, method: str, encoder: LatentEncoder | None = None) -> None:
         check_method(method, encoder)
         self.method = method
         self.encoder = encoder
-        self._z_c: torch.Tensor | None = None  # the episode's z_c = e0(s0), encoded once at reset
+        self._z_c: torch.Tensor | None = None  # each episode's z_c = e0(s0), encoded at reset
 
     def reset(self, context_image: np.ndarray) -> None:
         """Start an episode: encode its s0 (the image at reset) once for every step that follows."""
-        if self.encoder is not None and self.encoder.context_dim:
-            self._z_c = self.encoder.context(np.asarray(context_image, np.uint8)[None])
+        self.reset_batch(np.asarray(context_image)[None])
 
-    def _point(
-        self, image: np.ndarray | None, state: np.ndarray | None, no_state: str
+    def reset_batch(self, context_images: np.ndarray) -> None:
+        """Start one episode per row of (N, H, W, 3) s0 images."""
+        if self.encoder is not None and self.encoder.context_dim:
+            self._z_c = self.encoder.context(np.asarray(context_images, np.uint8))
+
+    def _points(
+        self, images: np.ndarray | None, states: np.ndarray | None, no_state: str
     ) -> np.ndarray:
         if self.encoder is None:  # the oracle (check_method)
-            if state is None:
+            if states is None:
                 raise CcrigError(no_state)
-            return np.asarray(state, np.float32).reshape(-1)
+            states = np.asarray(states, np.float32)
+            return states.reshape(len(states), -1)
         if self.encoder.context_dim and self._z_c is None:
             raise CcrigError("Observer.reset(s0) must be called before encoding with a CC-VAE")
-        if image is None:
+        if images is None:
             raise CcrigError(f"a {self.method} policy acts on images; pass the image")
-        image = np.asarray(np.asarray(image)[None], np.uint8)
-        return self.encoder.encode(image, z_c=self._z_c).cpu().numpy()[0]
+        return self.encoder.encode(np.asarray(images, np.uint8), z_c=self._z_c).cpu().numpy()
 
     def observe(self, image: np.ndarray | None, state: np.ndarray | None = None) -> np.ndarray:
         """One observation (H, W, 3) image / true state -> (D,) float32."""
-        return self._point(image, state, "an oracle policy acts on the true state; pass the state")
+        return self.observe_batch(_row(image), _row(state))[0]
+
+    def observe_batch(self, images: np.ndarray | None, states: np.ndarray | None) -> np.ndarray:
+        """(N, H, W, 3) images / (N, S) true states, one per episode -> (N, D) float32."""
+        return self._points(
+            images, states, "an oracle policy acts on the true state; pass the state"
+        )
 
     def goal(
         self, goal_image: np.ndarray | None, goal_state: np.ndarray | None = None
     ) -> np.ndarray:
         """The goal in the method's space: z_g = encode(goal image, s0), or the state (oracle)."""
-        if self.method != "oracle" and goal_image is None:
+        return self.goal_batch(_row(goal_image), _row(goal_state))[0]
+
+    def goal_batch(
+        self, goal_images: np.ndarray | None, goal_states: np.ndarray | None
+    ) -> np.ndarray:
+        """`goal` for each episode: (N, H, W, 3) goal images / (N, G) goal states -> (N, D)."""
+        if self.method != "oracle" and goal_images is None:
             raise CcrigError(f"a {self.method} policy needs a goal image")
-        return self._point(
-            goal_image, goal_state, "an oracle policy needs the goal state, not a goal image"
+        return self._points(
+            goal_images, goal_states, "an oracle policy needs the goal state, not a goal image"
         )
+
+
+def _row(value: np.ndarray | None) -> np.ndarray | None:
+    """One episode's value as a batch of one."""
+    return None if value is None else np.asarray(value)[None]

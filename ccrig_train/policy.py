@@ -94,7 +94,11 @@ class GoalReachingPolicy:
         obs = self.observer.observe(image, state)
         return self.act_latent(obs, self.observer.goal(goal_image, goal_state))
 
-    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray:
-        """Action for an env observation (`image`, `state`) and a goal `observer` encoded: the
-        step of an evaluation rollout (`rollouts.rollout`)."""
-        return self.act_latent(observer.observe(obs["image"], obs["state"]), goal)
+    def act_envs(
+        self, observations: list[Observation], goals: np.ndarray, observer: Observer
+    ) -> np.ndarray:
+        """Actions for env observations (`image`, `state`), one per episode, and their goals
+        `observer` encoded: the step of evaluation rollouts (`rollouts.rollouts`)."""
+        images = np.stack([o["image"] for o in observations])
+        states = np.stack([o["state"] for o in observations])
+        return self.agent.act(observer.observe_batch(images, states), goals)

@@ -40,6 +40,7 @@ from ccrig_data.io import read_json, write_json
 from ccrig_train.checkpoint import latest_step
 from ccrig_train.configs import (
     BASELINES,
+    ENCODER_KIND,
     CollectConfig,
     EvalConfig,
     FinetuneConfig,
@@ -301,13 +302,21 @@ def _interrupt(signum: int, frame: Any) -> None:
     raise KeyboardInterrupt  # a stage checkpoints on Ctrl-C; `kill` gets the same treatment
 
 
-def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
+def _in_processes(
+    jobs: int, calls: list[tuple[Any, ...]], needs: list[set[int]] | None = None
+) -> list[Any]:
     """`fn(*args)` for each `(fn, *args)`, in `jobs` fresh processes at a time (inline for 1).
 
+    `needs[i]`: the indices of the calls that must finish before call i starts (each earlier
+    in `calls` than i); a call starts as soon as they have and a process is free, so stages
+    that need nothing (the oracle's) fill the cores while others wait (the VAEs train).
     SIGTERM (`kill`) acts as Ctrl-C here and in the workers, and leaving the pool terminates
     them: stopping reproduce stops its stages (each checkpoints first) instead of leaving
     orphans that hold their datasets' writer locks against the next run.
     """
+    needs = needs or [set() for _ in calls]
+    if any(j >= i for i, after in enumerate(needs) for j in after):
+        raise ValueError("a call can only need calls before it")
     if jobs == 1 or len(calls) == 1:
         return [fn(*args) for fn, *args in calls]
     # A SIGTERM while the pool starts its workers is held until the pool exists: raised inside
@@ -321,13 +330,29 @@ def _in_processes(jobs: int, calls: list[tuple[Any, ...]]) -> list[Any]:
             signal.signal(signal.SIGTERM, _interrupt)
             if held:
                 raise KeyboardInterrupt
-            pending = [pool.apply_async(fn, args) for fn, *args in calls]
-            results = [p.get() for p in pending]
+            results = _run_in_order(pool, calls, needs)
             pool.close()  # done: let the workers exit on their own (terminate is for errors)
             pool.join()
             return results
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _run_in_order(pool: Any, calls: list[tuple[Any, ...]], needs: list[set[int]]) -> list[Any]:
+    """Submit each call once the calls it needs are done; their results in call order (the
+    first failure is raised as soon as it is seen)."""
+    results: dict[int, Any] = {}
+    running: dict[int, Any] = {}
+    while len(results) < len(calls):
+        for i, (fn, *args) in enumerate(calls):
+            if i not in results and i not in running and needs[i] <= results.keys():
+                running[i] = pool.apply_async(fn, args)
+        finished = [i for i, job in running.items() if job.ready()]
+        for i in finished:
+            results[i] = running.pop(i).get()  # a failed call raises here
+        if not finished:
+            next(iter(running.values())).wait(0.2)
+    return [results[i] for i in range(len(calls))]
 
 
 def _scale_for(env: str, cfg: ReproduceConfig) -> Scale:
@@ -352,11 +377,16 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     t0 = time.perf_counter()
     os.environ[SITTING_ENV] = f"{time.time():.0f}-{os.getpid()}"
     data = _collect(env, scale, work)
-    models = [m for m, needs in (("ccvae", "ccrig"), ("vae", "rig")) if needs in cfg.methods]
-    trained = _in_processes(cfg.jobs, [(_train_vae, m, data, scale, work, cfg) for m in models])
-    vaes = dict(zip(models, trained, strict=True))
+    models = [ENCODER_KIND[m] for m in ENCODER_KIND if m in cfg.methods]
+    vaes = {m: work / m for m in models}  # where _train_vae trains each
     units = [(m, s) for m in cfg.methods for s in seeds]
-    done = _in_processes(cfg.jobs, [(_method_seed, m, s, env, data, vaes, cfg) for m, s in units])
+    calls: list[tuple[Any, ...]] = [(_train_vae, m, data, scale, work, cfg) for m in models]
+    calls += [(_method_seed, m, s, env, data, vaes, cfg) for m, s in units]
+    vae_call = {m: models.index(ENCODER_KIND[m]) for m in cfg.methods if m in ENCODER_KIND}
+    needs: list[set[int]] = [set() for _ in models] + [
+        {vae_call[m]} if m in vae_call else set() for m, _ in units
+    ]
+    done = _in_processes(cfg.jobs, calls, needs)[len(models) :]
     results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
     runs: dict[str, list[Path]] = {}
     ft_runs: dict[str, list[Path]] = {}

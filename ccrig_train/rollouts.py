@@ -8,10 +8,16 @@ latent distance ||zbar_T - z_g|| are reported as mean, std and per episode, besi
 numbers for the baselines on the same episodes (same seeds, same goals): a uniform-random policy
 and one that never moves. The baselines never depend on the policy, so they are cached per task
 set (`_baseline_cache`).
+
+Episodes run LOCKSTEP at a time, each in its own env, stepped together: one batched encoding
+and one batched action per step for all of them, instead of one image at a time (at batch 1
+the encoder's per-layer dispatch, not its arithmetic, is the cost). The env steps are the
+same; the encodings agree with one-image ones to float rounding.
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import inspect
 from pathlib import Path
@@ -30,13 +36,16 @@ from ccrig_train.latents import Observer, check_oracle_goal
 from ccrig_train.policy import GoalReachingPolicy
 
 VIDEO_SCALE = 4  # 48 px -> 192 px per panel
+LOCKSTEP = 20  # episodes stepped together (bench/finetune.py: ~0.1 ms per image encoded, not 0.8)
 
 
 class Actor(Protocol):
-    """What `rollout` runs: an action for each env observation, towards a goal that the
-    episode's observer encoded (`GoalReachingPolicy` and the baselines)."""
+    """What `rollouts` runs: one action per env observation, towards each episode's goal that
+    the observer encoded (`GoalReachingPolicy` and the baselines)."""
 
-    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray: ...
+    def act_envs(
+        self, observations: list[Observation], goals: np.ndarray, observer: Observer
+    ) -> np.ndarray: ...
 
 
 class RandomPolicy:
@@ -47,8 +56,11 @@ class RandomPolicy:
         # float64, as uniform draws anyway (gymnasium types the bounds as no dtype numpy takes)
         self.low, self.high = np.asarray(space.low, np.float64), np.asarray(space.high, np.float64)
 
-    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray:
-        return self.rng.uniform(self.low, self.high).astype(np.float32)
+    def act_envs(
+        self, observations: list[Observation], goals: np.ndarray, observer: Observer
+    ) -> np.ndarray:
+        size = (len(observations), *self.low.shape)
+        return self.rng.uniform(self.low, self.high, size).astype(np.float32)
 
 
 class StillPolicy:
@@ -58,8 +70,10 @@ class StillPolicy:
     def __init__(self, space: Box) -> None:
         self.space = space
 
-    def act_env(self, obs: Observation, goal: np.ndarray, observer: Observer) -> np.ndarray:
-        return np.zeros(self.space.shape, np.float32)
+    def act_envs(
+        self, observations: list[Observation], goals: np.ndarray, observer: Observer
+    ) -> np.ndarray:
+        return np.zeros((len(observations), *self.space.shape), np.float32)
 
 
 def baseline_policy(name: str, space: Box, seed: int) -> Actor:
@@ -91,37 +105,55 @@ def write_video(path: Path, frames: list[Frame], fps: int = 10) -> None:
         container.mux(stream.encode())
 
 
-def rollout(
+def rollouts(
     policy: Actor,
-    env: GoalEnv,
-    seed: int,
+    envs: list[GoalEnv],
+    seeds: list[int],
     horizon: int,
     observer: Observer,
     goal_image: Frame | None = None,
-    record: bool = False,
-) -> dict[str, Any]:
-    """One evaluation episode of a policy or of a baseline (`baseline_policy`).
+    record: int = 0,
+) -> list[dict[str, Any]]:
+    """Evaluation episodes of a policy or of a baseline (`baseline_policy`), one per env and
+    seed, stepped together; the first `record` are recorded as video frames.
 
-    The env's goal state is sampled right after reset, so a baseline on the same seed faces the
-    same colour, walls, start and goal as the policy.
+    Each env's goal state is sampled right after its reset, so a baseline on the same seed faces
+    the same colour, walls, start and goal as the policy.
     """
-    obs, reset_info = env.reset(seed=seed)
-    observer.reset(reset_info.get("reset_observation", obs)["image"])
-    goal_state = env.sample_goal()
-    env.set_goal(goal_state)
-    if goal_image is None:
-        goal_image = env.render_goal(goal_state)
-    goal = observer.goal(goal_image, goal_state)
-    frames = [_video_frame(obs["image"], goal_image)] if record else []
-    info: dict[str, Any] = {}
+    observations, contexts, goal_states, goal_images = [], [], [], []
+    for env, seed in zip(envs, seeds, strict=True):
+        obs, reset_info = env.reset(seed=seed)
+        goal_state = env.sample_goal()
+        env.set_goal(goal_state)
+        observations.append(obs)
+        contexts.append(reset_info.get("reset_observation", obs)["image"])
+        goal_states.append(goal_state)
+        goal_images.append(env.render_goal(goal_state) if goal_image is None else goal_image)
+    observer.reset_batch(np.stack(contexts))
+    goals = observer.goal_batch(np.stack(goal_images), np.stack(goal_states))
+    pairs = zip(observations[:record], goal_images[:record], strict=True)
+    frames = [[_video_frame(o["image"], g)] for o, g in pairs]
+    infos: list[dict[str, Any]] = [{} for _ in envs]
     for _ in range(horizon):
-        obs, _, _, _, info = env.step(policy.act_env(obs, goal, observer))
-        if record:
-            frames.append(_video_frame(obs["image"], goal_image))
-    final = observer.observe(obs["image"], obs["state"])
-    result = {name: float(info[name]) for name in env.metric_names}
-    result["latent_distance"] = float(np.linalg.norm(final - goal))
-    return {"metrics": result, "frames": frames}
+        actions = policy.act_envs(observations, goals, observer)
+        for i, env in enumerate(envs):
+            observations[i], _, _, _, infos[i] = env.step(actions[i])
+        for i, episode_frames in enumerate(frames):
+            episode_frames.append(_video_frame(observations[i]["image"], goal_images[i]))
+    finals = observer.observe_batch(*_stacked(observations))
+    out = []
+    for i, env in enumerate(envs):
+        result = {name: float(infos[i][name]) for name in env.metric_names}
+        result["latent_distance"] = float(np.linalg.norm(finals[i] - goals[i]))
+        out.append({"metrics": result, "frames": frames[i] if i < len(frames) else []})
+    return out
+
+
+def _stacked(observations: list[Observation]) -> tuple[np.ndarray, np.ndarray]:
+    """The images and the true states of env observations, one row per episode."""
+    return np.stack([o["image"] for o in observations]), np.stack(
+        [o["state"] for o in observations]
+    )
 
 
 def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
@@ -159,35 +191,53 @@ def evaluate_env(
     videos: int = 3,
     goal_image: Frame | None = None,
     baseline: bool = True,
+    lockstep: int = LOCKSTEP,
 ) -> dict[str, Any]:
     """Policy and baseline metrics over `episodes` env episodes (seeds seed..seed+N-1).
 
     `horizon` defaults to the policy's (the horizon its data was collected with), else the env's.
-    `baseline=False` skips the baselines (periodic evaluation computes them once).
+    `baseline=False` skips the baselines (periodic evaluation computes them once). `lockstep`
+    episodes run at a time (module docstring).
     """
     horizon = policy.horizon if horizon is None else horizon
-    env = make_env(env_name, image_size=policy.image_size, horizon=horizon)
-    try:
+    with contextlib.ExitStack() as opened:
+        envs = [
+            opened.enter_context(
+                contextlib.closing(
+                    make_env(env_name, image_size=policy.image_size, horizon=horizon)
+                )
+            )
+            for _ in range(max(min(lockstep, episodes), 1))
+        ]
+        env = envs[0]
         _check_env(env, env_name, policy)
         fps = env_fps(env)
         assert fps is not None  # make_env refuses an env without one
         steps = env.horizon
         results: dict[str, Any] = {}
-        cache = _baseline_cache(env, policy, episodes, seed, goal_image) if baseline else None
+        cache = (
+            _baseline_cache(env, policy, episodes, seed, goal_image, len(envs))
+            if baseline
+            else None
+        )
         cached = read_json(cache) if cache is not None and cache.is_file() else None
         if cached is not None:
             results.update(cached)
         todo = [] if not baseline or cached is not None else list(BASELINES)
         for name in ["policy", *todo]:
             actor = policy if name == "policy" else baseline_policy(name, env.action_space, seed)
+            record = videos if video_dir is not None and name == "policy" else 0
             per_episode = []
-            for i in range(episodes):
-                record = video_dir is not None and name == "policy" and i < videos
-                out = rollout(actor, env, seed + i, steps, policy.observer, goal_image, record)
-                per_episode.append(out["metrics"])
-                if record and video_dir is not None:
-                    path = Path(video_dir) / f"episode_{i:03d}.mp4"
-                    write_video(path, out["frames"], fps)
+            for start in range(0, episodes, len(envs)):
+                seeds = list(range(seed + start, seed + min(start + len(envs), episodes)))
+                chunk = envs[: len(seeds)]
+                outs = rollouts(
+                    actor, chunk, seeds, steps, policy.observer, goal_image, max(record - start, 0)
+                )
+                for i, out in enumerate(outs, start):
+                    per_episode.append(out["metrics"])
+                    if out["frames"] and video_dir is not None:
+                        write_video(Path(video_dir) / f"episode_{i:03d}.mp4", out["frames"], fps)
             results[name] = _summarise(per_episode)
         if todo and cache is not None:
             write_json(cache, {b: results[b] for b in BASELINES})
@@ -195,12 +245,15 @@ def evaluate_env(
         if baseline:
             summary["baselines_cached"] = cached is not None
         return {**summary, **results}
-    finally:
-        env.close()
 
 
 def _baseline_cache(
-    env: GoalEnv, policy: GoalReachingPolicy, episodes: int, seed: int, goal_image: Frame | None
+    env: GoalEnv,
+    policy: GoalReachingPolicy,
+    episodes: int,
+    seed: int,
+    goal_image: Frame | None,
+    lockstep: int,
 ) -> Path | None:
     """Where the baselines of one task set are cached: they depend on the env (its code, image
     size, horizon), the episodes' seeds and goal, and the observer (latent_distance), never on
@@ -219,6 +272,7 @@ def _baseline_cache(
         env.horizon,
         episodes,
         seed,
+        lockstep,  # the random baseline draws step by step across the episodes stepped together
         policy.method,
         encoder.fingerprint if encoder is not None else None,
     ):

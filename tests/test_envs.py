@@ -332,18 +332,19 @@ def test_nav_s0_shows_the_context_with_the_ball_at_the_centre_whatever_the_start
 
 def test_evaluation_takes_s0_from_the_reset_observation():
     from ccrig_train.latents import Observer
-    from ccrig_train.rollouts import StillPolicy, rollout
+    from ccrig_train.rollouts import StillPolicy, rollouts
 
     class RecordingObserver(Observer):
-        def reset(self, context_image: np.ndarray) -> None:
-            self.s0 = np.array(context_image)
-            super().reset(context_image)
+        def reset_batch(self, context_images: np.ndarray) -> None:
+            self.s0 = np.array(context_images)
+            super().reset_batch(context_images)
 
     observer = RecordingObserver("oracle")
-    env = make_env("nav2d")
-    rollout(StillPolicy(env.action_space), env, 7, 2, observer)
-    _, info = make_env("nav2d").reset(seed=7)
-    np.testing.assert_array_equal(observer.s0, info["reset_observation"]["image"])
+    envs = [make_env("nav2d"), make_env("nav2d")]
+    rollouts(StillPolicy(envs[0].action_space), envs, [7, 8], 2, observer)
+    for s0, seed in zip(observer.s0, [7, 8], strict=True):
+        _, info = make_env("nav2d").reset(seed=seed)
+        np.testing.assert_array_equal(s0, info["reset_observation"]["image"])
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -390,3 +391,20 @@ def test_the_env_factory_names_what_a_user_env_lacks():
         32,
         3,
     )
+
+
+def test_software_rendering_runs_in_the_calling_thread_unless_the_user_says_otherwise():
+    """llvmpipe's per-core render threads cost more than they save on 48-px frames: importing
+    the envs defaults LP_NUM_THREADS to 0, and leaves a user's own value alone."""
+    import os
+    import subprocess
+    import sys
+
+    code = "import os, ccrig_data.envs; print(os.environ['LP_NUM_THREADS'])"
+    env = {k: v for k, v in os.environ.items() if k != "LP_NUM_THREADS"}
+    for preset, expected in ((None, "0"), ("3", "3")):
+        run_env = env if preset is None else env | {"LP_NUM_THREADS": preset}
+        out = subprocess.run(
+            [sys.executable, "-c", code], env=run_env, capture_output=True, text=True
+        )
+        assert out.stdout.strip() == expected, out.stderr

@@ -149,6 +149,20 @@ def _cmdline(pid: int) -> bytes:
         return b""
 
 
+def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_cores():
+    """reproduce's oracle runs need no VAE: they must run while the VAEs train, and a pixel
+    method's run must wait for its VAE (call 2 needs call 0; call 1 needs nothing)."""
+    import time
+
+    from ccrig_train.reproduce import _in_processes
+
+    calls = [(time.sleep, 4), (time.time,), (time.time,)]
+    _, free, after = _in_processes(2, calls, [set(), set(), {0}])
+    assert after - free > 2  # without the need, call 2 ran right after call 1 on its process
+    with pytest.raises(ValueError, match="before it"):
+        _in_processes(1, calls, [{1}, set(), set()])
+
+
 def test_parallel_stages_that_finish_leave_no_traceback():
     """Workers that finished must exit on their own: terminating them raised the SIGTERM
     handler's KeyboardInterrupt in their atexit hooks (torch has slow ones), printing tracebacks after a clean run."""

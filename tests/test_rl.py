@@ -441,6 +441,28 @@ def test_eval_baselines_are_computed_once_per_task_set(nav, tmp_path, monkeypatc
     assert "baselines_cached" not in evaluate_env(policy, "nav2d", 3, seed=5, baseline=False)
 
 
+@pytest.mark.parametrize("method", ["oracle", "ccrig"])
+def test_episodes_stepped_together_score_as_one_at_a_time(nav, ccvae, tmp_path, method):
+    """Evaluation steps LOCKSTEP episodes together with one batched encoding and action per
+    step: the same episodes, to float rounding, as one at a time (7 episodes, 3 at a time:
+    chunks of 3, 3 and 1), and the videos of the first 4 span two chunks."""
+    config = OfflineRLConfig(
+        dataset=str(nav), out=str(tmp_path / "rl"), method=method, steps=20, td3=SMALL,
+        device="cpu", holdout=0.0, vae=str(ccvae) if method == "ccrig" else None,
+    )  # fmt: skip
+    policy = GoalReachingPolicy.load(train_offline(config, progress=False), "cpu")
+    one = evaluate_env(policy, "nav2d", 7, seed=3, baseline=False, lockstep=1)
+    videos = tmp_path / "videos"
+    three = evaluate_env(
+        policy, "nav2d", 7, 3, baseline=False, lockstep=3, video_dir=videos, videos=4
+    )
+    for name, values in one["policy"].items():
+        np.testing.assert_allclose(
+            three["policy"][name]["per_episode"], values["per_episode"], atol=1e-4
+        )
+    assert sorted(p.name for p in videos.iterdir()) == [f"episode_{i:03d}.mp4" for i in range(4)]
+
+
 def test_periodic_evaluation_runs_at_eval_horizon(nav, tmp_path, monkeypatch):
     """--eval-horizon: offline-rl's periodic evaluation runs tasks of that length (the pusher's
     are 100 steps on 50-step random data), not the data's horizon."""

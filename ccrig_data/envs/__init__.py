@@ -2,7 +2,10 @@
 import, and `make_env` / `env_spec`, through which every stage reaches an env and its defaults.
 
 `MUJOCO_GL` defaults to EGL (headless rendering) and must be set before mujoco is first
-imported, hence before the env modules are.
+imported, hence before the env modules are. `LP_NUM_THREADS` defaults to 0: without a GPU, EGL
+renders with Mesa's llvmpipe, which splits every frame across one thread per core; for frames of
+48 px the hand-off costs more than it saves (a pusher step 1.97 -> 1.68 ms of CPU, the same
+pixels; docs/performance.md), and beside a second job on 2 cores its threads only contend.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ import os
 from typing import Any, cast
 
 os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("LP_NUM_THREADS", "0")  # llvmpipe renders in the calling thread
 
 import gymnasium as gym  # noqa: E402
 import numpy as np  # noqa: E402
