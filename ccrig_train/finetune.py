@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+from collections.abc import Callable, Mapping
 from contextlib import ExitStack, closing
 from functools import partial
 from pathlib import Path
@@ -200,8 +201,9 @@ class OnlineLoop:
         self.method, self.run_id = policy.method, str(out.resolve())
         self.epsilon = resolved(config.epsilon, "epsilon")  # resolve_defaults filled them
         self.updates = resolved(config.updates_per_episode, "updates_per_episode")
-        self.appender: Any = None  # the dataset appender and the loop's logger, set by finetune
-        self.log: Any = None
+        # the dataset appender and the loop's logger: finetune sets them once both exist
+        self.appender: DatasetAppender
+        self.log: Callable[[str, Mapping[str, float]], None]
 
     def episode(self, _: int) -> dict[str, Any]:
         config, encoder = self.config, self.encoder

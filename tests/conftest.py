@@ -25,6 +25,32 @@ def ccrig_cli(*args: str | Path) -> subprocess.CompletedProcess:
     )
 
 
+def processes_marked(token: str) -> list[int]:
+    """The live processes started with CCRIG_TEST_MARK=`token` in their environment (children
+    inherit it, orphans too): what a test's command left running."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        try:
+            if (
+                proc.name.isdigit()
+                and f"CCRIG_TEST_MARK={token}".encode() in (proc / "environ").read_bytes()
+            ):
+                found.append(int(proc.name))
+        except OSError:  # gone, or not ours
+            pass
+    return found
+
+
+def wait_until_gone(token: str, seconds: float) -> list[int]:
+    """Wait up to `seconds` for the processes marked `token` to exit; those still alive."""
+    import time
+
+    deadline = time.monotonic() + seconds
+    while processes_marked(token) and time.monotonic() < deadline:
+        time.sleep(0.02)
+    return processes_marked(token)
+
+
 def collect_small(out: Path, env: str, episodes: int, horizon: int, seed: int = 0, **kw) -> Path:
     from ccrig_data.collect import CollectConfig, collect
 

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import ccrig_cli, collect_small
+from conftest import ccrig_cli, collect_small, wait_until_gone
 
 from ccrig_data.appender import DatasetAppender
 from ccrig_data.columns import read_columns, read_episode_records
@@ -101,7 +101,11 @@ def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupt
     # commits every 5 episodes, so each part has committed some long before its 50 are done
     args = ["collect", "--env", "nav2d", "--episodes", "100", "--horizon", "10", "--out", str(out),
             "--workers", "2", "--flush-episodes", "5", "--quiet"]  # fmt: skip
-    proc = subprocess.Popen([*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    token = f"{os.getpid()}-{time.monotonic_ns()}"
+    env = os.environ | {"CCRIG_TEST_MARK": token}
+    proc = subprocess.Popen(
+        [*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
+    )
     infos = [tmp_path / ".killed.ccrig-parts" / f"shard-{i}-of-2/meta/info.json" for i in (0, 1)]
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:
@@ -111,10 +115,12 @@ def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupt
     assert proc.poll() is None, "collection finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)  # the parent only: its part workers must die with it
     proc.wait()
+    # within moments (SIGKILL from the kernel), not after their parts' 45 more episodes
+    assert not wait_until_gone(token, 1.0), "a part worker outlived its parent"
     assert not out.exists()
     again = ccrig_cli(*args)
     assert again.returncode == 2 and "pass --resume to continue it" in again.stderr
-    resumed = ccrig_cli(*args, "--resume")  # fails on a part's lock if a worker outlived its parent
+    resumed = ccrig_cli(*args, "--resume")
     assert resumed.returncode == 0, resumed.stderr
     fresh = collect_small(tmp_path / "fresh", "nav2d", 100, 10)
     want, got = read_columns(fresh, COLUMNS), read_columns(out, COLUMNS)

@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import pytest
+from conftest import processes_marked, wait_until_gone
 
 from ccrig_train.reproduce import ReproduceConfig, reproduce
 
@@ -75,21 +76,6 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     assert "| ccrig | finetuned from scratch |" in (out / "table.md").read_text()
 
 
-def _processes_with(token: str) -> list[int]:
-    """The live processes whose environment holds `token` (children inherit it, orphans too)."""
-    found = []
-    for proc in Path("/proc").iterdir():
-        try:
-            if (
-                proc.name.isdigit()
-                and f"CCRIG_TEST_MARK={token}".encode() in (proc / "environ").read_bytes()
-            ):
-                found.append(int(proc.name))
-        except OSError:  # gone, or not ours
-            pass
-    return found
-
-
 # `kill` while the pool is still starting its workers: the SIGTERM is sent from inside the start
 # of the second worker (the standard library's spawn, wrapped).
 KILL_WHILE_STARTING = """
@@ -127,16 +113,13 @@ def test_killing_reproduce_stops_its_worker_processes(when):
         while len(workers) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
             # spawn's resource tracker is a child too; the pool workers run spawn_main
-            workers = [p for p in _processes_with(token) if b"spawn_main" in _cmdline(p)]
+            workers = [p for p in processes_marked(token) if b"spawn_main" in _cmdline(p)]
         assert len(workers) == 2
         proc.send_signal(signal.SIGTERM)
     assert proc.wait(timeout=60) != 0
     # a worker stopped while it imports torch runs torch's atexit hooks: give it time (CI, under
     # load, still had one 0.5 s after reproduce had exited)
-    deadline = time.monotonic() + 10
-    while _processes_with(token) and time.monotonic() < deadline:
-        time.sleep(0.1)
-    alive = _processes_with(token)
+    alive = wait_until_gone(token, 10)
     for pid in alive:  # leave no sleeper behind when this fails
         os.kill(pid, signal.SIGKILL)
     assert not alive, f"processes {alive} outlived their reproduce"
