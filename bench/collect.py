@@ -24,12 +24,12 @@ import time
 from pathlib import Path
 
 from ccrig_data.collect import (
-    CollectConfig,
     _collect_part,
     _make_env,
     collect,
     rollout_random_episode,
 )
+from ccrig_data.config import CollectConfig
 
 # (threads, processes), lerobot's default first; each process runs its own `threads` threads
 IMAGE_WRITER_KNOBS = [(0, 0), (1, 0), (4, 0), (1, 1), (4, 1)]

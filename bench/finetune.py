@@ -72,7 +72,8 @@ class Stopwatch:
 
 def build_inputs(work: Path, seed: int) -> tuple[Path, Path]:
     """A pusher dataset and a ccrig offline-rl run on it (trained briefly: only time matters)."""
-    from ccrig_data.collect import CollectConfig, collect
+    from ccrig_data.collect import collect
+    from ccrig_data.config import CollectConfig
     from ccrig_train.configs import OfflineRLConfig, TD3Config, VAETrainConfig
     from ccrig_train.offline import train_offline
     from ccrig_train.vae_train import train_vae

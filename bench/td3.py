@@ -28,8 +28,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from ccrig_train.buffer import Batch
+from ccrig_train.configs import TD3Config
 from ccrig_train.device import resolve_device
-from ccrig_train.td3 import TD3, TD3Config
+from ccrig_train.td3 import TD3
 
 
 class QNetwork(nn.Module):

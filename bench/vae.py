@@ -85,7 +85,8 @@ def bench_loading(root: Path, cache: Path, rounds: int) -> tuple[float, float, f
 
 
 def main() -> None:
-    from ccrig_data.collect import CollectConfig, collect
+    from ccrig_data.collect import collect
+    from ccrig_data.config import CollectConfig
     from ccrig_data.frames import load_frames
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])

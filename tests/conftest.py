@@ -52,7 +52,8 @@ def wait_until_gone(token: str, seconds: float) -> list[int]:
 
 
 def collect_small(out: Path, env: str, episodes: int, horizon: int, seed: int = 0, **kw) -> Path:
-    from ccrig_data.collect import CollectConfig, collect
+    from ccrig_data.collect import collect
+    from ccrig_data.config import CollectConfig
 
     config = CollectConfig(
         env=env, episodes=episodes, horizon=horizon, out=str(out), seed=seed, workers=1, **kw
@@ -62,7 +63,8 @@ def collect_small(out: Path, env: str, episodes: int, horizon: int, seed: int = 
 
 def train_tiny_ccvae(data: Path, root: Path) -> Path:
     """A real CC-VAE run trained for a few steps: enough to give each episode its z_c."""
-    from ccrig_train.vae_train import VAETrainConfig, train_vae
+    from ccrig_train.configs import VAETrainConfig
+    from ccrig_train.vae_train import train_vae
 
     config = VAETrainConfig(
         dataset=str(data),

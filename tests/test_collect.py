@@ -17,8 +17,9 @@ import pytest
 from conftest import ccrig_cli, collect_small
 
 from ccrig_data.appender import DatasetAppender
-from ccrig_data.collect import CollectConfig, rollout_random_episode
+from ccrig_data.collect import rollout_random_episode
 from ccrig_data.columns import read_columns
+from ccrig_data.config import CollectConfig
 from ccrig_data.dataset import open_dataset
 from ccrig_data.envs import make_env
 from ccrig_data.info import dataset_summary

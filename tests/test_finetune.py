@@ -20,10 +20,10 @@ from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.dataset import open_dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.schema import POLICY_TASK, RANDOM_TASK
-from ccrig_train.finetune import FinetuneConfig, finetune
+from ccrig_train.configs import FinetuneConfig, OfflineRLConfig, TD3Config
+from ccrig_train.finetune import finetune
 from ccrig_train.latents import dataset_latents
-from ccrig_train.offline import OfflineRLConfig, train_offline
-from ccrig_train.td3 import TD3Config
+from ccrig_train.offline import train_offline
 
 CCRIG = [sys.executable, "-c", "from cli.main import main; main()"]
 

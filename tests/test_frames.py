@@ -10,7 +10,8 @@ import pytest
 from conftest import collect_small
 
 from ccrig_data import frames as frames_mod
-from ccrig_data.collect import CollectConfig, collect
+from ccrig_data.collect import collect
+from ccrig_data.config import CollectConfig
 from ccrig_data.dataset import dataset_fingerprint
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import (

@@ -336,7 +336,8 @@ def test_pull_removes_the_staging_a_killed_pull_left(nav2d_dataset, tmp_path):
 def test_the_rl_run_finds_its_vae_from_any_directory(nav2d_dataset, tmp_path, monkeypatch):
     from conftest import train_tiny_ccvae
 
-    from ccrig_train.offline import OfflineRLConfig, train_offline
+    from ccrig_train.configs import OfflineRLConfig
+    from ccrig_train.offline import train_offline
     from ccrig_train.policy import GoalReachingPolicy
 
     vae = train_tiny_ccvae(nav2d_dataset, tmp_path)

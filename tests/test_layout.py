@@ -69,6 +69,27 @@ def test_no_function_is_longer_than_80_lines_or_uses_nonlocal():
     assert not nonlocal_, f"nonlocal state: {nonlocal_}"
 
 
+def test_configs_are_imported_from_the_configs_module():
+    """Every config class is imported from ccrig_train.configs (CollectConfig: also from
+    ccrig_data.config, its home), never through a stage module that happens to import it."""
+    from ccrig_train import configs
+
+    names = {n for n in dir(configs) if n.endswith("Config") or n == "Scale"}
+    homes = {"ccrig_train.configs", "ccrig_data.config"}
+    wrong = []
+    for path in sorted(
+        [*_sources(), *(ROOT / "tests").glob("*.py"), *(ROOT / "bench").glob("*.py")]
+    ):
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            if isinstance(node, ast.ImportFrom) and node.module and node.module not in homes:
+                if node.module.startswith(("ccrig_train", "ccrig_data")):
+                    bad = [a.name for a in node.names if a.name in names]
+                    if bad:
+                        where = path.relative_to(ROOT)
+                        wrong.append(f"{where}:{node.lineno} {bad} from {node.module}")
+    assert not wrong, f"configs imported through other modules: {wrong}"
+
+
 def test_methods_are_defined_once():
     """One METHODS tuple (ccrig_train/configs.py): no other module assigns it or spells the
     method names out as a tuple or list of their own."""

@@ -172,7 +172,8 @@ def test_an_interrupted_merge_leaves_no_output_and_the_next_one_completes(shards
 
 
 def test_on_policy_records_keep_their_episodes_through_a_merge(tmp_path):
-    from ccrig_data.collect import CollectConfig, rollout_random_episode
+    from ccrig_data.collect import rollout_random_episode
+    from ccrig_data.config import CollectConfig
     from ccrig_data.envs import make_env
 
     a = collect_small(tmp_path / "a", "nav2d", 3, 5)

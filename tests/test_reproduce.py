@@ -9,7 +9,8 @@ from pathlib import Path
 import pytest
 from conftest import processes_marked, wait_until_gone
 
-from ccrig_train.reproduce import ReproduceConfig, reproduce
+from ccrig_train.configs import ReproduceConfig
+from ccrig_train.reproduce import reproduce
 
 TINY = {
     "episodes": 16,

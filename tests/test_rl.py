@@ -19,14 +19,13 @@ from typer.testing import CliRunner
 
 import cli.rl  # noqa: F401  (registers offline-rl and eval)
 from ccrig_data.errors import CcrigError
-from ccrig_train.buffer import RelabelConfig, ReplayBuffer
-from ccrig_train.configs import EvalConfig
+from ccrig_train.buffer import ReplayBuffer
+from ccrig_train.configs import EvalConfig, OfflineRLConfig, RelabelConfig, TD3Config
 from ccrig_train.evaluate import evaluate
 from ccrig_train.latents import dataset_latents
-from ccrig_train.offline import OfflineRLConfig, build_buffer, train_offline
+from ccrig_train.offline import build_buffer, train_offline
 from ccrig_train.policy import GoalReachingPolicy
 from ccrig_train.rollouts import evaluate_env
-from ccrig_train.td3 import TD3Config
 from cli.app import app
 
 SMALL = TD3Config(hidden=[64, 64])

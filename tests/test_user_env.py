@@ -16,12 +16,11 @@ from conftest import ccrig_cli, collect_small
 from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.dataset import open_dataset
 from ccrig_data.errors import CcrigError
-from ccrig_train.configs import EvalConfig
+from ccrig_train.configs import EvalConfig, FinetuneConfig, OfflineRLConfig, TD3Config
 from ccrig_train.evaluate import evaluate
-from ccrig_train.finetune import FinetuneConfig, _check_features, finetune
-from ccrig_train.offline import OfflineRLConfig, train_offline
+from ccrig_train.finetune import _check_features, finetune
+from ccrig_train.offline import train_offline
 from ccrig_train.policy import GoalReachingPolicy
-from ccrig_train.td3 import TD3Config
 
 SLIDE = "goal_envs:ccrig_test/Slide-v0"
 SPEC_DOT = "goal_envs:ccrig_test/SpecDot-v0"  # a user's env with an EnvSpec of its own
@@ -38,7 +37,8 @@ def slide_data(out: Path, env: str = SLIDE, episodes: int = 6) -> Path:
 
 
 def tiny_ccrig_run(data: Path, root: Path) -> Path:
-    from ccrig_train.vae_train import VAETrainConfig, train_vae
+    from ccrig_train.configs import VAETrainConfig
+    from ccrig_train.vae_train import train_vae
 
     vae = train_vae(
         VAETrainConfig(
@@ -233,10 +233,12 @@ def test_a_users_env_states_its_defaults_in_its_spec_and_every_stage_reads_them(
     resolved in the configs; a field it leaves out is `EnvSpec()`'s."""
     from goal_envs import DOT_SPEC
 
-    from ccrig_data.collect import CollectConfig, collect
+    from ccrig_data.collect import collect
+    from ccrig_data.config import CollectConfig
     from ccrig_data.envs import EnvSpec, env_spec, make_env
+    from ccrig_train.configs import VAETrainConfig
     from ccrig_train.finetune import resolve_defaults
-    from ccrig_train.vae_train import VAETrainConfig, train_vae
+    from ccrig_train.vae_train import train_vae
 
     assert env_spec(SPEC_DOT) is DOT_SPEC and env_spec(SLIDE) == EnvSpec()
     assert DOT_SPEC.object_metric == EnvSpec().object_metric

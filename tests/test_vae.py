@@ -15,10 +15,11 @@ from safetensors.torch import load_file
 from ccrig_data.errors import CcrigError
 from ccrig_train import vae_train
 from ccrig_train.checkpoint import latest_step
+from ccrig_train.configs import VAETrainConfig
 from ccrig_train.encoder import load_encoder
 from ccrig_train.models import build_model
 from ccrig_train.vae_report import vae_report
-from ccrig_train.vae_train import VAETrainConfig, beta_at, train_vae
+from ccrig_train.vae_train import beta_at, train_vae
 
 
 @pytest.fixture(scope="module")
