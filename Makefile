@@ -1,6 +1,8 @@
 # Everything a newcomer needs: `make demo` (the main job on a small default) and `make test`.
 # Both create .venv with Python 3.12 and install the package on first use, from requirements.lock
-# (every package's exact version and hashes; `make lock` refreshes it).
+# (every package's exact version and hashes; `make lock` refreshes it), with uv: it installs the
+# lock in well under a minute where pip took ~9 (no cache either way). uv lives in its own venv
+# (.venv-uv, pip-installed at UV_VERSION), not in .venv.
 # Python 3.12: PYTHON=... if given, else a python3.12 on PATH that runs (resolved to its real
 # executable; a pyenv shim whose selected versions lack 3.12 does not), else `pyenv prefix 3.12`;
 # none of them: the targets that need it stop with a one-line error.
@@ -13,29 +15,33 @@ BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 LOCK := requirements.lock
 UV_VERSION := 0.13.8
+UV := $(VENV)-uv/bin/uv
 # the platform the lock is resolved for: the Linux x86_64 machines README's commands run on
 LOCK_TARGET := --python-version 3.12 --python-platform x86_64-manylinux_2_28
 LOCK_FLAGS ?= --upgrade
 export MUJOCO_GL ?= egl
+NEED_PYTHON = @test -n "$(PYTHON)" || { echo "error: Python 3.12 not found (no python3.12 on PATH, no pyenv 3.12); set PYTHON=/path/to/python3.12"; exit 1; }
 
 .PHONY: demo test test-fast lint bench clean-demo lock
 
-$(STAMP): pyproject.toml $(LOCK)
-	@test -n "$(PYTHON)" || { echo "error: Python 3.12 not found (no python3.12 on PATH, no pyenv 3.12); set PYTHON=/path/to/python3.12"; exit 1; }
+$(UV):
+	$(NEED_PYTHON)
+	test -x $(VENV)-uv/bin/python || $(PYTHON) -m venv $(VENV)-uv
+	$(VENV)-uv/bin/pip install -q uv==$(UV_VERSION)
+
+$(STAMP): pyproject.toml $(LOCK) | $(UV)
+	$(NEED_PYTHON)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(BIN)/pip install -q --upgrade pip
-	$(BIN)/pip install -q --require-hashes -r $(LOCK)
-	$(BIN)/pip install -q --no-deps --no-build-isolation -e .
+	$(UV) pip install -q --python $(BIN)/python --require-hashes -r $(LOCK)
+	$(UV) pip install -q --python $(BIN)/python --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
 # Re-resolve requirements.lock from pyproject.toml's ranges (`[test]`, which includes `[scale]`)
 # with uv, each package at its newest allowed version (LOCK_FLAGS= keeps the current pins that
-# still fit). Needs the package index; uv lives in its own venv, not in .venv.
-lock:
-	@test -n "$(PYTHON)" || { echo "error: Python 3.12 not found (no python3.12 on PATH, no pyenv 3.12); set PYTHON=/path/to/python3.12"; exit 1; }
-	test -x $(VENV)-lock/bin/uv || { $(PYTHON) -m venv $(VENV)-lock && $(VENV)-lock/bin/pip install -q uv==$(UV_VERSION); }
+# still fit). Needs the package index.
+lock: | $(UV)
 	cp $(LOCK) $(LOCK).new 2>/dev/null || true  # uv reads the current pins from its output file
-	$(VENV)-lock/bin/uv pip compile -q pyproject.toml --extra test $(LOCK_TARGET) \
+	$(UV) pip compile -q pyproject.toml --extra test $(LOCK_TARGET) \
 		--generate-hashes --no-header $(LOCK_FLAGS) -o $(LOCK).new
 	{ echo '# The exact versions `make demo` and `make test` install (Python 3.12, Linux x86_64).'; \
 	  echo '# Made by `make lock` (uv pip compile pyproject.toml --extra test); do not edit by hand.'; \
