@@ -1,8 +1,10 @@
 # Everything a newcomer needs: `make demo` (the main job on a small default) and `make test`.
 # Both create .venv with Python 3.12 and install the package on first use, from requirements.lock
 # (every package's exact version and hashes; `make lock` refreshes it), with uv: it installs the
-# lock in well under a minute where pip took ~9 (no cache either way). uv lives in its own venv
-# (.venv-uv, pip-installed at UV_VERSION), not in .venv.
+# lock in about a minute where pip took ~9 (no cache either way). uv lives in its own venv
+# (.venv-uv, pip-installed at UV_VERSION), not in .venv. It compiles the bytecode as pip does:
+# where PYTHONDONTWRITEBYTECODE is set (these machines) nothing compiled later is kept, and every
+# process would compile torch and lerobot again (~13 s of CPU per import instead of ~5).
 # Python 3.12: PYTHON=... if given, else a python3.12 on PATH that runs (resolved to its real
 # executable; a pyenv shim whose selected versions lack 3.12 does not), else `pyenv prefix 3.12`;
 # none of them: the targets that need it stop with a one-line error.
@@ -32,7 +34,7 @@ $(UV):
 $(STAMP): pyproject.toml $(LOCK) | $(UV)
 	$(NEED_PYTHON)
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
-	$(UV) pip install -q --python $(BIN)/python --require-hashes -r $(LOCK)
+	$(UV) pip install -q --python $(BIN)/python --require-hashes --compile-bytecode -r $(LOCK)
 	$(UV) pip install -q --python $(BIN)/python --no-deps --no-build-isolation -e .
 	touch $(STAMP)
 
