@@ -152,6 +152,26 @@ def test_a_mismatched_or_unfinished_merge_is_one_line_and_writes_nothing(shards,
     assert not out.exists()
 
 
+def test_shards_of_different_collections_merge_with_a_note_saying_which_setting_differs(
+    shards, tmp_path
+):
+    """Shard 0/3 of one seed with shards 1-2/3 of another: compatible datasets, so the merge is
+    made, but it is not one collection, and a note says why (a likely slip, e.g. a forgotten
+    --seed); the merged dataset records its inputs."""
+    _, parts = shards
+    other = tmp_path / "seed1"
+    done = ccrig_cli(*collect_args(other, "--shard", "0/3", "--seed", "1"))
+    assert done.returncode == 0, done.stderr
+    out = tmp_path / "out"
+    merged = ccrig_cli("merge", str(out), str(other), str(parts[1]), str(parts[2]))
+    assert merged.returncode == 0, merged.stderr
+    assert "shards come from different collections (seed 1 vs 0)" in merged.stderr
+    assert (out / "meta/ccrig_merged_from.json").is_file()
+    assert not (out / "meta/ccrig_collect.json").exists()
+    quiet = ccrig_cli("merge", str(tmp_path / "same"), *map(str, parts))
+    assert quiet.returncode == 0 and "different collections" not in quiet.stderr
+
+
 def test_an_interrupted_merge_leaves_no_output_and_the_next_one_completes(shards, tmp_path):
     _, parts = shards
     out = tmp_path / "merged"
