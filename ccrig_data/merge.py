@@ -99,11 +99,11 @@ def _shard_order(inputs: list[Dataset]) -> tuple[list[int], CollectConfig | None
     whole = len(collections) == 1 and covered == list(range(first.episodes))
     if len(collections) > 1:  # allowed (any compatible datasets merge), but likely a slip
         ids = [{**configs[i].identity(), "shard": None} for i in order]
-        a, b = ids[0], next(x for x in ids if x != ids[0])
-        key = next(k for k in {**a, **b} if a.get(k) != b.get(k))
+        mine, theirs = ids[0], next(x for x in ids if x != ids[0])
+        key = next(k for k in {**mine, **theirs} if mine.get(k) != theirs.get(k))
         print(
-            f"note: these shards come from different collections ({key} {a.get(key)!r} vs "
-            f"{b.get(key)!r}): merged as separate datasets, recorded in {MERGED_FROM}",
+            f"note: these shards come from different collections ({key} {mine.get(key)!r} vs "
+            f"{theirs.get(key)!r}): merged as separate datasets, recorded in {MERGED_FROM}",
             file=sys.stderr,
         )
     return order, dataclasses.replace(first, shard=None) if whole else None
