@@ -275,6 +275,19 @@ def test_manifest_path_escape_is_refused(s3, tmp_path):
     assert not (tmp_path / "escaped.txt").exists()
 
 
+def test_a_revision_with_no_files_is_refused_and_writes_nothing(tmp_path):
+    """ccrig's push refuses an empty folder; a store another tool wrote may still list none."""
+    store = tmp_path / "store"
+    revision, manifest = encode_manifest([], "directory", None)
+    (store / "revisions").mkdir(parents=True)
+    (store / "refs").mkdir()
+    (store / "revisions" / f"{revision}.json").write_bytes(manifest)
+    (store / "refs" / "main").write_text(revision + "\n")
+    result = cli("pull", f"file://{store}", "--out", str(tmp_path / "out"))
+    assert result.exit_code == 2 and "lists no files; nothing was pulled" in result.stderr
+    assert not (tmp_path / "out").exists() and leftovers(tmp_path) == []
+
+
 def test_non_empty_destination_needs_overwrite(s3, tmp_path):
     _, url, _ = s3
     run = make_run(tmp_path / "run")

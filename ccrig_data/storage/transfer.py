@@ -191,6 +191,10 @@ def pull_revision(
             "pass --revision with one of them or a full revision id"
         )
     manifest = decode_manifest(revision_id, data, store.url)
+    if not manifest.files:  # ccrig never pushes one (push refuses an empty folder)
+        raise CcrigError(
+            f"revision {revision_id[:12]} at {store.url} lists no files; nothing was pulled"
+        )
 
     def download(staging: Path) -> None:
         targets = [safe_join(staging, entry.path) for entry in manifest.files]
