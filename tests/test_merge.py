@@ -115,8 +115,11 @@ def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupt
     assert proc.poll() is None, "collection finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)  # the parent only: its part workers must die with it
     proc.wait()
-    # within moments (SIGKILL from the kernel), not after their parts' 45 more episodes
-    assert not wait_until_gone(token, 1.0), "a part worker outlived its parent"
+    # the kernel's SIGKILL ends them within moments (5 s: a loaded machine tears a ~1 GB
+    # process down slowly), not by finishing their parts: those stay short of their 50 episodes
+    assert not wait_until_gone(token, 5.0), "a part worker outlived its parent"
+    committed = [json.loads(p.read_text())["total_episodes"] for p in infos]
+    assert max(committed) < 50, f"a part worker went on after its parent died: {committed}"
     assert not out.exists()
     again = ccrig_cli(*args)
     assert again.returncode == 2 and "pass --resume to continue it" in again.stderr
