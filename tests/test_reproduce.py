@@ -135,14 +135,20 @@ def _cmdline(pid: int) -> bytes:
 
 def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_cores():
     """reproduce's oracle runs need no VAE: they must run while the VAEs train, and a pixel
-    method's run must wait for its VAE (call 2 needs call 0; call 1 needs nothing)."""
-    import time
+    method's run must wait for its VAE (call 2 needs call 0; call 1 needs nothing). Each call
+    returns the clock when it ran (call 0: when its 6 s ended), so no margin is guessed."""
+    import subprocess
 
     from ccrig_train.reproduce import _in_processes
 
-    calls = [(time.sleep, 4), (time.time,), (time.time,)]
-    _, free, after = _in_processes(2, calls, [set(), set(), {0}])
-    assert after - free > 2  # without the need, call 2 ran right after call 1 on its process
+    clock = ["date", "+%s.%N"]
+    calls = [
+        (subprocess.check_output, ["sh", "-c", "sleep 6; date +%s.%N"]),
+        (subprocess.check_output, clock),
+        (subprocess.check_output, clock),
+    ]
+    ended, free, after = map(float, _in_processes(2, calls, [set(), set(), {0}]))
+    assert free < ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
     with pytest.raises(ValueError, match="before it"):
         _in_processes(1, calls, [{1}, set(), set()])
 
