@@ -141,6 +141,7 @@ def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):
     assert image_bytes(root) == image_bytes(nav2d_dataset)
 
 
+@pytest.mark.slow
 def test_the_progress_of_parallel_parts_shows_before_any_commit_and_the_merge(tmp_path):
     """Each part writes its first episode, then its env holds at the next reset until the test
     opens the gate: nothing is committed yet (a part commits every 50 episodes or, here, hour),

@@ -333,6 +333,7 @@ def test_pull_removes_the_staging_a_killed_pull_left(nav2d_dataset, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["mirror", "out"]
 
 
+@pytest.mark.slow
 def test_the_rl_run_finds_its_vae_from_any_directory(nav2d_dataset, tmp_path, monkeypatch):
     from conftest import train_tiny_ccvae
 
@@ -366,6 +367,7 @@ def tiny_disk(tmp_path):
     subprocess.run(["umount", str(mount)], check=True)
 
 
+@pytest.mark.slow
 def test_a_full_disk_is_one_line_and_keeps_committed_episodes(tiny_disk):
     import subprocess
     import sys
@@ -387,6 +389,7 @@ def test_a_full_disk_is_one_line_and_keeps_committed_episodes(tiny_disk):
     assert 10 <= episodes < 5000
 
 
+@pytest.mark.slow
 def test_a_full_disk_while_caching_frames_is_one_line(nav2d_dataset, tiny_disk, tmp_path):
     import os
     import subprocess
@@ -544,6 +547,7 @@ def test_merge_never_writes_inside_an_input_nor_reads_one_still_being_written(
     refused(tmp_path / "out", shards[0], plain, message="(shard 0/2) holds 2 of its 4 episodes")
 
 
+@pytest.mark.slow
 def test_a_refused_collect_keeps_the_parts_of_an_interrupted_parallel_one(nav2d_dataset, tmp_path):
     """The parts of a killed `collect --workers 2` are kept until the merge that consumes them
     has committed: a dataset at --out is a one-line refusal that deletes nothing."""
@@ -614,6 +618,7 @@ def _spawned_workers(pid: int, count: int, timeout: float = 120) -> list[int]:
     raise AssertionError(f"no {count} workers under {pid} within {timeout} s")
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("mode", ["parts", "env-worker"])
 def test_a_killed_worker_ends_the_collection_in_one_line_and_resume_continues(tmp_path, mode):
     """kill -9 of one worker (a part writer of `--workers 2`, or the env worker of a growing

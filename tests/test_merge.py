@@ -80,6 +80,7 @@ def test_the_merge_of_three_shards_is_the_unsharded_collection(shards, tmp_path)
     assert json.loads((merged / "meta/info.json").read_text())["total_episodes"] == 8
 
 
+@pytest.mark.slow
 def test_collect_with_workers_writes_parts_and_merges_them_into_the_same_collection(
     shards, tmp_path
 ):

@@ -153,6 +153,7 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
         _in_processes(1, calls, [{1}, set(), set()])
 
 
+@pytest.mark.slow
 def test_parallel_stages_that_finish_leave_no_traceback():
     """Workers that finished must exit on their own: terminating them raised the SIGTERM
     handler's KeyboardInterrupt in their atexit hooks (torch has slow ones), printing tracebacks after a clean run."""

@@ -265,6 +265,7 @@ def test_ctrl_c_before_the_first_checkpoint_keeps_the_progress(pusher, tmp_path,
     assert latest_step(tmp_path / "run") == 20
 
 
+@pytest.mark.slow
 def test_two_processes_train_one_run_with_ddp(pusher, tmp_path):
     """`torchrun --nproc-per-node 2 -m cli.main train-vae ...` (gloo on CPU, through
     Accelerate): the run trains and resumes, its checkpoint loads, and only rank 0 writes."""
