@@ -95,10 +95,10 @@ def _shard_order(inputs: list[Dataset]) -> tuple[list[int], CollectConfig | None
             )
     first = configs[order[0]]
     covered = [e for i in order for e in blocks[i]]
-    collections = {json.dumps({**configs[i].identity(), "shard": None}) for i in order}
+    ids = [{**configs[i].identity(), "shard": None} for i in order]
+    collections = {json.dumps(i) for i in ids}
     whole = len(collections) == 1 and covered == list(range(first.episodes))
     if len(collections) > 1:  # allowed (any compatible datasets merge), but likely a slip
-        ids = [{**configs[i].identity(), "shard": None} for i in order]
         mine, theirs = ids[0], next(x for x in ids if x != ids[0])
         key = next(k for k in {**mine, **theirs} if mine.get(k) != theirs.get(k))
         print(

@@ -16,6 +16,7 @@ finetuning encode exactly as training did.
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -261,6 +262,11 @@ class Observer:
         return self._points(
             images, states, "an oracle policy acts on the true state; pass the state"
         )
+
+    def observe_envs(self, observations: Sequence[Mapping[str, np.ndarray]]) -> np.ndarray:
+        """Env observations (`image`, `state`), one per episode -> (N, D) float32."""
+        images = np.stack([o["image"] for o in observations])
+        return self.observe_batch(images, np.stack([o["state"] for o in observations]))
 
     def goal(
         self, goal_image: np.ndarray | None, goal_state: np.ndarray | None = None

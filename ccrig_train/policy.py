@@ -99,6 +99,4 @@ class GoalReachingPolicy:
     ) -> np.ndarray:
         """Actions for env observations (`image`, `state`), one per episode, and their goals
         `observer` encoded: the step of evaluation rollouts (`rollouts.rollouts`)."""
-        images = np.stack([o["image"] for o in observations])
-        states = np.stack([o["state"] for o in observations])
-        return self.agent.act(observer.observe_batch(images, states), goals)
+        return self.agent.act(observer.observe_envs(observations), goals)

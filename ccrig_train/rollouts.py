@@ -140,20 +140,13 @@ def rollouts(
             observations[i], _, _, _, infos[i] = env.step(actions[i])
         for i, episode_frames in enumerate(frames):
             episode_frames.append(_video_frame(observations[i]["image"], goal_images[i]))
-    finals = observer.observe_batch(*_stacked(observations))
+    finals = observer.observe_envs(observations)
     out = []
     for i, env in enumerate(envs):
         result = {name: float(infos[i][name]) for name in env.metric_names}
         result["latent_distance"] = float(np.linalg.norm(finals[i] - goals[i]))
         out.append({"metrics": result, "frames": frames[i] if i < len(frames) else []})
     return out
-
-
-def _stacked(observations: list[Observation]) -> tuple[np.ndarray, np.ndarray]:
-    """The images and the true states of env observations, one row per episode."""
-    return np.stack([o["image"] for o in observations]), np.stack(
-        [o["state"] for o in observations]
-    )
 
 
 def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
