@@ -16,7 +16,8 @@ episode has no rollout goal (all random data) gets a prior goal instead: in the 
 rollout goal *is* a prior sample (z_g ~ N(0, I) with the episode's z_c), so random data keeps the
 authors' prior : hindsight balance of 0.7 : 0.3.
 
-Reward r = -||obs' - goal||; there are no terminals. `self.rng` is the only randomness and is
+Reward r = -||obs' - goal||, or with `sparse_radius` 0 within that distance and -1 elsewhere;
+there are no terminals. `self.rng` is the only randomness and is
 checkpointed with the agent, so a resumed run samples the same batches as an uninterrupted one.
 """
 
@@ -188,7 +189,8 @@ class ReplayBuffer:
             self._obs[future_row],
             np.where((source == 0)[:, None], self._goal[episode], prior),
         )
-        reward = -np.linalg.norm(next_obs - goal, axis=1)
+        distance = np.linalg.norm(next_obs - goal, axis=1)
+        reward = -(distance >= f.sparse_radius).astype(np.float32) if f.sparse_radius else -distance
         return {
             "obs": obs,
             "action": action,

@@ -177,7 +177,7 @@ class TD3Config:
 
 @dataclass
 class RelabelConfig:
-    """Goal mix of each batch; see ccrig_train/buffer.py for the no-rollout-goal rule."""
+    """Goal mix and reward of each batch; see ccrig_train/buffer.py for the no-rollout-goal rule."""
 
     rollout: float = option(0.2, "share of goals from the episode's own rollout goal")
     prior: float = option(0.5, "share from the prior (N(0, I) with the own z_c; oracle: states)")
@@ -187,12 +187,18 @@ class RelabelConfig:
         "p of a geometric offset to the future frame, nearer frames likelier (OGBench: "
         "1 - gamma); 0: uniform over the rest of the episode",
     )
+    sparse_radius: float = option(
+        0.0,
+        "reward 0 within this distance of the goal and -1 elsewhere (OGBench's sparse reward); "
+        "0: the dense -||obs' - goal||",
+    )
 
     def validate(self) -> None:
         parts = (self.rollout, self.prior, self.future)
         if min(parts) < 0 or abs(sum(parts) - 1.0) > 1e-6:
             raise CcrigError(f"goal fractions must be >= 0 and sum to 1, got {parts}")
         check_range("--relabel-future-geometric", self.future_geometric, 0.0, 0.999)
+        check_range("--relabel-sparse-radius", self.sparse_radius, 0.0, 1e6)
 
 
 @dataclass

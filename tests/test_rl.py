@@ -134,6 +134,16 @@ def test_geometric_future_offsets(nav):
     assert offset.mean() < 1.2  # uniform offsets over 19-frame episodes average ~5
 
 
+def test_sparse_reward_is_zero_within_the_radius(nav):
+    """sparse_radius r: reward 0 where ||obs' - goal|| < r, else -1; the same batches as dense."""
+    sparse, _ = _oracle_buffer(nav, relabel=RelabelConfig(sparse_radius=0.3), seed=2)
+    dense, _ = _oracle_buffer(nav, seed=2)
+    a, b = sparse.sample_arrays(5000), dense.sample_arrays(5000)
+    np.testing.assert_array_equal(a["goal"], b["goal"])
+    np.testing.assert_array_equal(a["reward"], np.where(b["reward"] > -0.3, 0.0, -1.0))
+    assert 0 < (a["reward"] == 0).mean() < 1
+
+
 def test_reward_shapes_and_values(nav):
     buffer, _ = _oracle_buffer(nav)
     b = buffer.sample(128)
