@@ -34,6 +34,12 @@ from ccrig_train.configs import RelabelConfig
 PRIORS = ("gaussian", "states")
 
 
+def goal_reward(next_obs: np.ndarray, goal: np.ndarray, sparse_radius: float = 0.0) -> np.ndarray:
+    """-||obs' - goal|| over the last axis; with `sparse_radius`, 0 within it and -1 elsewhere."""
+    distance = np.linalg.norm(next_obs - goal, axis=-1)
+    return -(distance >= sparse_radius).astype(np.float32) if sparse_radius else -distance
+
+
 @dataclass
 class Batch:
     """One relabelled minibatch (tensors on the buffer's device); reward has shape (B,)."""
@@ -189,8 +195,7 @@ class ReplayBuffer:
             self._obs[future_row],
             np.where((source == 0)[:, None], self._goal[episode], prior),
         )
-        distance = np.linalg.norm(next_obs - goal, axis=1)
-        reward = -(distance >= f.sparse_radius).astype(np.float32) if f.sparse_radius else -distance
+        reward = goal_reward(next_obs, goal, f.sparse_radius)
         return {
             "obs": obs,
             "action": action,

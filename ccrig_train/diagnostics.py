@@ -14,12 +14,27 @@ from ccrig_data.columns import episode_spans
 from ccrig_data.dataset import Dataset
 from ccrig_data.errors import CcrigError
 from ccrig_data.io import read_json
+from ccrig_train.buffer import goal_reward
+from ccrig_train.configs import RelabelConfig
 from ccrig_train.latents import dataset_latents
 from ccrig_train.policy import GoalReachingPolicy
 
 
 def _stats(x: np.ndarray) -> dict[str, float]:
     return {"mean": float(np.mean(x)), "std": float(np.std(x))}
+
+
+def _relabel(run_dir: Path) -> RelabelConfig:
+    """The goal mix and reward a run trained with: its own config's, or for a finetune run
+    (whose config names the offline run it started from) that run's."""
+    if not (run_dir / "config.json").is_file():
+        raise CcrigError(f"{run_dir} has no config.json: the run's reward is unknown")
+    config = read_json(run_dir / "config.json")
+    if "relabel" in config:
+        return RelabelConfig(**config["relabel"])
+    if config.get("run"):
+        return _relabel(Path(config["run"]))
+    raise CcrigError(f"{run_dir}/config.json records no goal relabelling; is it an RL run?")
 
 
 def dataset_diagnostics(
@@ -29,7 +44,8 @@ def dataset_diagnostics(
 
     With hindsight goals g = zbar_{t'} (t' a later frame of the same episode): TD error of both
     critics, Q(s_t, a_t, g) against the discounted return actually observed in the data
-    (sum of gamma^k * -||zbar_{t+k+1} - g|| up to t'), and the latent distance to the goal.
+    (sum of gamma^k * r(zbar_{t+k+1}, g) up to t', with the run's own reward), and the latent
+    distance to the goal.
     Held-out episodes are those the run set aside (`split.json`) when D is its training data,
     else all of D's episodes.
     """
@@ -53,12 +69,13 @@ def dataset_diagnostics(
     row = rows[rng.integers(len(rows), size=samples)]
     goal_row = row + 1 + (rng.random(samples) * (end[row] - row)).astype(np.int64)
     goal = obs[goal_row]
-    gamma = policy.agent.config.gamma
-    # observed return to the goal frame: rewards of steps t..t'-1 (r_k = -||zbar_{k+1} - g||)
+    gamma, scale = policy.agent.config.gamma, policy.agent.config.reward_scale
+    reward_of = partial(goal_reward, sparse_radius=_relabel(Path(run_dir)).sparse_radius)
+    # observed return to the goal frame: rewards of steps t..t'-1 (r_k = r(zbar_{k+1}, g))
     k = np.arange(int((goal_row - row).max()))
     step_rows = np.minimum(row[:, None] + 1 + k[None], goal_row[:, None])
     valid = (row[:, None] + k[None]) < goal_row[:, None]
-    rewards = -np.linalg.norm(obs[step_rows] - goal[:, None], axis=2) * valid
+    rewards = scale * reward_of(obs[step_rows], goal[:, None]) * valid
     returns = (rewards * gamma ** k[None]).sum(1)
 
     agent = policy.agent
@@ -66,7 +83,7 @@ def dataset_diagnostics(
     q = agent.q_values(t(obs[row]), t(action[row]), t(goal)).cpu().numpy()  # no_grad, as is act
     next_action = agent.act(obs[row + 1], goal)
     next_q = agent.q_values(t(obs[row + 1]), t(next_action), t(goal)).cpu().numpy().min(0)
-    reward = -np.linalg.norm(obs[row + 1] - goal, axis=1)
+    reward = scale * reward_of(obs[row + 1], goal)
     td_error = q - (reward + gamma * next_q)[None]
     latent_distance = np.linalg.norm(obs[row] - goal, axis=1)
     return {

@@ -144,6 +144,28 @@ def test_sparse_reward_is_zero_within_the_radius(nav):
     assert 0 < (a["reward"] == 0).mean() < 1
 
 
+def test_diagnostics_score_q_against_the_runs_own_reward(nav, tmp_path):
+    """A run trained with the sparse reward is diagnosed with it: its hindsight returns are sums
+    of discounted 0 / -1 rewards (at most 1 / (1 - gamma) in size), and its TD errors too."""
+    relabel = RelabelConfig(sparse_radius=1e-6)  # every reward -1, but at t' = t + 1
+    config = OfflineRLConfig(dataset=str(nav), out=str(tmp_path / "rl"), method="oracle",
+                             steps=20, td3=SMALL, relabel=relabel, save_every=20, device="cpu")  # fmt: skip
+    out = train_offline(config, progress=False)
+    diag = json.loads(
+        evaluate(EvalConfig(run=str(out), dataset=str(nav), device="cpu")).read_text()
+    )
+    gamma = SMALL.gamma
+    returns = diag["hindsight_return"]
+    # with -1 per step until the goal frame and 0 at it: -(1 - gamma^n) / (1 - gamma), n >= 0 steps
+    assert -1 / (1 - gamma) <= returns["mean"] - returns["std"] and returns["mean"] < -0.5
+    dense = dataclasses.replace(config, out=str(tmp_path / "dense"), relabel=RelabelConfig())
+    out = train_offline(dense, progress=False)
+    diag = json.loads(
+        evaluate(EvalConfig(run=str(out), dataset=str(nav), device="cpu")).read_text()
+    )
+    assert diag["hindsight_return"]["mean"] != returns["mean"]
+
+
 def test_reward_shapes_and_values(nav):
     buffer, _ = _oracle_buffer(nav)
     b = buffer.sample(128)
