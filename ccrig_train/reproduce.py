@@ -27,6 +27,7 @@ import shutil
 import signal
 import time
 from collections.abc import Iterator
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
@@ -71,17 +72,33 @@ SITTING_ENV = "CCRIG_REPRODUCE_SITTING"  # set by reproduce_env, inherited by it
 
 
 @contextlib.contextmanager
-def _stage(name: str, work: Path) -> Iterator[None]:
+def _stage(name: str, work: Path, path: Path) -> Iterator[None]:
     """Log a stage that runs (stages already complete are skipped silently) and its wall time,
-    also as a line of WORK/stages.jsonl (which sitting ran it: results.json counts them)."""
+    also as a line of WORK/stages.jsonl: which sitting ran it and the `path` it wrote, so that
+    results.json counts the sittings of its own table's stages only."""
     _log(f"{name} ...")
     t0 = time.perf_counter()
     yield
     wall = time.perf_counter() - t0
     _log(f"{name}: {wall:.0f} s")
-    line = {"stage": name, "wall_s": round(wall, 1), "sitting": os.environ.get(SITTING_ENV)}
+    line = {
+        "stage": name,
+        "path": str(path.resolve()),
+        "wall_s": round(wall, 1),
+        "sitting": os.environ.get(SITTING_ENV),
+    }
     with open(Path(work) / STAGES_LOG, "a") as f:  # one short line per write: appends stay whole
         f.write(json.dumps(line) + "\n")
+
+
+def _sittings(work: Path, paths: set[Path]) -> dict[str, Any]:
+    """The stages of WORK/stages.jsonl that wrote one of `paths` (a table's dataset, VAEs and
+    runs), and how many sittings ran them: other commands' stages in the same work dir (another
+    `--methods` or `--offpolicy`) are not this table's."""
+    log = work / STAGES_LOG
+    lines = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
+    stages = [s for s in lines if s.get("path") in {str(p.resolve()) for p in paths}]
+    return {"sittings": len({s["sitting"] for s in stages}), "stages": stages}
 
 
 def _collect(env: str, scale: Scale, work: Path) -> Path:
@@ -96,7 +113,7 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
     done = (root / COLLECT_CONFIG).is_file()
     if done and read_json(root / "meta" / "info.json")["total_episodes"] >= scale.episodes:
         return root
-    with _stage(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}", work):
+    with _stage(f"collect {env}: {scale.episodes} x {scale.horizon} -> {root}", work, root):
         return collect(config, resume=True, progress=False)  # starts it, or its parts, afresh
 
 
@@ -114,7 +131,7 @@ def _train_vae(model: VAEKind, data: Path, scale: Scale, work: Path, cfg: Reprod
             save_every=max(scale.vae_steps // 4, 1),
             threads=cfg.threads,
         )
-        with _stage(f"train-vae {model}: {scale.vae_steps} steps -> {run}", work):
+        with _stage(f"train-vae {model}: {scale.vae_steps} steps -> {run}", work, run):
             train_vae(config, resume=(run / "config.json").is_file(), progress=False)
     if not (run / "report.json").is_file():
         vae_report(run, data, cfg.device)
@@ -156,7 +173,7 @@ def _offline(
         eval_horizon=scale.task_horizon,
         threads=cfg.threads,
     )
-    with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}", work):
+    with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}", work, run):
         return train_offline(config, resume=(run / "config.json").is_file(), progress=False)
 
 
@@ -171,7 +188,7 @@ def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig
         device=cfg.device,
     )
     if not _same_eval(path, config):  # a missing file, or one a `ccrig eval` by hand overwrote
-        with _stage(f"eval {run.name}: {scale.eval_episodes} episodes", run.parent):
+        with _stage(f"eval {run.name}: {scale.eval_episodes} episodes", run.parent, run):
             evaluate(config)
     return read_json(path)
 
@@ -223,7 +240,7 @@ def _finetune(
         and ((out / "curve.csv").read_text().splitlines()[-1].split(",")[1] == str(config.episodes))
     )
     if not done:
-        with _stage(f"finetune {name}: {scale.finetune_episodes} episodes -> {out}", work):
+        with _stage(f"finetune {name}: {scale.finetune_episodes} episodes -> {out}", work, out):
             finetune(config, resume=(out / "config.json").is_file(), progress=False)
     return out
 
@@ -424,12 +441,16 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
-    log = work / STAGES_LOG
-    stages = [json.loads(line) for line in log.read_text().splitlines()] if log.is_file() else []
     sitting = {
         "wall_s": round(time.perf_counter() - t0, 1),  # this sitting, skipped stages included
-        "sittings": len({s["sitting"] for s in stages}),  # the sittings that ran any stage
-        "stages": stages,
+        **_sittings(
+            work,
+            {
+                data,
+                *vaes.values(),
+                *chain(*runs.values(), *ft_runs.values(), *scratch_runs.values()),
+            },
+        ),
     }
     results_json = {"config": dataclasses.asdict(cfg), **sitting, "results": results}
     write_json(out / "results.json", results_json)

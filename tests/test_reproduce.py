@@ -75,6 +75,12 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
         assert len(final[method]["finetuned from scratch"]) == 2
     assert (out / "offpolicy.png").is_file()
     assert "| ccrig | finetuned from scratch |" in (out / "table.md").read_text()
+    assert json.loads((out / "results.json").read_text())["sittings"] == 2
+
+    # the table without --offpolicy again: the from-scratch sitting ran none of its stages
+    reproduce(config)
+    plain = json.loads((out / "results.json").read_text())
+    assert plain["sittings"] == 1 and plain["stages"] == timing["stages"]
 
 
 # `kill` while the pool is still starting its workers: the SIGTERM is sent from inside the start
