@@ -137,6 +137,11 @@ class ReplayBuffer:
         self._end[: self._size - cut] -= cut
         self._size -= cut
 
+    def random_observation(self, rng: np.random.Generator) -> np.ndarray:
+        """A stored observation drawn uniformly with the caller's `rng` (the buffer's own
+        generator stays the batches')."""
+        return self._obs[rng.integers(self._size)].copy()
+
     @property
     def num_frames(self) -> int:
         return self._size

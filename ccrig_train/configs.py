@@ -271,6 +271,13 @@ class FinetuneConfig:
     )
     offline_fraction: float = option(0.5, "share of each batch from the offline (random) data")
     exploration_sigma: float = option(0.3, "Gaussian action noise (times the action scale)")
+    explore_goals: Literal["prior", "dataset", "env"] = option(
+        "prior",
+        "each episode's goal: prior (the paper's imagined goals, z_t ~ N(0, I) with the "
+        "episode's z_c; the oracle: the env's goal state), dataset (a random stored frame's "
+        "latent, its z_t with the episode's z_c), or env (the env's goal rendered and encoded: "
+        "task knowledge, for diagnosis)",
+    )
     epsilon: float | None = option(
         None, "random-action probability (default: the env's, pusher 0.3, nav2d 0.2)"
     )

@@ -6,8 +6,8 @@ LeRobot dataset *and* the replay buffer, take `updates_per_episode` TD3 steps, e
 offline run's, with its critics, targets and optimizers.
 
 Exploration: each episode resets the env (new context), encodes s0, imagines a goal (ccrig:
-z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state)
-and acts with Gaussian noise plus epsilon-random actions. The episode is written with task
+z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state;
+`--explore-goals` picks a stored frame's latent, or the env's goal image, instead) and acts with Gaussian noise plus epsilon-random actions. The episode is written with task
 `policy rollout` and a record in `meta/ccrig_episodes.jsonl`: the goal it pursued (the buffer's
 rollout goal, now and whenever the dataset is loaded again) and the latents its buffer used, so
 a resume rebuilds exactly that buffer.
@@ -128,10 +128,34 @@ def _check_env(env: GoalEnv, name: str, ds: Dataset, method: str) -> None:
         check_oracle_goal(f"env {name}", goal_dim(env), state_dim(env))
 
 
+def explore_goal(
+    kind: str,
+    policy: GoalReachingPolicy,
+    env: GoalEnv,
+    latent: np.ndarray,
+    context_dim: int,
+    buffer: ReplayBuffer,
+    rng: np.random.Generator,
+) -> tuple[np.ndarray, np.ndarray | None]:
+    """The episode's goal latent (and the env goal state it stands for, if any) for
+    `--explore-goals kind`; a pixel method's imagined goal keeps the episode's own z_c."""
+    if kind == "env" or (kind == "prior" and policy.method == "oracle"):
+        goal_state = env.sample_goal().astype(np.float32)
+        env.set_goal(goal_state)
+        image = None if policy.method == "oracle" else env.render_goal(goal_state)
+        return policy.observer.goal(image, goal_state).astype(np.float32), goal_state
+    goal = buffer.random_observation(rng) if kind == "dataset" else rng.standard_normal(len(latent))
+    goal = goal.astype(np.float32)
+    if context_dim:
+        goal[-context_dim:] = latent[-context_dim:]  # the episode's own z_c
+    return goal, None
+
+
 def explore_episode(
     policy: GoalReachingPolicy,
     env: GoalEnv,
-    method: str,
+    goal_kind: str,
+    buffer: ReplayBuffer,
     context_dim: int,
     sigma: float,
     epsilon: float,
@@ -144,13 +168,7 @@ def explore_episode(
     reset_obs = info.get("reset_observation")  # the episode's s0, stored as its context frame
     policy.observer.reset((obs if reset_obs is None else reset_obs)["image"])
     latent = policy.observer.observe(obs["image"], obs["state"])
-    if method == "oracle":
-        goal = goal_state = env.sample_goal().astype(np.float32)
-        env.set_goal(goal_state)
-    else:
-        goal, goal_state = rng.standard_normal(len(latent)).astype(np.float32), None
-        if context_dim:
-            goal[-context_dim:] = latent[-context_dim:]  # the episode's own z_c
+    goal, goal_state = explore_goal(goal_kind, policy, env, latent, context_dim, buffer, rng)
     low, high = env.action_space.low, env.action_space.high
     observations, actions, latents = [obs], [], [latent]
     for _ in range(env.horizon):
@@ -209,8 +227,8 @@ class OnlineLoop:
         config, encoder = self.config, self.encoder
         seeds = np.random.SeedSequence([config.seed, 7, self.done])
         ep = explore_episode(
-            self.policy, self.env, self.method, self.context_dim, config.exploration_sigma,
-            self.epsilon, seeds,
+            self.policy, self.env, config.explore_goals, self.buffer, self.context_dim,
+            config.exploration_sigma, self.epsilon, seeds,
         )  # fmt: skip
         record = {
             "method": self.method,

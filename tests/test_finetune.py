@@ -18,6 +18,7 @@ from conftest import ccrig_cli, collect_small, train_tiny_ccvae
 
 from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.dataset import open_dataset
+from ccrig_data.envs import make_env
 from ccrig_data.errors import CcrigError
 from ccrig_data.schema import POLICY_TASK, RANDOM_TASK
 from ccrig_train.configs import FinetuneConfig, OfflineRLConfig, TD3Config
@@ -208,7 +209,7 @@ def test_mismatched_env_and_bad_input_are_refused_with_nothing_written(offline_r
 
 
 @pytest.mark.slow
-def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_path):
+def test_ccrig_exploration_goals_keep_the_episodes_own_context(offline_run, tmp_path):
     from ccrig_data.frames import load_frames
     from ccrig_train.encoder import load_encoder
 
@@ -239,7 +240,35 @@ def test_ccrig_imagined_goals_keep_the_episodes_own_context(offline_run, tmp_pat
         goal = np.asarray(record["goal_latent"], np.float32)
         np.testing.assert_allclose(goal[-encoder.context_dim :], z_c, atol=1e-5)
         assert len(goal) == encoder.latent_dim
-    assert dataset_latents(data, "ccrig", encoder, vae, tmp_path / "cache").online == {30, 31}
+    before = dataset_latents(data, "ccrig", encoder, vae, tmp_path / "cache")
+    assert before.online == {30, 31}
+
+    # --explore-goals dataset: a stored frame's z_t, the episode's own z_c; env: the env's goal
+    # image encoded with s0 (the env made again from the episode's seed renders the same goal)
+    for kind, episode in (("dataset", 32), ("env", 33)):
+        finetune(
+            FinetuneConfig(
+                run=str(rl), dataset=str(data), env="nav2d", out=str(tmp_path / kind),
+                episodes=1, eval_every=0, eval_episodes=1, save_every=1, explore_goals=kind,
+            ),
+            progress=False,
+        )  # fmt: skip
+        record = read_episode_records(data)[episode]
+        goal = np.asarray(record["goal_latent"], np.float32)
+        frames = load_frames(data, cache_dir=tmp_path / "cache")
+        s0 = frames.images[np.flatnonzero(frames.episode_index == episode)[0]][None]
+        z_c = encoder.encode(s0, s0)[0, -encoder.context_dim :].numpy()
+        np.testing.assert_allclose(goal[-encoder.context_dim :], z_c, atol=1e-5)
+        z = encoder.z_dim
+        if kind == "dataset":
+            assert record["goal_state"] is None
+            assert np.abs(before.obs[:, :z] - goal[:z]).max(axis=1).min() < 1e-5
+        else:
+            env = make_env("nav2d", horizon=10)
+            env.reset(seed=int(np.random.SeedSequence([0, 7, 0]).generate_state(2)[0]))
+            np.testing.assert_allclose(record["goal_state"], env.sample_goal(), atol=1e-6)
+            image = env.render_goal(np.asarray(record["goal_state"], np.float32))[None]
+            np.testing.assert_allclose(goal, encoder.encode(image, s0)[0].numpy(), atol=1e-5)
 
 
 @pytest.mark.parametrize("method", ["oracle", "ccrig"])
