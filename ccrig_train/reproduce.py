@@ -315,8 +315,24 @@ def _method_seed(
     return out
 
 
+_stopping = False  # set by the first SIGTERM: a worker then exits after its call, however it ended
+
+
 def _interrupt(signum: int, frame: Any) -> None:
+    global _stopping
+    _stopping = True
     raise KeyboardInterrupt  # a stage checkpoints on Ctrl-C; `kill` gets the same treatment
+
+
+def _call_then_stop(fn: Any, *args: Any) -> Any:
+    """A pool worker's call. Pool.terminate signals each worker once, then waits for it: a stage
+    that made an error of the interrupt (or finished as it came) would go back to the task
+    queue, which terminate holds locked, and block it forever. So a stopped worker exits."""
+    try:
+        return fn(*args)
+    finally:
+        if _stopping:
+            raise KeyboardInterrupt  # not an Exception: the pool's worker loop lets it end it
 
 
 def _in_processes(
@@ -363,7 +379,7 @@ def _run_in_order(pool: Any, calls: list[tuple[Any, ...]], needs: list[set[int]]
     while len(results) < len(calls):
         for i, (fn, *args) in enumerate(calls):
             if i not in results and i not in running and needs[i] <= results.keys():
-                running[i] = pool.apply_async(fn, args)
+                running[i] = pool.apply_async(_call_then_stop, (fn, *args))
         finished = [i for i, job in running.items() if job.ready()]
         for i in finished:
             results[i] = running.pop(i).get()  # a failed call raises here

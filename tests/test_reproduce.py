@@ -97,11 +97,24 @@ context.SpawnProcess._Popen = staticmethod(popen)
 """
 
 
-@pytest.mark.parametrize("when", ["starting", "running"])
-def test_killing_reproduce_stops_its_worker_processes(when):
+# A stage that turns the interrupt into an error of its own (as a stage's cleanup can): its
+# worker must still exit, or Pool.terminate, which signals each worker once, waits for it forever.
+SWALLOWING_STAGE = """
+import os, pathlib, time
+def stage(seconds):
+    pathlib.Path(os.environ["STAGE_STARTED"], str(os.getpid())).touch()
+    try:
+        time.sleep(seconds)
+    except KeyboardInterrupt:
+        raise RuntimeError("stopped while cleaning up")
+"""
+
+
+@pytest.mark.parametrize("when", ["starting", "running", "swallowed"])
+def test_killing_reproduce_stops_its_worker_processes(when, tmp_path):
     """`kill` of a reproduce running stages in parallel must not leave orphans behind (they
     would hold their datasets' writer locks against the next run), also when it comes while
-    the pool is still starting its workers."""
+    the pool is still starting its workers, and when a stage makes an error of the interrupt."""
     import os
     import secrets
     import signal
@@ -109,26 +122,41 @@ def test_killing_reproduce_stops_its_worker_processes(when):
     import sys
     import time
 
+    (tmp_path / "swallowing.py").write_text(SWALLOWING_STAGE)
+    started = tmp_path / "started"
+    started.mkdir()
     code = KILL_WHILE_STARTING if when == "starting" else ""
     code += "import time; from ccrig_train.reproduce import _in_processes as run\n"
-    code += "run(2, [(time.sleep, 120), (time.sleep, 120)])"
+    if when == "swallowed":
+        code += "from swallowing import stage\nrun(2, [(stage, 120), (stage, 120)])"
+    else:
+        code += "run(2, [(time.sleep, 120), (time.sleep, 120)])"
     token = secrets.token_hex(8)
-    env = os.environ | {"CCRIG_TEST_MARK": token}
+    path = os.pathsep.join([str(tmp_path), os.environ.get("PYTHONPATH", "")])
+    env = os.environ | {"CCRIG_TEST_MARK": token, "STAGE_STARTED": str(started)}
+    env["PYTHONPATH"] = path
     proc = subprocess.Popen([sys.executable, "-c", code], env=env, stderr=subprocess.DEVNULL)
-    if when == "running":
+    if when != "starting":
         deadline, workers = time.monotonic() + 60, []
         while len(workers) < 2 and time.monotonic() < deadline:
             time.sleep(0.2)
             # spawn's resource tracker is a child too; the pool workers run spawn_main
             workers = [p for p in processes_marked(token) if b"spawn_main" in _cmdline(p)]
         assert len(workers) == 2
+        while when == "swallowed" and len(list(started.iterdir())) < 2:
+            assert time.monotonic() < deadline, "the stages did not start"
+            time.sleep(0.2)
         proc.send_signal(signal.SIGTERM)
-    assert proc.wait(timeout=60) != 0
+    try:
+        returncode = proc.wait(timeout=60)
+    except subprocess.TimeoutExpired:
+        returncode = None  # hung: what is left is killed below
     # a worker stopped while it imports torch runs torch's atexit hooks: give it time (CI, under
     # load, still had one 0.5 s after reproduce had exited)
     alive = wait_until_gone(token, 10)
     for pid in alive:  # leave no sleeper behind when this fails
         os.kill(pid, signal.SIGKILL)
+    assert returncode not in (None, 0), f"reproduce exited with {returncode} (None: it hung)"
     assert not alive, f"processes {alive} outlived their reproduce"
 
 
