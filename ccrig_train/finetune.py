@@ -46,7 +46,7 @@ from ccrig_train.device import resolve_device, seed_everything
 from ccrig_train.encoder import load_encoder
 from ccrig_train.eval_log import PeriodicEval, plot_curves
 from ccrig_train.latents import Observer, check_oracle_goal, dataset_latents
-from ccrig_train.loop import Cadence, TrainingLoop
+from ccrig_train.loop import Cadence, TrainingLoop, interrupts_held
 from ccrig_train.offline import build_buffer
 from ccrig_train.policy import GoalReachingPolicy
 from ccrig_train.td3 import TD3
@@ -240,16 +240,23 @@ class OnlineLoop:
             # the buffer's own latents: a reload uses them, so a resume is bit-identical
             "latents": ep["obs"].tolist() if encoder is not None else None,
         }
-        self.appender.add_episode(ep["frames"], POLICY_TASK, record)
-        self.buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
-        self.done += 1
-        self.env_steps += len(ep["action"])
-        self.log("explore", ep["metrics"])
         sums: dict[str, Any] = {}
-        for _ in range(self.updates):
-            batch = self.buffer.sample(self.agent.config.batch_size, 1.0 - config.offline_fraction)
-            metrics = self.agent.update(batch)
-            sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
+        # Once in the appender the episode is committed on the way out, Ctrl-C or not: a stop
+        # waits for its updates and a checkpoint that matches, so the resume is exact.
+        with interrupts_held() as held:
+            self.appender.add_episode(ep["frames"], POLICY_TASK, record)
+            self.buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
+            self.done += 1
+            self.env_steps += len(ep["action"])
+            self.log("explore", ep["metrics"])
+            for _ in range(self.updates):
+                batch = self.buffer.sample(
+                    self.agent.config.batch_size, 1.0 - config.offline_fraction
+                )
+                metrics = self.agent.update(batch)
+                sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
+            if held:
+                self.save(self.done)
         return {k: v / max(self.updates, 1) for k, v in sums.items()}
 
     def save(self, _: int) -> None:

@@ -19,11 +19,14 @@ drops only the events after the checkpoint.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import json
 import math
+import signal
+import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -32,6 +35,28 @@ import torch
 from tqdm import tqdm
 
 from ccrig_data.errors import CcrigError
+
+
+@contextlib.contextmanager
+def interrupts_held() -> Iterator[list[int]]:
+    """Hold Ctrl-C and SIGTERM until the block ends, then deliver the first to the handler that
+    was in place: a block that must finish whole (an episode joining the dataset and the updates
+    on it) is not cut in half. The list holds the signals held so far; off the main thread, where
+    handlers cannot be set, nothing is held."""
+    if threading.current_thread() is not threading.main_thread():
+        yield []
+        return
+    held: list[int] = []
+    signals = (signal.SIGINT, signal.SIGTERM)
+    previous = {s: signal.signal(s, lambda signum, frame: held.append(signum)) for s in signals}
+    try:
+        yield held
+    finally:
+        for s, handler in previous.items():
+            signal.signal(s, signal.SIG_DFL if handler is None else handler)
+        if held:
+            signal.raise_signal(held[0])
+
 
 Scalars = Mapping[str, "torch.Tensor | float"]
 _NON_FINITE_FIX = "lower the learning rate or check the data (`ccrig info`), then --resume"

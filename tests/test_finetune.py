@@ -297,6 +297,51 @@ def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, m
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+def test_ctrl_c_during_an_episodes_updates_then_resume_equals_an_uninterrupted_run(
+    offline_run, tmp_path, monkeypatch
+):
+    """A real SIGINT in the middle of episode 3's updates (saves every 2 episodes): the stop
+    waits for the episode to finish and checkpoints it, so the dataset the appender commits on
+    its way out and the agent agree, and the resumed run ends with the straight run's weights."""
+    import torch
+    from safetensors.torch import load_file
+
+    from ccrig_train.td3 import TD3
+
+    data, run = offline_run
+    update, calls = TD3.update, []
+
+    def update_then_ctrl_c(agent, batch):
+        calls.append(1)
+        if len(calls) == 25:  # episode 3 of 10-step episodes, half way through its updates
+            os.kill(os.getpid(), signal.SIGINT)
+        return update(agent, batch)
+
+    weights = {}
+    for name in ("straight", "interrupted"):
+        copy = tmp_path / f"data-{name}"
+        shutil.copytree(data, copy)
+        config = FinetuneConfig(
+            run=str(run), dataset=str(copy), env="nav2d", out=str(tmp_path / f"ft-{name}"),
+            episodes=4, eval_every=0, eval_episodes=1, save_every=2, device="cpu",
+        )  # fmt: skip
+        if name == "interrupted":
+            with monkeypatch.context() as patch:
+                patch.setattr(TD3, "update", update_then_ctrl_c)
+                with pytest.raises(KeyboardInterrupt):
+                    finetune(config, progress=False)
+            assert sorted(read_episode_records(copy)) == [30, 31, 32]  # episode 3 is whole
+            assert (tmp_path / f"ft-{name}" / "checkpoints" / "00000003").is_dir()
+            finetune(config, resume=True, progress=False)
+        else:
+            finetune(config, progress=False)
+        weights[name] = load_file(
+            str(tmp_path / f"ft-{name}" / "checkpoints" / "00000004" / "model.safetensors")
+        )
+    a, b = weights["straight"], weights["interrupted"]
+    assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_a_run_saved_with_null_defaults_resumes_and_its_config_shows_them_resolved(
     offline_run, tmp_path
 ):
