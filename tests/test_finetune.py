@@ -326,10 +326,15 @@ def test_ctrl_c_during_an_episodes_updates_then_resume_equals_an_uninterrupted_r
             episodes=4, eval_every=0, eval_episodes=1, save_every=2, device="cpu",
         )  # fmt: skip
         if name == "interrupted":
-            with monkeypatch.context() as patch:
-                patch.setattr(TD3, "update", update_then_ctrl_c)
-                with pytest.raises(KeyboardInterrupt):
-                    finetune(config, progress=False)
+            # Python's own Ctrl-C handler: a pytest-xdist worker ignores SIGINT
+            previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+            try:
+                with monkeypatch.context() as patch:
+                    patch.setattr(TD3, "update", update_then_ctrl_c)
+                    with pytest.raises(KeyboardInterrupt):
+                        finetune(config, progress=False)
+            finally:
+                signal.signal(signal.SIGINT, previous)
             assert sorted(read_episode_records(copy)) == [30, 31, 32]  # episode 3 is whole
             assert (tmp_path / f"ft-{name}" / "checkpoints" / "00000003").is_dir()
             finetune(config, resume=True, progress=False)
