@@ -7,7 +7,8 @@ offline run's, with its critics, targets and optimizers.
 
 Exploration: each episode resets the env (new context), encodes s0, imagines a goal (ccrig:
 z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state;
-`--explore-goals` picks a stored frame's latent, or the env's goal image, instead) and acts with Gaussian noise plus epsilon-random actions. The episode is written with task
+`--explore-goals` picks a stored frame's latent, or the env's goal image, instead) and acts
+with Gaussian noise plus epsilon-random actions. The episode is written with task
 `policy rollout` and a record in `meta/ccrig_episodes.jsonl`: the goal it pursued (the buffer's
 rollout goal, now and whenever the dataset is loaded again) and the latents its buffer used, so
 a resume rebuilds exactly that buffer.
