@@ -108,19 +108,27 @@ def test_kill_minus_9_of_a_parallel_collection_then_resume_equals_an_uninterrupt
         [*CCRIG, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, env=env
     )
     infos = [tmp_path / ".killed.ccrig-parts" / f"shard-{i}-of-2/meta/info.json" for i in (0, 1)]
+
+    def committed() -> list[int]:
+        return [json.loads(p.read_text())["total_episodes"] if p.exists() else 0 for p in infos]
+
     deadline = time.monotonic() + 120
-    while time.monotonic() < deadline and proc.poll() is None:
-        if all(p.exists() and json.loads(p.read_text())["total_episodes"] >= 5 for p in infos):
-            break
+    # kill once a part has committed: waiting for both let a fast part finish all 50 while a
+    # loaded machine was still starting the other
+    while time.monotonic() < deadline and proc.poll() is None and max(committed()) < 5:
         time.sleep(0.02)
     assert proc.poll() is None, "collection finished before it could be killed"
     os.kill(proc.pid, signal.SIGKILL)  # the parent only: its part workers must die with it
     proc.wait()
+    at_kill = committed()
+    assert min(at_kill) <= 40, f"both parts were near done when killed: {at_kill}"
     # the kernel's SIGKILL ends them within moments (5 s: a loaded machine tears a ~1 GB
-    # process down slowly), not by finishing their parts: those stay short of their 50 episodes
+    # process down slowly), not by finishing their parts: at most the commit in flight lands
     assert not wait_until_gone(token, 5.0), "a part worker outlived its parent"
-    committed = [json.loads(p.read_text())["total_episodes"] for p in infos]
-    assert max(committed) < 50, f"a part worker went on after its parent died: {committed}"
+    after = committed()
+    assert all(a <= k + 5 for a, k in zip(after, at_kill, strict=True)), (
+        f"a part worker went on after its parent died: {at_kill} -> {after}"
+    )
     assert not out.exists()
     again = ccrig_cli(*args)
     assert again.returncode == 2 and "pass --resume to continue it" in again.stderr
