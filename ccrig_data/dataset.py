@@ -5,6 +5,10 @@ commit forward (`journal.recover`), checks the version and files (`schema.check_
 reads info.json; a stage reads columns, episode records and the fingerprint through the handle,
 which reads each once. Beside it: lerobot's own view of the same dataset (`open_dataset`) and
 the record of which dataset a training run trains on (`record_run_dataset`).
+
+Reading needs pyarrow alone, so lerobot is imported only where it is used (`open_dataset`, a
+repo id): its `lerobot.datasets` pulls in torchvision and torch's compiler, ~2 s of every
+command that only reads (`info`, `train-vae`, `offline-rl`, `eval`).
 """
 
 from __future__ import annotations
@@ -14,11 +18,10 @@ import hashlib
 from collections.abc import Iterable, Iterator
 from functools import cached_property
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-import ccrig_data.lerobot_compat  # noqa: F401  (before lerobot: it quiets lerobot's import)
 from ccrig_data.columns import read_columns, read_episode_records
 from ccrig_data.config import CollectConfig, read_collect_config
 from ccrig_data.errors import CcrigError
@@ -33,10 +36,8 @@ from ccrig_data.schema import (
     is_lerobot_dataset,
 )
 
-# isort: split
-# after ccrig_data.lerobot_compat, which quiets lerobot's import
-from lerobot.datasets.lerobot_dataset import LeRobotDataset
-from lerobot.utils.constants import HF_LEROBOT_HOME
+if TYPE_CHECKING:
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
 
 INDEX_COLUMNS = ("episode_index", "frame_index")  # where a frame is, for messages
 
@@ -46,6 +47,8 @@ def resolve_root(path_or_repo_id: str | Path) -> Path:
     candidate = Path(path_or_repo_id).expanduser()
     if is_lerobot_dataset(candidate):
         return candidate
+    from lerobot.utils.constants import HF_LEROBOT_HOME
+
     cached = Path(HF_LEROBOT_HOME) / str(path_or_repo_id)
     if is_lerobot_dataset(cached):
         return cached
@@ -61,6 +64,11 @@ def repo_id_for(root: Path) -> str:
 
 def open_dataset(path_or_repo_id: str | Path, **kwargs: Any) -> LeRobotDataset:
     """Open a v3.0 dataset for reading with lerobot, finishing an interrupted commit first."""
+    import ccrig_data.lerobot_compat  # noqa: F401  (before lerobot: it quiets lerobot's import)
+
+    # isort: split
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
     root = Dataset.open(path_or_repo_id).root
     return LeRobotDataset(repo_id_for(root), root=root, **kwargs)
 

@@ -27,7 +27,6 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 import torch
-from torchvision.io import ImageReadMode, decode_image
 from tqdm import tqdm
 
 from ccrig_data.columns import data_files, episode_spans
@@ -93,7 +92,10 @@ def _decode_run():
     C++ with the GIL released, so decode threads scale: 1.39x a threaded cv2.imdecode loop on
     bench/vae.py's 48x48 PNGs (median 28.5k -> 39.5k frames/s, 10 alternating rounds).
     torch.jit.script is deprecated as of torch 2.11 but in every torch lerobot 0.6.1 accepts.
+    torchvision is imported here, on the first decode: its import pulls in torch's compiler
+    (~1 s), which a command reading cached frames never needs.
     """
+    from torchvision.io import ImageReadMode, decode_image
 
     def decode_run(
         data: torch.Tensor, offsets: list[int], out: torch.Tensor, start: int

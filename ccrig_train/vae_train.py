@@ -34,7 +34,6 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torchvision.transforms import v2
 
 from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
 from ccrig_data.envs import EnvSpec, env_spec
@@ -314,7 +313,11 @@ class VAEUpdate:
 
     def __post_init__(self) -> None:
         jitter = self.config.color_jitter  # brightness, contrast, saturation, hue
-        self.jitter = v2.ColorJitter(*jitter) if any(jitter) else None
+        self.jitter = None
+        if any(jitter):  # torchvision's import pulls in torch's compiler: only when jittering
+            from torchvision.transforms import v2
+
+            self.jitter = v2.ColorJitter(*jitter)
 
     def __call__(self, done: int) -> dict[str, torch.Tensor | float]:
         config = self.config

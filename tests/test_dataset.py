@@ -8,7 +8,10 @@ again without `Dataset.open` (as the appender did in finetune) is counted too.
 
 from __future__ import annotations
 
+import os
 import shutil
+import subprocess
+import sys
 from collections import Counter
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -106,3 +109,26 @@ def test_an_appender_appends_through_a_handle_only_under_its_lock(nav2d_dataset)
     with Dataset.open_locked(nav2d_dataset) as ds:
         assert ds.locked
     assert not ds.locked
+
+
+def test_reading_stages_import_no_lerobot_and_a_repo_id_resolves_in_its_cache(
+    nav2d_dataset, tmp_path
+):
+    """Reading needs pyarrow alone: lerobot's `lerobot.datasets` pulls in torchvision and torch's
+    compiler, ~2 s of every `info`, `train-vae`, `offline-rl` and `eval`. A repo id is looked up
+    in lerobot's cache, imported then."""
+    cache = tmp_path / "lerobot-home"
+    shutil.copytree(nav2d_dataset, cache / "someone" / "nav2d")
+    code = (
+        "import sys\n"
+        "import ccrig_data.info, ccrig_train.offline, ccrig_train.evaluate, ccrig_train.vae_train\n"
+        "from ccrig_data.frames import load_frames\n"
+        "heavy = [m for m in ('lerobot.datasets', 'torchvision', 'torch._dynamo') if m in sys.modules]\n"
+        "assert not heavy, heavy\n"
+        "from ccrig_data.dataset import Dataset\n"
+        "print(Dataset.open('someone/nav2d').root)\n"
+    )  # fmt: skip
+    env = os.environ | {"HF_LEROBOT_HOME": str(cache)}
+    done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=env)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == str(cache / "someone" / "nav2d")
