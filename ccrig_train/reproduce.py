@@ -342,7 +342,8 @@ def _in_processes(
 
     `needs[i]`: the indices of the calls that must finish before call i starts (each earlier
     in `calls` than i); a call starts as soon as they have and a process is free, so stages
-    that need nothing (the oracle's) fill the cores while others wait (the VAEs train).
+    that need nothing (the oracle's) fill the cores while others wait (the VAEs train). When a
+    process frees, the ready call earliest in `calls` takes it: `calls` is in priority order.
     SIGTERM (`kill`) acts as Ctrl-C here and in the workers, and leaving the pool terminates
     them: stopping reproduce stops its stages (each checkpoints first) instead of leaving
     orphans that hold their datasets' writer locks against the next run.
@@ -363,7 +364,7 @@ def _in_processes(
             signal.signal(signal.SIGTERM, _interrupt)
             if held:
                 raise KeyboardInterrupt
-            results = _run_in_order(pool, calls, needs)
+            results = _run_in_order(pool, calls, needs, jobs)
             pool.close()  # done: let the workers exit on their own (terminate is for errors)
             pool.join()
             return results
@@ -371,13 +372,18 @@ def _in_processes(
         signal.signal(signal.SIGTERM, previous)
 
 
-def _run_in_order(pool: Any, calls: list[tuple[Any, ...]], needs: list[set[int]]) -> list[Any]:
-    """Submit each call once the calls it needs are done; their results in call order (the
-    first failure is raised as soon as it is seen)."""
+def _run_in_order(
+    pool: Any, calls: list[tuple[Any, ...]], needs: list[set[int]], jobs: int
+) -> list[Any]:
+    """Start the earliest ready call whenever fewer than `jobs` run (none waits in the pool's
+    queue, where a call that became ready later could not pass it); their results in call order
+    (the first failure is raised as soon as it is seen)."""
     results: dict[int, Any] = {}
     running: dict[int, Any] = {}
     while len(results) < len(calls):
         for i, (fn, *args) in enumerate(calls):
+            if len(running) == jobs:
+                break
             if i not in results and i not in running and needs[i] <= results.keys():
                 running[i] = pool.apply_async(_call_then_stop, (fn, *args))
         finished = [i for i, job in running.items() if job.ready()]
@@ -412,14 +418,20 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     data = _collect(env, scale, work)
     models = [ENCODER_KIND[m] for m in ENCODER_KIND if m in cfg.methods]
     vaes = {m: work / m for m in models}  # where _train_vae trains each
-    units = [(m, s) for m in cfg.methods for s in seeds]
+    # The longest chains start first: the pixel methods wait for their VAEs and encode every
+    # frame they finetune on (CC-RIG its contexts too); the oracle's runs fill the cores around
+    # them. In the methods' order instead, the last CC-RIG run ran alone at the end.
+    longest = [*ENCODER_KIND, *cfg.methods]
+    units = [(m, s) for m in sorted(cfg.methods, key=longest.index) for s in seeds]
     calls: list[tuple[Any, ...]] = [(_train_vae, m, data, scale, work, cfg) for m in models]
     calls += [(_method_seed, m, s, env, data, vaes, cfg) for m, s in units]
     vae_call = {m: models.index(ENCODER_KIND[m]) for m in cfg.methods if m in ENCODER_KIND}
     needs: list[set[int]] = [set() for _ in models] + [
         {vae_call[m]} if m in vae_call else set() for m, _ in units
     ]
-    done = _in_processes(cfg.jobs, calls, needs)[len(models) :]
+    finished = dict(zip(units, _in_processes(cfg.jobs, calls, needs)[len(models) :], strict=True))
+    units = [(m, s) for m in cfg.methods for s in seeds]  # the table's order
+    done = [finished[unit] for unit in units]
     results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
     runs: dict[str, list[Path]] = {}
     ft_runs: dict[str, list[Path]] = {}

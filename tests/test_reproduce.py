@@ -187,6 +187,25 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
         _in_processes(1, calls, [{1}, set(), set()])
 
 
+def test_a_freed_process_takes_the_earliest_ready_call_not_the_first_queued():
+    """Call 2 needs call 0 and comes before call 3, which needs nothing: when call 0 ends, call
+    2 must take its process. Queued in the pool from the start, call 3 took it (reproduce's
+    last CC-RIG run then waited for the oracle's and ran alone at the end)."""
+    import subprocess
+
+    from ccrig_train.reproduce import _in_processes
+
+    clock = ["date", "+%s.%N"]
+    calls = [
+        (subprocess.check_output, ["sleep", "1"]),
+        (subprocess.check_output, ["sleep", "3"]),
+        (subprocess.check_output, clock),
+        (subprocess.check_output, clock),
+    ]
+    *_, needed, filler = _in_processes(2, calls, [set(), set(), {0}, set()])
+    assert float(needed) < float(filler)
+
+
 @pytest.mark.slow
 def test_parallel_stages_that_finish_leave_no_traceback():
     """Workers that finished must exit on their own: terminating them raised the SIGTERM
