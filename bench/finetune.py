@@ -1,6 +1,7 @@
 """Where a finetune's time goes: its wall time against the arithmetic it cannot avoid.
 
-    .venv/bin/python bench/finetune.py [--episodes 20] [--horizon 100] [--device cpu|cuda]
+    .venv/bin/python bench/finetune.py [--episodes 20] [--horizon 100] [--explore-envs 1]
+        [--device cpu|cuda]
 
 A CC-RIG finetune on the pusher (a 40 x 50 random dataset, a briefly trained CC-VAE and offline
 policy, built once in --work) runs with each part timed where it happens: env steps with
@@ -10,7 +11,9 @@ the same number of pure TD3 updates (the same agent, buffer and batch size) and 
 steps with rendering (random actions, a reset per episode), each timed alone. Printed:
 
 - finetune wall time without evaluation / (pure updates + pure env steps)   (target <= 1.3)
-- the on-policy step's encoding + action + dataset buffering / its env step (target <= 0.3)
+- the on-policy step's encoding + action + dataset buffering / its env step (target <= 0.3);
+  `--explore-envs N` explores N episodes together (finetune's option), sharing each step's
+  encoding and action between them
 - evaluation on its own line: the start one (computes the baselines) and the end one (reuses
   them), against the policy's own rollouts of the same tasks timed alone    (target <= 1.2),
   and those rollouts stepped together (`rollouts.LOCKSTEP` at a time) against one at a time
@@ -104,7 +107,7 @@ def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) ->
     """One finetune (a copy of the dataset: finetune appends to it), its parts timed."""
     from ccrig_data.appender import DatasetAppender
     from ccrig_data.envs.protocol import ImageGoalEnv
-    from ccrig_train import eval_log, finetune, policy
+    from ccrig_train import eval_log, finetune
     from ccrig_train.buffer import ReplayBuffer
     from ccrig_train.latents import Observer
     from ccrig_train.td3 import TD3
@@ -112,14 +115,14 @@ def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) ->
     watch = Stopwatch()
     watch.wrap(ImageGoalEnv, "step", "env step + render")
     watch.wrap(ImageGoalEnv, "reset", "env reset")
-    watch.wrap(Observer, "observe", "encode")
-    watch.wrap(Observer, "reset", "encode")
-    watch.wrap(policy.GoalReachingPolicy, "act_latent", "act")
+    watch.wrap(Observer, "observe_envs", "encode")
+    watch.wrap(Observer, "reset_batch", "encode")
+    watch.wrap(TD3, "act", "act")
     watch.wrap(DatasetAppender, "add_episode", "dataset buffering")
     watch.wrap(DatasetAppender, "flush", "dataset commits")
     watch.wrap(TD3, "update", "TD3 update")
     watch.wrap(ReplayBuffer, "sample", "batch sampling")
-    watch.wrap(finetune, "explore_episode", "explore (all of it)")
+    watch.wrap(finetune, "explore_episodes", "explore (all of it)")
     watch.wrap(eval_log.PeriodicEval, "__call__", "evaluation")
     watch.wrap(finetune, "plot_curves", "curve plot")  # as the online loop calls it
     dataset = out / "data"
@@ -132,7 +135,8 @@ def time_finetune(data: Path, run: Path, args: argparse.Namespace, out: Path) ->
         episodes=args.episodes,
         eval_every=0,
         eval_episodes=args.eval_episodes,
-        save_every=5,
+        save_every=args.explore_envs * max(1, 5 // args.explore_envs),
+        explore_envs=args.explore_envs,
         device=args.device,
         threads=args.threads,
         horizon=args.horizon,
@@ -209,6 +213,9 @@ def main() -> None:
     parser.add_argument("--episodes", type=int, default=20, help="finetune episodes")
     parser.add_argument("--horizon", type=int, default=100, help="steps per episode (pusher: 100)")
     parser.add_argument("--eval-episodes", type=int, default=20)
+    parser.add_argument(
+        "--explore-envs", type=int, default=1, help="finetune --explore-envs (episodes together)"
+    )
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--seed", type=int, default=0)
@@ -235,7 +242,8 @@ def report(watch: Stopwatch, ref: dict[str, float], steps: int, args: argparse.N
     on_policy = s["encode"] + s["act"] + s["dataset buffering"]
     print(
         f"finetune: {args.episodes} episodes x {args.horizon} steps, {watch.calls['TD3 update']} "
-        f"TD3 updates, device {args.device}, {args.threads} thread(s)"
+        f"TD3 updates, {args.explore_envs} episode(s) explored together, device {args.device}, "
+        f"{args.threads} thread(s)"
     )
     print("parts outside evaluation (seconds):")
     for part in (

@@ -281,6 +281,13 @@ class FinetuneConfig:
     epsilon: float | None = option(
         None, "random-action probability (default: the env's, pusher 0.3, nav2d 0.2)"
     )
+    explore_envs: int = option(
+        1,
+        "episodes explored together, each in its own env: one batched image encoding and action "
+        "per step (bench/finetune.py); each then joins the dataset and gets its updates in turn, "
+        "so a group's later episodes come from a policy up to N-1 episodes older (the authors "
+        "explored 1000 steps, 10 pusher episodes, before each epoch's updates)",
+    )
     eval_every: int = option(10, "episodes between evaluations (0: only at the start and end)")
     eval_episodes: int = option(10, "episodes per evaluation")
     save_every: int = option(5, "episodes between dataset commits and checkpoints")
@@ -308,6 +315,13 @@ class FinetuneConfig:
             raise CcrigError("need --exploration-sigma >= 0 and 0 <= --epsilon <= 1")
         if self.eval_every < 0:
             raise CcrigError("--eval-every must be >= 0")
+        check_range("--explore-envs", self.explore_envs, 1, 256)
+        if self.save_every % self.explore_envs:
+            raise CcrigError(
+                f"--save-every {self.save_every} is not a multiple of --explore-envs "
+                f"{self.explore_envs}: checkpoints fall between the groups explored together; "
+                "pass a multiple"
+            )
         check_range("--episodes", self.episodes, 1, 10_000_000)
         check_range("--seed", self.seed, 0, 2**32 - 1)
         if self.updates_per_episode is not None:

@@ -8,13 +8,17 @@ offline run's, with its critics, targets and optimizers.
 Exploration: each episode resets the env (new context), encodes s0, imagines a goal (ccrig:
 z_g ~ N(0, I) joined with the episode's z_c; rig: z_g ~ N(0, I); oracle: the env's goal state;
 `--explore-goals` picks a stored frame's latent, or the env's goal image, instead) and acts
-with Gaussian noise plus epsilon-random actions. The episode is written with task
+with Gaussian noise plus epsilon-random actions. `--explore-envs N` explores N episodes together,
+each in its own env (one batched encoding and action per step), then learns from them one by one;
+checkpoints fall between such groups. The episode is written with task
 `policy rollout` and a record in `meta/ccrig_episodes.jsonl`: the goal it pursued (the buffer's
 rollout goal, now and whenever the dataset is loaded again) and the latents its buffer used, so
 a resume rebuilds exactly that buffer.
 
 Speed: the episode is written to the dataset in a writer thread while the TD3 updates on it run
-(lerobot's writer costs about a third of an env step per frame); bench/finetune.py times the parts.
+(lerobot's writer costs about a third of an env step per frame); at batch 1 the encoder's
+per-layer dispatch, not its arithmetic, is an exploration step's cost, which `--explore-envs`
+shares between episodes; bench/finetune.py times the parts.
 
 Crash safety: every `save_every` episodes the dataset is committed, then the agent checkpointed.
 Progress is counted from the dataset's records tagged with this run, so a resume after kill -9
@@ -129,90 +133,119 @@ def _check_env(env: GoalEnv, name: str, ds: Dataset, method: str) -> None:
         check_oracle_goal(f"env {name}", goal_dim(env), state_dim(env))
 
 
-def explore_goal(
+def explore_goals(
     kind: str,
     policy: GoalReachingPolicy,
-    env: GoalEnv,
-    latent: np.ndarray,
+    envs: list[GoalEnv],
+    latents: np.ndarray,
     context_dim: int,
     buffer: ReplayBuffer,
-    rng: np.random.Generator,
-) -> tuple[np.ndarray, np.ndarray | None]:
-    """The episode's goal latent (and the env goal state it stands for, if any) for
-    `--explore-goals kind`; a pixel method's imagined goal keeps the episode's own z_c."""
+    rngs: list[np.random.Generator],
+) -> tuple[np.ndarray, list[np.ndarray | None]]:
+    """Each episode's goal latent (and the env goal state it stands for, if any) for
+    `--explore-goals kind`, one row per env; a pixel method's imagined goal keeps its episode's
+    own z_c (the row of `latents`, each episode's first observation)."""
     if kind == "env" or (kind == "prior" and policy.method == "oracle"):
-        goal_state = env.sample_goal().astype(np.float32)
-        env.set_goal(goal_state)
-        image = None if policy.method == "oracle" else env.render_goal(goal_state)
-        return policy.observer.goal(image, goal_state).astype(np.float32), goal_state
-    goal = buffer.random_observation(rng) if kind == "dataset" else rng.standard_normal(len(latent))
-    goal = goal.astype(np.float32)
+        states = [env.sample_goal().astype(np.float32) for env in envs]
+        for env, state in zip(envs, states, strict=True):
+            env.set_goal(state)
+        images = None
+        if policy.method != "oracle":
+            images = np.stack([env.render_goal(s) for env, s in zip(envs, states, strict=True)])
+        goals = policy.observer.goal_batch(images, np.stack(states))
+        return goals.astype(np.float32), list(states)
+    dim = latents.shape[1]
+    draws = [
+        buffer.random_observation(rng) if kind == "dataset" else rng.standard_normal(dim)
+        for rng in rngs
+    ]
+    goals = np.stack(draws).astype(np.float32)
     if context_dim:
-        goal[-context_dim:] = latent[-context_dim:]  # the episode's own z_c
-    return goal, None
+        goals[:, -context_dim:] = latents[:, -context_dim:]  # each episode's own z_c
+    return goals, [None] * len(envs)
 
 
-def explore_episode(
+def explore_episodes(
     policy: GoalReachingPolicy,
-    env: GoalEnv,
+    envs: list[GoalEnv],
     goal_kind: str,
     buffer: ReplayBuffer,
     context_dim: int,
     sigma: float,
     epsilon: float,
-    seed_sequence: np.random.SeedSequence,
-) -> dict[str, Any]:
-    """One on-policy episode with an imagined goal: frames for the dataset, latents for the buffer."""
-    env_seed, noise_seed = seed_sequence.generate_state(2)
-    rng = np.random.default_rng(noise_seed)
-    obs, info = env.reset(seed=int(env_seed))
-    reset_obs = info.get("reset_observation")  # the episode's s0, stored as its context frame
-    policy.observer.reset((obs if reset_obs is None else reset_obs)["image"])
-    latent = policy.observer.observe(obs["image"], obs["state"])
-    goal, goal_state = explore_goal(goal_kind, policy, env, latent, context_dim, buffer, rng)
-    low, high = env.action_space.low, env.action_space.high
-    observations, actions, latents = [obs], [], [latent]
-    for _ in range(env.horizon):
-        action = policy.act_latent(latent, goal)
-        action = action + sigma * (high - low) / 2 * rng.standard_normal(action.shape)
-        if rng.random() < epsilon:
-            action = rng.uniform(low.astype(np.float64), high.astype(np.float64))  # as it draws
-        actions.append(np.clip(action, low, high).astype(np.float32))
-        obs, _, _, _, info = env.step(actions[-1])
-        latent = policy.observer.observe(obs["image"], obs["state"])
-        observations.append(obs)
-        latents.append(latent)
-    n = len(actions)  # the final observation has no action: it is not a dataset frame
-    context = info.get("context") or {}  # an env without context may leave it out
-    return {
-        "frames": episode_frames(observations, actions, context, reset_obs),
-        "obs": np.stack(latents[:n]),
-        "action": np.stack(actions),
-        "goal": goal,
-        "goal_state": goal_state,
-        "metrics": {name: float(info[name]) for name in env.metric_names},
-    }
+    seed_sequences: list[np.random.SeedSequence],
+) -> list[dict[str, Any]]:
+    """On-policy episodes with imagined goals, one per env, stepped together (one batched
+    encoding and one batched action per step): frames for the dataset, latents for the buffer.
+    Each episode draws its env seed, goal and noise from its own seed sequence, whichever group
+    it is explored in."""
+    observer, n = policy.observer, len(envs)
+    rngs, current, resets, s0s = [], [], [], []
+    for env, seeds in zip(envs, seed_sequences, strict=True):
+        env_seed, noise_seed = seeds.generate_state(2)
+        rngs.append(np.random.default_rng(noise_seed))
+        obs, info = env.reset(seed=int(env_seed))
+        reset_obs = info.get("reset_observation")  # the episode's s0, stored as its context frame
+        current.append(obs)
+        resets.append(reset_obs)
+        s0s.append((obs if reset_obs is None else reset_obs)["image"])
+    observer.reset_batch(np.stack(s0s))
+    latents = observer.observe_envs(current)
+    goals, goal_states = explore_goals(goal_kind, policy, envs, latents, context_dim, buffer, rngs)
+    low, high = envs[0].action_space.low, envs[0].action_space.high
+    observations = [[obs] for obs in current]
+    actions: list[list[np.ndarray]] = [[] for _ in envs]
+    steps = [[latent] for latent in latents]
+    infos: list[dict[str, Any]] = [{} for _ in envs]
+    for _ in range(envs[0].horizon):
+        chosen = policy.agent.act(latents, goals)
+        for i, (env, rng) in enumerate(zip(envs, rngs, strict=True)):
+            action = chosen[i] + sigma * (high - low) / 2 * rng.standard_normal(chosen[i].shape)
+            if rng.random() < epsilon:
+                action = rng.uniform(low.astype(np.float64), high.astype(np.float64))  # as it draws
+            actions[i].append(np.clip(action, low, high).astype(np.float32))
+            current[i], _, _, _, infos[i] = env.step(actions[i][-1])
+            observations[i].append(current[i])
+        latents = observer.observe_envs(current)
+        for i in range(n):
+            steps[i].append(latents[i])
+    episodes = []
+    for i, env in enumerate(envs):
+        length = len(actions[i])  # the final observation has no action: it is not a dataset frame
+        context = infos[i].get("context") or {}  # an env without context may leave it out
+        episodes.append(
+            {
+                "frames": episode_frames(observations[i], actions[i], context, resets[i]),
+                "obs": np.stack(steps[i][:length]),
+                "action": np.stack(actions[i]),
+                "goal": goals[i],
+                "goal_state": goal_states[i],
+                "metrics": {name: float(infos[i][name]) for name in env.metric_names},
+            }
+        )
+    return episodes
 
 
 class OnlineLoop:
     """The authors' online schedule, one episode per call of `episode`: explore with an imagined
     goal, append the episode to the dataset and the buffer, then `updates_per_episode` TD3
-    updates. `done` (episodes of this run in the dataset) and `env_steps` are the progress that
-    `save` checkpoints and `evaluate` reports."""
+    updates. With `explore_envs` > 1 the first call of each group explores that many episodes
+    together and the next calls take them in turn. `done` (episodes of this run in the dataset)
+    and `env_steps` are the progress that `save` checkpoints and `evaluate` reports."""
 
     def __init__(
         self,
         config: FinetuneConfig,
         out: Path,
         policy: GoalReachingPolicy,
-        env: GoalEnv,
+        envs: list[GoalEnv],
         buffer: ReplayBuffer,
         periodic: PeriodicEval,
         context_dim: int,
         done: int,
         env_steps: int,
     ) -> None:
-        self.config, self.out, self.policy, self.env = config, out, policy, env
+        self.config, self.out, self.policy, self.envs = config, out, policy, envs
         self.context_dim = context_dim  # z_c's share of a latent: imagined goals keep it
         self.buffer, self.periodic = buffer, periodic
         self.done, self.env_steps = done, env_steps
@@ -220,17 +253,31 @@ class OnlineLoop:
         self.method, self.run_id = policy.method, str(out.resolve())
         self.epsilon = resolved(config.epsilon, "epsilon")  # resolve_defaults filled them
         self.updates = resolved(config.updates_per_episode, "updates_per_episode")
+        self.pending: list[dict[str, Any]] = []  # explored with the group, not yet learnt from
         # the dataset appender and the loop's logger: finetune sets them once both exist
         self.appender: DatasetAppender
         self.log: Callable[[str, Mapping[str, float]], None]
 
     def episode(self, _: int) -> dict[str, Any]:
-        config, encoder = self.config, self.encoder
-        seeds = np.random.SeedSequence([config.seed, 7, self.done])
-        ep = explore_episode(
-            self.policy, self.env, config.explore_goals, self.buffer, self.context_dim,
-            config.exploration_sigma, self.epsilon, seeds,
-        )  # fmt: skip
+        config = self.config
+        if not self.pending:
+            count = min(len(self.envs), config.episodes - self.done)
+            seeds = [np.random.SeedSequence([config.seed, 7, self.done + k]) for k in range(count)]
+            self.pending = explore_episodes(
+                self.policy, self.envs[:count], config.explore_goals, self.buffer,
+                self.context_dim, config.exploration_sigma, self.epsilon, seeds,
+            )  # fmt: skip
+        # Once in the appender the episode is committed on the way out, Ctrl-C or not: a stop
+        # waits for its updates and a checkpoint that matches, so the resume is exact.
+        with interrupts_held() as held:
+            sums = self._learn(self.pending.pop(0))
+            if held:
+                self.save(self.done)
+        return {k: v / max(self.updates, 1) for k, v in sums.items()}
+
+    def _learn(self, ep: dict[str, Any]) -> dict[str, Any]:
+        """Append an explored episode to the dataset and the buffer, then train on it."""
+        encoder = self.encoder
         record = {
             "method": self.method,
             "encoder": encoder.fingerprint if encoder else None,
@@ -241,29 +288,29 @@ class OnlineLoop:
             # the buffer's own latents: a reload uses them, so a resume is bit-identical
             "latents": ep["obs"].tolist() if encoder is not None else None,
         }
+        self.appender.add_episode(ep["frames"], POLICY_TASK, record)
+        self.buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
+        self.done += 1
+        self.env_steps += len(ep["action"])
+        self.log("explore", ep["metrics"])
         sums: dict[str, Any] = {}
-        # Once in the appender the episode is committed on the way out, Ctrl-C or not: a stop
-        # waits for its updates and a checkpoint that matches, so the resume is exact.
-        with interrupts_held() as held:
-            self.appender.add_episode(ep["frames"], POLICY_TASK, record)
-            self.buffer.add_episode(ep["obs"], ep["action"], ep["goal"], online=True)
-            self.done += 1
-            self.env_steps += len(ep["action"])
-            self.log("explore", ep["metrics"])
-            for _ in range(self.updates):
-                batch = self.buffer.sample(
-                    self.agent.config.batch_size, 1.0 - config.offline_fraction
-                )
-                metrics = self.agent.update(batch)
-                sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
-            if held:
-                self.save(self.done)
-        return {k: v / max(self.updates, 1) for k, v in sums.items()}
+        for _ in range(self.updates):
+            batch = self.buffer.sample(
+                self.agent.config.batch_size, 1.0 - self.config.offline_fraction
+            )
+            metrics = self.agent.update(batch)
+            sums = {k: sums.get(k, 0.0) + v for k, v in metrics.items()}
+        return sums
 
     def save(self, _: int) -> None:
-        self.appender.flush()  # the dataset first: progress is counted from its records
-        extra = {"env_steps": self.env_steps}
-        self.agent.save(self.out, self.done, rng=self.buffer.rng, extra=extra)
+        # A checkpoint falls between groups: the episodes explored with this one are learnt from
+        # first (a Ctrl-C waits for them), so a resume explores what the straight run would.
+        with interrupts_held():
+            while self.pending:
+                self._learn(self.pending.pop(0))
+            self.appender.flush()  # the dataset first: progress is counted from its records
+            extra = {"env_steps": self.env_steps}
+            self.agent.save(self.out, self.done, rng=self.buffer.rng, extra=extra)
 
     def evaluate(self, _: int) -> dict[str, float]:
         row = self.periodic(self.env_steps, {"episodes": self.done})
@@ -301,8 +348,13 @@ def finetune(
         # is refused, and the appender below appends through this handle
         ds = stack.enter_context(Dataset.open_locked(config.dataset))
         horizon = _horizon(config, ds, resume)
-        env = make_env(config.env, image_size=ds.image_size, horizon=horizon)
-        env = stack.enter_context(closing(env))
+        envs = [
+            stack.enter_context(
+                closing(make_env(config.env, image_size=ds.image_size, horizon=horizon))
+            )
+            for _ in range(config.explore_envs)
+        ]
+        env = envs[0]
         _check_env(env, config.env, ds, method)
         config = resolve_defaults(config, env)
         device = resolve_device(config.device)
@@ -333,7 +385,7 @@ def finetune(
             env_steps,
         )
         online = OnlineLoop(
-            config, out, policy, env, buffer, periodic, latents.context_dim, done, env_steps
+            config, out, policy, envs, buffer, periodic, latents.context_dim, done, env_steps
         )
         loop = TrainingLoop(
             out,

@@ -205,7 +205,14 @@ def test_mismatched_env_and_bad_input_are_refused_with_nothing_written(offline_r
         "1.5",
     )
     assert bad.returncode == 2 and "--offline-fraction" in bad.stderr
+    split = run(
+        *(str(rl), "--dataset", str(data), "--env", "nav2d", "--out", str(tmp_path / "d")),
+        *("--explore-envs", "2", "--save-every", "5"),
+    )
+    assert split.returncode == 2 and "not a multiple of --explore-envs 2" in split.stderr
+    assert len(split.stderr.strip().splitlines()) == 1
     assert frame_rows(data) == before and not (tmp_path / "a").exists()
+    assert not (tmp_path / "d").exists()
 
 
 @pytest.mark.slow
@@ -272,8 +279,44 @@ def test_ccrig_exploration_goals_keep_the_episodes_own_context(offline_run, tmp_
 
 
 @pytest.mark.parametrize("method", ["oracle", "ccrig"])
-def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, method):
-    """Stopped after 2 episodes and resumed to 4, the weights equal those of a straight run."""
+def test_episodes_explored_together_are_those_explored_one_at_a_time(offline_run, tmp_path, method):
+    """With no updates (the policy fixed) four episodes explored together in four envs are the
+    four a one-env run explores with the same seeds: same env seeds, goals, noise and actions
+    (the batched encoding agrees with one image's to float rounding)."""
+    data, run = offline_run
+    if method == "ccrig":
+        _, run = tiny_ccrig_run(data, tmp_path)
+    explored = {}
+    for envs in (1, 4):
+        copy = tmp_path / f"data-{envs}"
+        shutil.copytree(data, copy)
+        config = FinetuneConfig(
+            run=str(run), dataset=str(copy), env="nav2d", out=str(tmp_path / f"ft-{envs}"),
+            episodes=4, eval_every=0, eval_episodes=1, save_every=4, updates_per_episode=0,
+            explore_envs=envs,
+        )  # fmt: skip
+        finetune(config, progress=False)
+        cols = read_columns(copy, ["episode_index", "action", "observation.state"])
+        new = cols["episode_index"].reshape(-1) >= 30
+        records = read_episode_records(copy)
+        explored[envs] = (
+            cols["action"][new],
+            cols["observation.state"][new],
+            np.array([records[e]["goal_latent"] for e in sorted(records)]),
+        )
+    (actions, states, goals), (actions4, states4, goals4) = explored[1], explored[4]
+    assert len(goals) == 4 and np.abs(np.diff(actions, axis=0)).max() > 0.01  # it acts
+    np.testing.assert_allclose(actions4, actions, atol=1e-5)
+    np.testing.assert_allclose(states4, states, atol=1e-5)
+    np.testing.assert_allclose(goals4, goals, atol=1e-5)
+
+
+@pytest.mark.parametrize(("method", "explore_envs"), [("oracle", 1), ("ccrig", 1), ("oracle", 2)])
+def test_a_resumed_finetune_equals_an_uninterrupted_one(
+    offline_run, tmp_path, method, explore_envs
+):
+    """Stopped after 2 episodes and resumed to 4, the weights equal those of a straight run
+    (explore_envs 2: each stop falls between the pairs explored together)."""
     import torch
     from safetensors.torch import load_file
 
@@ -288,6 +331,7 @@ def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, m
             config = FinetuneConfig(
                 run=str(run), dataset=str(copy), env="nav2d", out=str(tmp_path / f"ft-{name}"),
                 episodes=episodes, eval_every=0, eval_episodes=1, save_every=2, device="cpu",
+                explore_envs=explore_envs,
             )  # fmt: skip
             finetune(config, resume=i > 0, progress=False)
         weights[name] = load_file(
@@ -297,12 +341,15 @@ def test_a_resumed_finetune_equals_an_uninterrupted_one(offline_run, tmp_path, m
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
 
 
+@pytest.mark.parametrize(("explore_envs", "episodes", "kept"), [(1, 4, 3), (2, 6, 4)])
 def test_ctrl_c_during_an_episodes_updates_then_resume_equals_an_uninterrupted_run(
-    offline_run, tmp_path, monkeypatch
+    offline_run, tmp_path, monkeypatch, explore_envs, episodes, kept
 ):
     """A real SIGINT in the middle of episode 3's updates (saves every 2 episodes): the stop
     waits for the episode to finish and checkpoints it, so the dataset the appender commits on
-    its way out and the agent agree, and the resumed run ends with the straight run's weights."""
+    its way out and the agent agree, and the resumed run ends with the straight run's weights.
+    Explored in pairs, the stop also learns from episode 4, explored with episode 3, so that
+    the checkpoint falls between pairs as a straight run's do."""
     import torch
     from safetensors.torch import load_file
 
@@ -323,7 +370,8 @@ def test_ctrl_c_during_an_episodes_updates_then_resume_equals_an_uninterrupted_r
         shutil.copytree(data, copy)
         config = FinetuneConfig(
             run=str(run), dataset=str(copy), env="nav2d", out=str(tmp_path / f"ft-{name}"),
-            episodes=4, eval_every=0, eval_episodes=1, save_every=2, device="cpu",
+            episodes=episodes, eval_every=0, eval_episodes=1, save_every=2, device="cpu",
+            explore_envs=explore_envs,
         )  # fmt: skip
         if name == "interrupted":
             # Python's own Ctrl-C handler: a pytest-xdist worker ignores SIGINT
@@ -335,13 +383,14 @@ def test_ctrl_c_during_an_episodes_updates_then_resume_equals_an_uninterrupted_r
                         finetune(config, progress=False)
             finally:
                 signal.signal(signal.SIGINT, previous)
-            assert sorted(read_episode_records(copy)) == [30, 31, 32]  # episode 3 is whole
-            assert (tmp_path / f"ft-{name}" / "checkpoints" / "00000003").is_dir()
+            # episode 3 is whole (and with it the rest of its group)
+            assert sorted(read_episode_records(copy)) == list(range(30, 30 + kept))
+            assert (tmp_path / f"ft-{name}" / "checkpoints" / f"{kept:08d}").is_dir()
             finetune(config, resume=True, progress=False)
         else:
             finetune(config, progress=False)
         weights[name] = load_file(
-            str(tmp_path / f"ft-{name}" / "checkpoints" / "00000004" / "model.safetensors")
+            str(tmp_path / f"ft-{name}" / "checkpoints" / f"{episodes:08d}" / "model.safetensors")
         )
     a, b = weights["straight"], weights["interrupted"]
     assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a)
