@@ -65,8 +65,9 @@ def test_ctrl_c_saves_finished_work_and_resume_keeps_its_scalars(tmp_path):
     loop.fit(lambda i: {"loss": 2.0}, saved.append, lambda i: {"score": float(i)})
     assert saved == [2, 4]
     # step 2's scalars (written before its checkpoint) survive the resume's purge
-    assert [s for s, _ in scalars(tmp_path, "eval/score")] == [2, 4]
-    assert scalars(tmp_path, "train/loss") == [(2, 1.0), (4, 2.0)]
+    # (sorted: two event files made in the same second can read back in either order)
+    assert sorted(s for s, _ in scalars(tmp_path, "eval/score")) == [2, 4]
+    assert sorted(scalars(tmp_path, "train/loss")) == [(2, 1.0), (4, 2.0)]
 
 
 def test_non_finite_metric_stops_before_the_save(tmp_path):

@@ -167,22 +167,24 @@ def _cmdline(pid: int) -> bytes:
         return b""
 
 
-def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_cores():
+def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_cores(tmp_path):
     """reproduce's oracle runs need no VAE: they must run while the VAEs train, and a pixel
-    method's run must wait for its VAE (call 2 needs call 0; call 1 needs nothing). Each call
-    returns the clock when it ran (call 0: when its 6 s ended), so no margin is guessed."""
+    method's run must wait for its VAE (call 2 needs call 0; call 1 needs nothing). Call 0 ends
+    only once call 1 has run (or after 60 s), and each call returns the clock when it ended, so
+    no margin is guessed: a loaded machine that starts call 1's process late only waits longer."""
     import subprocess
 
     from ccrig_train.reproduce import _in_processes
 
-    clock = ["date", "+%s.%N"]
+    mark = tmp_path / "call-1-ran"
+    waits = f"for i in $(seq 1200); do [ -e {mark} ] && break; sleep 0.05; done"
     calls = [
-        (subprocess.check_output, ["sh", "-c", "sleep 6; date +%s.%N"]),
-        (subprocess.check_output, clock),
-        (subprocess.check_output, clock),
+        (subprocess.check_output, ["sh", "-c", f"{waits}; test -e {mark} && date +%s.%N"]),
+        (subprocess.check_output, ["sh", "-c", f"touch {mark}; date +%s.%N"]),
+        (subprocess.check_output, ["date", "+%s.%N"]),
     ]
     ended, free, after = map(float, _in_processes(2, calls, [set(), set(), {0}]))
-    assert free < ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
+    assert free <= ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
     with pytest.raises(ValueError, match="before it"):
         _in_processes(1, calls, [{1}, set(), set()])
 
