@@ -7,7 +7,8 @@ actor for the horizon. The true-state metrics at the final step (`env.metric_nam
 latent distance ||zbar_T - z_g|| are reported as mean, std and per episode, beside the same
 numbers for the baselines on the same episodes (same seeds, same goals): a uniform-random policy
 and one that never moves. The baselines never depend on the policy, so they are cached per task
-set (`_baseline_cache`).
+set (`_baseline_cache`): their true-state metrics and final observations, from which each
+method's latent distance is encoded anew (an encoding of the finals, not 2 x N rollouts).
 
 Episodes run LOCKSTEP at a time, each in its own env, stepped together: one batched encoding
 and one batched action per step for all of them, instead of one image at a time (at batch 1
@@ -20,6 +21,8 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import inspect
+import io
+import zipfile
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -30,7 +33,7 @@ from gymnasium.spaces import Box
 from ccrig_data.envs import GoalEnv, env_fps, goal_dim, make_env, state_dim
 from ccrig_data.envs.protocol import Frame, Observation
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import cache_dir, read_json, write_json
+from ccrig_data.io import cache_dir, write_atomic
 from ccrig_train.configs import BASELINES
 from ccrig_train.latents import Observer, check_oracle_goal
 from ccrig_train.policy import GoalReachingPolicy
@@ -115,7 +118,8 @@ def rollouts(
     record: int = 0,
 ) -> list[dict[str, Any]]:
     """Evaluation episodes of a policy or of a baseline (`baseline_policy`), one per env and
-    seed, stepped together; the first `record` are recorded as video frames.
+    seed, stepped together; the first `record` are recorded as video frames. Each episode's
+    context, goal and final observation come back beside its metrics (the baselines' cache).
 
     Each env's goal state is sampled right after its reset, so a baseline on the same seed faces
     the same colour, walls, start and goal as the policy.
@@ -140,13 +144,27 @@ def rollouts(
             observations[i], _, _, _, infos[i] = env.step(actions[i])
         for i, episode_frames in enumerate(frames):
             episode_frames.append(_video_frame(observations[i]["image"], goal_images[i]))
-    finals = observer.observe_envs(observations)
+    distances = _latent_distances(observer.observe_envs(observations), goals)
     out = []
     for i, env in enumerate(envs):
         result = {name: float(infos[i][name]) for name in env.metric_names}
-        result["latent_distance"] = float(np.linalg.norm(finals[i] - goals[i]))
-        out.append({"metrics": result, "frames": frames[i] if i < len(frames) else []})
+        result["latent_distance"] = distances[i]
+        out.append(
+            {
+                "metrics": result,
+                "frames": frames[i] if i < len(frames) else [],
+                "context": contexts[i],
+                "goal_image": goal_images[i],
+                "goal_state": goal_states[i],
+                "final": observations[i],
+            }
+        )
     return out
+
+
+def _latent_distances(finals: np.ndarray, goals: np.ndarray) -> list[float]:
+    """||zbar_T - z_g|| of each episode (row), as `rollouts` and the baselines' cache report it."""
+    return [float(np.linalg.norm(final - goal)) for final, goal in zip(finals, goals, strict=True)]
 
 
 def _summarise(per_episode: list[dict[str, float]]) -> dict[str, Any]:
@@ -208,32 +226,33 @@ def evaluate_env(
         assert fps is not None  # make_env refuses an env without one
         steps = env.horizon
         results: dict[str, Any] = {}
-        cache = (
-            _baseline_cache(env, policy, episodes, seed, goal_image, len(envs))
-            if baseline
+        cache = _baseline_cache(env, episodes, seed, goal_image, len(envs)) if baseline else None
+        cached = (
+            _read_baselines(cache, env.metric_names, policy.observer, len(envs))
+            if cache is not None
             else None
         )
-        cached = read_json(cache) if cache is not None and cache.is_file() else None
         if cached is not None:
             results.update(cached)
         todo = [] if not baseline or cached is not None else list(BASELINES)
+        episodes_of: dict[str, list[dict[str, Any]]] = {}
         for name in ["policy", *todo]:
             actor = policy if name == "policy" else baseline_policy(name, env.action_space, seed)
             record = videos if video_dir is not None and name == "policy" else 0
-            per_episode = []
+            outs: list[dict[str, Any]] = []
             for start in range(0, episodes, len(envs)):
                 seeds = list(range(seed + start, seed + min(start + len(envs), episodes)))
                 chunk = envs[: len(seeds)]
-                outs = rollouts(
+                outs += rollouts(
                     actor, chunk, seeds, steps, policy.observer, goal_image, max(record - start, 0)
                 )
-                for i, out in enumerate(outs, start):
-                    per_episode.append(out["metrics"])
-                    if out["frames"] and video_dir is not None:
-                        write_video(Path(video_dir) / f"episode_{i:03d}.mp4", out["frames"], fps)
-            results[name] = _summarise(per_episode)
+            for i, out in enumerate(outs):
+                if out["frames"] and video_dir is not None:
+                    write_video(Path(video_dir) / f"episode_{i:03d}.mp4", out["frames"], fps)
+            results[name] = _summarise([out["metrics"] for out in outs])
+            episodes_of[name] = outs
         if todo and cache is not None:
-            write_json(cache, {b: results[b] for b in BASELINES})
+            _write_baselines(cache, {b: episodes_of[b] for b in BASELINES}, env.metric_names)
         summary = {"env": env_name, "episodes": episodes, "horizon": steps, "seed": seed}
         if baseline:
             summary["baselines_cached"] = cached is not None
@@ -241,24 +260,18 @@ def evaluate_env(
 
 
 def _baseline_cache(
-    env: GoalEnv,
-    policy: GoalReachingPolicy,
-    episodes: int,
-    seed: int,
-    goal_image: Frame | None,
-    lockstep: int,
+    env: GoalEnv, episodes: int, seed: int, goal_image: Frame | None, lockstep: int
 ) -> Path | None:
     """Where the baselines of one task set are cached: they depend on the env (its code, image
-    size, horizon), the episodes' seeds and goal, and the observer (latent_distance), never on
-    the policy, so every policy evaluated on the same tasks reuses them. None for an env whose
-    code cannot be read (nothing to key a cache on)."""
+    size, horizon), the episodes' seeds and goal, never on the policy or its encoder (the latent
+    distance is encoded anew from the stored observations), so every method evaluated on the
+    same tasks reuses them. None for an env whose code cannot be read (nothing to key it on)."""
     key = hashlib.sha256()
     for cls in type(env.unwrapped).__mro__[:-1]:  # the env's code, its base classes' too
         try:
             key.update(Path(inspect.getfile(cls)).read_bytes())
         except (OSError, TypeError):
             return None
-    encoder = policy.observer.encoder
     for part in (
         type(env.unwrapped).__qualname__,
         env.unwrapped.image_size if hasattr(env.unwrapped, "image_size") else None,
@@ -266,10 +279,63 @@ def _baseline_cache(
         episodes,
         seed,
         lockstep,  # the random baseline draws step by step across the episodes stepped together
-        policy.method,
-        encoder.fingerprint if encoder is not None else None,
     ):
         key.update(repr(part).encode())
     if goal_image is not None:
         key.update(np.ascontiguousarray(goal_image).tobytes())
-    return cache_dir("baselines") / f"{key.hexdigest()[:24]}.json"
+    return cache_dir("baselines") / f"{key.hexdigest()[:24]}.npz"
+
+
+def _write_baselines(
+    path: Path, outs: dict[str, list[dict[str, Any]]], metric_names: tuple[str, ...]
+) -> None:
+    """The baselines' episodes as arrays (an .npz, read back without pickle): the task set's
+    contexts and goals (the same for every baseline), then per baseline its true-state metrics
+    and final observations."""
+    first = next(iter(outs.values()))
+    arrays = {key: np.stack([out[key] for out in first]) for key in ("context", "goal_image")}
+    arrays["goal_state"] = np.stack([np.asarray(out["goal_state"]) for out in first])
+    for name, episodes in outs.items():
+        for metric in metric_names:
+            arrays[f"{name}.{metric}"] = np.array([e["metrics"][metric] for e in episodes])
+        for key in ("image", "state"):
+            arrays[f"{name}.final_{key}"] = np.stack([e["final"][key] for e in episodes])
+    buffer = io.BytesIO()
+    np.savez(buffer, **arrays)
+    write_atomic(path, buffer.getvalue())
+
+
+def _read_baselines(
+    path: Path, metric_names: tuple[str, ...], observer: Observer, lockstep: int
+) -> dict[str, Any] | None:
+    """The cached baselines of `path` in `observer`'s space, or None when there are none (or
+    the file is damaged: they are computed again). The latent distances are encoded in the
+    chunks `rollouts` stepped, so they equal an uncached evaluation's to the bit."""
+    if not path.is_file():
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as stored:
+            arrays = {key: stored[key] for key in stored.files}
+    except (OSError, ValueError, EOFError, zipfile.BadZipFile):
+        return None
+    results = {}
+    for name in BASELINES:
+        try:
+            metrics = {m: arrays[f"{name}.{m}"].tolist() for m in metric_names}
+            images, states = arrays[f"{name}.final_image"], arrays[f"{name}.final_state"]
+        except KeyError:  # written by another env's code with other metrics
+            return None
+        distances: list[float] = []
+        for start in range(0, len(images), lockstep):
+            rows = slice(start, start + lockstep)
+            observer.reset_batch(arrays["context"][rows])
+            goals = observer.goal_batch(arrays["goal_image"][rows], arrays["goal_state"][rows])
+            distances += _latent_distances(
+                observer.observe_batch(images[rows], states[rows]), goals
+            )
+        per_episode = [
+            {**{m: metrics[m][i] for m in metric_names}, "latent_distance": d}
+            for i, d in enumerate(distances)
+        ]
+        results[name] = _summarise(per_episode)
+    return results

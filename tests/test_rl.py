@@ -472,6 +472,37 @@ def test_eval_baselines_are_computed_once_per_task_set(nav, tmp_path, monkeypatc
     assert "baselines_cached" not in evaluate_env(policy, "nav2d", 3, seed=5, baseline=False)
 
 
+def test_eval_baselines_are_shared_by_methods_with_their_own_latent_distance(
+    nav, ccvae, tmp_path, monkeypatch
+):
+    """One task set's baselines serve every method: a CC-RIG policy evaluated after an oracle one
+    on the same tasks reads them back (no rollouts) with the latent distance in its own space,
+    equal to the bit to what it computes with an empty cache; a damaged cache is recomputed."""
+    monkeypatch.setenv("CCRIG_CACHE", str(tmp_path / "cache"))
+    policies = {}
+    for method in ("oracle", "ccrig"):
+        config = OfflineRLConfig(
+            dataset=str(nav), out=str(tmp_path / method), method=method, steps=2, td3=SMALL,
+            device="cpu", holdout=0.0, vae=str(ccvae) if method == "ccrig" else None,
+        )  # fmt: skip
+        policies[method] = GoalReachingPolicy.load(train_offline(config, progress=False), "cpu")
+    oracle = evaluate_env(policies["oracle"], "nav2d", episodes=5, seed=7, lockstep=2)
+    shared = evaluate_env(policies["ccrig"], "nav2d", episodes=5, seed=7, lockstep=2)
+    monkeypatch.setenv("CCRIG_CACHE", str(tmp_path / "empty"))
+    alone = evaluate_env(policies["ccrig"], "nav2d", episodes=5, seed=7, lockstep=2)
+    assert (oracle["baselines_cached"], shared["baselines_cached"]) == (False, True)
+    assert alone["baselines_cached"] is False
+    for b in ("random", "still"):
+        assert shared[b] == alone[b]
+        assert shared[b]["latent_distance"] != oracle[b]["latent_distance"]
+        for metric in ("distance", "success"):
+            assert shared[b][metric] == oracle[b][metric]
+    (cache,) = (tmp_path / "empty" / "baselines").iterdir()
+    cache.write_bytes(cache.read_bytes()[:100])  # a torn file from another writer
+    again = evaluate_env(policies["ccrig"], "nav2d", episodes=5, seed=7, lockstep=2)
+    assert again["baselines_cached"] is False and again["random"] == alone["random"]
+
+
 @pytest.mark.parametrize("method", ["oracle", "ccrig"])
 def test_episodes_stepped_together_score_as_one_at_a_time(nav, ccvae, tmp_path, method):
     """Evaluation steps LOCKSTEP episodes together with one batched encoding and action per
