@@ -293,7 +293,9 @@ def _write_baselines(
     contexts and goals (the same for every baseline), then per baseline its true-state metrics
     and final observations."""
     first = next(iter(outs.values()))
-    arrays = {key: np.stack([out[key] for out in first]) for key in ("context", "goal_image")}
+    arrays: dict[str, Any] = {
+        k: np.stack([out[k] for out in first]) for k in ("context", "goal_image")
+    }
     arrays["goal_state"] = np.stack([np.asarray(out["goal_state"]) for out in first])
     for name, episodes in outs.items():
         for metric in metric_names:
