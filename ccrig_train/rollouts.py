@@ -320,24 +320,25 @@ def _read_baselines(
             arrays = {key: stored[key] for key in stored.files}
     except (OSError, ValueError, EOFError, zipfile.BadZipFile):
         return None
-    results = {}
-    for name in BASELINES:
-        try:
-            metrics = {m: arrays[f"{name}.{m}"].tolist() for m in metric_names}
-            images, states = arrays[f"{name}.final_image"], arrays[f"{name}.final_state"]
-        except KeyError:  # written by another env's code with other metrics
-            return None
-        distances: list[float] = []
-        for start in range(0, len(images), lockstep):
-            rows = slice(start, start + lockstep)
-            observer.reset_batch(arrays["context"][rows])
-            goals = observer.goal_batch(arrays["goal_image"][rows], arrays["goal_state"][rows])
-            distances += _latent_distances(
+    try:
+        metrics = {b: {m: arrays[f"{b}.{m}"].tolist() for m in metric_names} for b in BASELINES}
+        finals = {b: (arrays[f"{b}.final_image"], arrays[f"{b}.final_state"]) for b in BASELINES}
+    except KeyError:  # written by another version of this code, with other metrics
+        return None
+    distances: dict[str, list[float]] = {b: [] for b in BASELINES}
+    for start in range(0, len(arrays["context"]), lockstep):
+        rows = slice(start, start + lockstep)
+        observer.reset_batch(arrays["context"][rows])  # each chunk's contexts and goals once
+        goals = observer.goal_batch(arrays["goal_image"][rows], arrays["goal_state"][rows])
+        for b, (images, states) in finals.items():
+            distances[b] += _latent_distances(
                 observer.observe_batch(images[rows], states[rows]), goals
             )
+    results = {}
+    for b in BASELINES:
         per_episode = [
-            {**{m: metrics[m][i] for m in metric_names}, "latent_distance": d}
-            for i, d in enumerate(distances)
+            {**{m: metrics[b][m][i] for m in metric_names}, "latent_distance": d}
+            for i, d in enumerate(distances[b])
         ]
-        results[name] = _summarise(per_episode)
+        results[b] = _summarise(per_episode)
     return results
