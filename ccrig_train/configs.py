@@ -85,6 +85,12 @@ class VAETrainConfig:
     beta_end: float = option(1e-5, "KL weight at --beta-steps (authors: 50)")
     beta_steps: int | None = option(None, "steps of the linear beta ramp (default: --steps)")
     lr: float = option(1e-3, "Adam learning rate")
+    lr_schedule: Literal["constant", "cosine"] = option(
+        "constant",
+        "the learning rate over the run: constant (the authors'), or cosine from --lr down to 0 "
+        "at --steps, so that the last weights settle instead of landing where one noisy step left "
+        "them",
+    )
     weight_decay: float = option(0.0, "Adam weight decay")
     val_fraction: float = option(0.1, "fraction of episodes held out for validation")
     val_pairs: int = option(1024, "fixed validation pairs scored every --eval-every")
@@ -114,6 +120,8 @@ class VAETrainConfig:
             raise CcrigError(f"--color-jitter takes four numbers b,c,s,h; got {self.color_jitter}")
         check_range("--steps", self.steps, 1, 100_000_000)
         check_range("--lr", self.lr, 1e-12, 1.0)
+        if self.lr_schedule not in ("constant", "cosine"):
+            raise CcrigError(f"--lr-schedule must be constant or cosine, got {self.lr_schedule!r}")
         check_range("--weight-decay", self.weight_decay, 0.0, 1.0)
         check_range("--z-dim", resolved(self.z_dim, "--z-dim"), 1, 4096)
         check_range("--seed", self.seed, 0, 2**32 - 1)

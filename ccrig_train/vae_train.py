@@ -82,6 +82,14 @@ def beta_at(config: VAETrainConfig, step: int) -> float:
     return config.beta_start + (config.beta_end - config.beta_start) * frac
 
 
+def lr_at(config: VAETrainConfig, step: int) -> float:
+    """The learning rate of update `step` (0-based): --lr, or its cosine decay to 0 at --steps.
+    A function of the step alone, so a resumed run sets the same rates as an uninterrupted one."""
+    if config.lr_schedule == "constant":
+        return config.lr
+    return config.lr * 0.5 * (1.0 + math.cos(math.pi * min(step, config.steps) / config.steps))
+
+
 def vae_loss(
     out: dict[str, torch.Tensor],
     s_t: torch.Tensor,
@@ -336,8 +344,10 @@ class VAEUpdate:
         if not math.isfinite(loss):  # the same verdict in every process, worded by check_finite
             fix = "lower --lr or --beta-end and --resume or --overwrite"
             check_finite({"loss": loss}, f"at step {done - 1}", latest_step(self.run_dir), fix)
+        for param_group in self.opt.param_groups:
+            param_group["lr"] = lr_at(config, done - 1)
         self.opt.step()
-        return {**terms, "beta": beta}
+        return {**terms, "beta": beta, "lr": self.opt.param_groups[0]["lr"]}
 
 
 def train_vae(

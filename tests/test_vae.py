@@ -19,7 +19,7 @@ from ccrig_train.configs import VAETrainConfig
 from ccrig_train.encoder import load_encoder
 from ccrig_train.models import build_model
 from ccrig_train.vae_report import vae_report
-from ccrig_train.vae_train import beta_at, train_vae
+from ccrig_train.vae_train import beta_at, lr_at, train_vae
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +88,13 @@ def test_beta_schedule_ramps_over_the_run():
     )
 
 
+def test_cosine_lr_falls_from_lr_to_zero_over_the_run():
+    config = VAETrainConfig(steps=100, lr=1e-3, lr_schedule="cosine")
+    assert lr_at(config, 0) == 1e-3 and lr_at(config, 50) == pytest.approx(5e-4)
+    assert lr_at(config, 100) == pytest.approx(0.0) and lr_at(config, 200) == pytest.approx(0.0)
+    assert lr_at(dataclasses.replace(config, lr_schedule="constant"), 99) == 1e-3
+
+
 def test_loss_falls(pusher, tmp_path):
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
@@ -114,8 +121,15 @@ def test_loss_falls(pusher, tmp_path):
 
 
 def test_resume_equals_uninterrupted_run(pusher, tmp_path):
-    config = tiny(pusher, tmp_path / "a", color_jitter=[0.2, 0.2, 0.2, 0.05])
+    """With the cosine schedule: each step's rate must come back with the resumed run."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    config = tiny(pusher, tmp_path / "a", color_jitter=[0.2, 0.2, 0.2, 0.05], lr_schedule="cosine")
     train_vae(config)
+    rates = [
+        e.value for e in EventAccumulator(str(tmp_path / "a" / "tb")).Reload().Scalars("train/lr")
+    ]
+    assert rates[0] > rates[-1] > 0 and rates == sorted(rates, reverse=True)  # the optimizer's
     interrupted = tmp_path / "b"
     shutil.copytree(tmp_path / "a", interrupted)
     shutil.rmtree(interrupted / "checkpoints" / "00000020")
