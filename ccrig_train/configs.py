@@ -86,10 +86,10 @@ class VAETrainConfig:
     beta_steps: int | None = option(None, "steps of the linear beta ramp (default: --steps)")
     lr: float = option(1e-3, "Adam learning rate")
     lr_schedule: Literal["constant", "cosine"] = option(
-        "constant",
-        "the learning rate over the run: constant (the authors'), or cosine from --lr down to 0 "
-        "at --steps, so that the last weights settle instead of landing where one noisy step left "
-        "them",
+        "cosine",
+        "the learning rate over the run: cosine from --lr down to 0 at --steps, so that the last "
+        "weights settle instead of landing where one noisy step left them (docs/reproduction.md, "
+        "section 8d), or constant (the authors')",
     )
     weight_decay: float = option(0.0, "Adam weight decay")
     val_fraction: float = option(0.1, "fraction of episodes held out for validation")

@@ -12,7 +12,10 @@ Defaults, and where they leave the authors' settings (docs/original-settings.md)
   nav2d (2, 8), VAE 6 (the authors' z_c of 4 held the walls but not the ball's hue: docs/
   reproduction.md, section 6); an env without a spec (a real robot) gets `EnvSpec()`'s, the
   pusher's. `--z-dim/--context-dim` override them. Adam lr 1e-3 for both envs (the pusher's 1e-4
-  barely moves in short runs).
+  barely moves in short runs), decayed to 0 over the run by a cosine (`--lr-schedule`): at a
+  constant 1e-3 the last weights were one noisy step's (a pusher CC-VAE's validation loss rose
+  by a third over its last 1,875 steps, and CC-RIG's offline puck distance with it: 0.081
+  against 0.062 with the cosine; docs/reproduction.md, section 8d).
 - The loss keeps the authors' form: per-pixel mean MSE plus beta times the KL summed over dims.
   With that scaling, their beta (1 -> 50) outweighs the reconstruction by orders of magnitude,
   and so does their L2 weight decay (1e-4 / 1e-3): on the pusher, whose puck covers ~3% of the
@@ -39,7 +42,14 @@ from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
 from ccrig_data.envs import EnvSpec, env_spec
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
-from ccrig_data.io import check_batch_size, load_config, prepare_run_dir, save_config, write_atomic
+from ccrig_data.io import (
+    check_batch_size,
+    load_config,
+    prepare_run_dir,
+    read_json,
+    save_config,
+    write_atomic,
+)
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
 from ccrig_train.configs import VAETrainConfig, resolved
 from ccrig_train.device import seed_everything
@@ -173,7 +183,10 @@ def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETr
     """The validated config of the run: a resumed run's saved one (but for its length and where
     it runs), else `config` with its defaults resolved."""
     if resuming:
-        saved = load_config(VAETrainConfig, Path(config.out) / "config.json")
+        path = Path(config.out) / "config.json"
+        saved = load_config(VAETrainConfig, path)
+        if "lr_schedule" not in read_json(path):  # saved before the schedule was: constant
+            saved = dataclasses.replace(saved, lr_schedule="constant")
         config = dataclasses.replace(
             saved, steps=config.steps, device=config.device, out=config.out
         )

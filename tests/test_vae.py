@@ -145,6 +145,22 @@ def test_resume_equals_uninterrupted_run(pusher, tmp_path):
     assert not torch.equal(a["model.fc_mu.weight"], c["model.fc_mu.weight"])
 
 
+def test_a_run_saved_before_the_lr_schedule_resumes_at_its_constant_rate(pusher, tmp_path):
+    config = tiny(pusher, tmp_path / "a", lr_schedule="constant")
+    train_vae(config)
+    old = tmp_path / "old"  # the same run stopped at step 10 by a ccrig without --lr-schedule
+    shutil.copytree(tmp_path / "a", old)
+    shutil.rmtree(old / "checkpoints" / "00000020")
+    (old / "checkpoints" / "last").write_text("10\n")
+    saved = json.loads((old / "config.json").read_text())
+    del saved["lr_schedule"]
+    (old / "config.json").write_text(json.dumps(saved))
+    train_vae(dataclasses.replace(config, out=str(old), lr_schedule="cosine"), resume=True)
+    a = load_file(str(tmp_path / "a" / "checkpoints" / "00000020" / "model.safetensors"))
+    b = load_file(str(old / "checkpoints" / "00000020" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
+
+
 def test_refuses_existing_run_dir(pusher, ccvae_run):
     with pytest.raises(CcrigError, match="--resume.*--overwrite"):
         train_vae(tiny(pusher, ccvae_run))
