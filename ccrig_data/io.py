@@ -70,7 +70,16 @@ def load_config[T](cls: type[T], source: Path | dict, fix: str = _DAMAGED_RUN) -
     the `kind` that `save_config` adds); a damaged file is refused naming `fix`."""
     where = "a saved config" if isinstance(source, dict) else str(source)
     raw = source if isinstance(source, dict) else read_json_file(source, fix)
-    return typed(cls, raw, where, fix, extra=True)
+    return typed(cls, with_saved_defaults(cls, raw), where, fix, extra=True)
+
+
+def with_saved_defaults(cls: type, raw: Any) -> Any:
+    """A config.json that ccrig saved (it names its `kind`) with the fields it predates set to
+    what its run ran with (the class's `saved_without`), not to today's defaults: an old run
+    resumes and reruns as it started."""
+    if not isinstance(raw, dict) or "kind" not in raw:
+        return raw
+    return {**getattr(cls, "saved_without", {}), **raw}
 
 
 def read_json_file(path: Path, fix: str) -> Any:

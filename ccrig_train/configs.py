@@ -62,6 +62,8 @@ class VAETrainConfig:
     """Everything a VAE run depends on; saved as RUN_DIR/config.json with defaults resolved."""
 
     run_kind: ClassVar[str] = "vae-run"  # written in config.json (io.save_config)
+    # what runs saved before a field existed ran with (io.with_saved_defaults)
+    saved_without: ClassVar[dict[str, Any]] = {"lr_schedule": "constant"}
     dataset: str = option("datasets/pusher", "dataset directory or repo id", required=True)
     out: str = option("runs/vae", "run directory to write", required=True)
     model: VAEKind = option("ccvae", "ccvae (CC-RIG) or vae (the RIG baseline)")

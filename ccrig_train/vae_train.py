@@ -42,14 +42,7 @@ from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
 from ccrig_data.envs import EnvSpec, env_spec
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
-from ccrig_data.io import (
-    check_batch_size,
-    load_config,
-    prepare_run_dir,
-    read_json,
-    save_config,
-    write_atomic,
-)
+from ccrig_data.io import check_batch_size, load_config, prepare_run_dir, save_config, write_atomic
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
 from ccrig_train.configs import VAETrainConfig, resolved
 from ccrig_train.device import seed_everything
@@ -183,10 +176,7 @@ def _run_config(config: VAETrainConfig, ds, resuming: bool, world: int) -> VAETr
     """The validated config of the run: a resumed run's saved one (but for its length and where
     it runs), else `config` with its defaults resolved."""
     if resuming:
-        path = Path(config.out) / "config.json"
-        saved = load_config(VAETrainConfig, path)
-        if "lr_schedule" not in read_json(path):  # saved before the schedule was: constant
-            saved = dataclasses.replace(saved, lr_schedule="constant")
+        saved = load_config(VAETrainConfig, Path(config.out) / "config.json")
         config = dataclasses.replace(
             saved, steps=config.steps, device=config.device, out=config.out
         )

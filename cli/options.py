@@ -23,7 +23,7 @@ import typer
 from typer.models import ArgumentInfo
 
 from ccrig_data.errors import CcrigError
-from ccrig_data.io import read_json_file, typed
+from ccrig_data.io import read_json_file, typed, with_saved_defaults
 from cli.app import command
 
 CONFIG_OPTION = "config_file"
@@ -120,7 +120,7 @@ def load_saved(cls: type, path: Path) -> dict[tuple[str, ...], Any]:
     fix = "fix that key in the file, or pass the setting as a flag"
     raw = read_json_file(path, "pass a config.json that ccrig saved")
     if isinstance(raw, dict) and "kind" in raw:
-        raw = dict(raw)
+        raw = with_saved_defaults(cls, raw)
         kind, wanted = raw.pop("kind"), getattr(cls, "run_kind", None)
         if kind != wanted:
             raise CcrigError(

@@ -20,6 +20,7 @@ from ccrig_train.encoder import load_encoder
 from ccrig_train.models import build_model
 from ccrig_train.vae_report import vae_report
 from ccrig_train.vae_train import beta_at, lr_at, train_vae
+from cli.options import load_saved
 
 
 @pytest.fixture(scope="module")
@@ -159,6 +160,9 @@ def test_a_run_saved_before_the_lr_schedule_resumes_at_its_constant_rate(pusher,
     a = load_file(str(tmp_path / "a" / "checkpoints" / "00000020" / "model.safetensors"))
     b = load_file(str(old / "checkpoints" / "00000020" / "model.safetensors"))
     assert all(torch.equal(a[k], b[k]) for k in a)
+    # and `ccrig train-vae --config` of that run reruns it at the constant rate too
+    (old / "config.json").write_text(json.dumps(saved))
+    assert load_saved(VAETrainConfig, old / "config.json")[("lr_schedule",)] == "constant"
 
 
 def test_refuses_existing_run_dir(pusher, ccvae_run):
