@@ -15,7 +15,8 @@ Defaults, and where they leave the authors' settings (docs/original-settings.md)
   barely moves in short runs), decayed to 0 over the run by a cosine (`--lr-schedule`): at a
   constant 1e-3 the last weights were one noisy step's (a pusher CC-VAE's validation loss rose
   by a third over its last 1,875 steps, and CC-RIG's offline puck distance with it: 0.081
-  against 0.062 with the cosine; docs/reproduction.md, section 8d).
+  against 0.062 with the cosine, and 0.094 against 0.069 for a second seed; docs/reproduction.md,
+  section 8d).
 - The loss keeps the authors' form: per-pixel mean MSE plus beta times the KL summed over dims.
   With that scaling, their beta (1 -> 50) outweighs the reconstruction by orders of magnitude,
   and so does their L2 weight decay (1e-4 / 1e-3): on the pusher, whose puck covers ~3% of the
