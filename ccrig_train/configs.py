@@ -386,7 +386,6 @@ class Scale:
     curve_points: int = 4  # evaluations during offline-rl
     finetune_episodes: int = 0
     finetune_evals: int = 2  # evaluations during finetune, besides the one at its start
-    finetune_explore_envs: int = 1  # finetune's --explore-envs (episodes explored together)
     curve_episodes: int | None = None  # episodes of each evaluation during training (eval / 2)
     hidden: tuple[int, ...] = (400, 300)
     vae_batch: int = 128
@@ -439,9 +438,7 @@ SCALES: dict[str, dict[str, Scale]] = {
     # same. Curves evaluate 25 episodes (as run: eval / 2 when it evaluated 50).
     # The pusher's offline stage pushes (reproduction.md, section 7): random episodes that start
     # the puck where tasks do, TD3+BC (alpha 10) with LayerNorm critics, hindsight-heavy goals
-    # (offline: 80% future, 20% random dataset states / N(0, I)), 20k updates. Its finetunes
-    # explore 10 episodes together (section 8c: no worse, and the on-policy overhead 0.46x ->
-    # 0.11x of the env step), as the authors explored 10 pusher episodes per epoch.
+    # (offline: 80% future, 20% random dataset states / N(0, I)), 20k updates.
     "cpu": {
         "nav2d": Scale(1000, 20, finetune_episodes=1000, finetune_evals=10, **CPU),
         "pusher": Scale(
@@ -449,7 +446,6 @@ SCALES: dict[str, dict[str, Scale]] = {
             50,
             finetune_episodes=600,
             finetune_evals=12,
-            finetune_explore_envs=10,
             task_start_fraction=1.0,
             bc_alpha=10.0,
             critic_layer_norm=True,

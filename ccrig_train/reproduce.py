@@ -21,7 +21,6 @@ from __future__ import annotations
 import contextlib
 import dataclasses
 import json
-import math
 import multiprocessing as mp
 import os
 import shutil
@@ -230,8 +229,6 @@ def _finetune(
         device=cfg.device,
         eval_every=max(scale.finetune_episodes // scale.finetune_evals, 1),
         eval_episodes=scale.curve_episodes or max(scale.eval_episodes // 2, 5),
-        explore_envs=scale.finetune_explore_envs,
-        save_every=math.lcm(5, scale.finetune_explore_envs),
         horizon=scale.task_horizon,
         allow_other_horizon=scale.task_horizon is not None,
         threads=cfg.threads,

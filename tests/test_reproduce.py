@@ -36,14 +36,11 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
         device="cpu",
         threads=1,
         jobs=2,
-        overrides=TINY | {"finetune_explore_envs": 2},
+        overrides=TINY,
     )
     reproduce(config)
     first = capfd.readouterr().out
     out = tmp_path / "results" / "nav2d"
-    # the profile's exploration schedule reaches each finetune, its checkpoints at group ends
-    ft = json.loads((out / "work" / "rl-ccrig-s1-ft" / "config.json").read_text())
-    assert (ft["explore_envs"], ft["save_every"]) == (2, 10)
     results = json.loads((out / "results.json").read_text())["results"]
     for method in ("ccrig", "rig", "oracle"):
         for stage in ("offline", "finetuned"):
