@@ -54,12 +54,16 @@ demo: $(STAMP)
 
 # Tests run in parallel workers (pytest-xdist, one per core): most of a test's time is process
 # start-up, imports and waiting on subprocesses, which overlap well.
-# mypy runs before the tests, not as one of them: cold (a fresh clone) it takes ~1 min of one
-# core, which as a test was the suite's longest tail (264 s beside the other worker).
+# mypy runs beside the tests, not as one of them: cold (a fresh clone) it takes ~1 min of one
+# core, which as a test was the suite's longest tail (264 s beside the other worker), and before
+# them it left the other core idle that minute. Its report is printed after the tests'; either
+# failing fails the target.
 test: $(STAMP)
 	$(BIN)/ruff check .
-	$(BIN)/mypy
-	$(BIN)/python -m pytest -q -n auto
+	@report=$$(mktemp); $(BIN)/mypy > $$report 2>&1 & typing=$$!; \
+	$(BIN)/python -m pytest -q -n auto; tests=$$?; \
+	wait $$typing; typed=$$?; echo "mypy:"; cat $$report; rm -f $$report; \
+	[ $$tests -eq 0 ] && [ $$typed -eq 0 ]
 
 test-fast: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto -m "not slow"

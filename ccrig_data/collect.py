@@ -304,8 +304,6 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     """Shard i/K of the collection into its parts directory by K workers at once, then merge
     them into `config.out`. Every part resumes on its own, so a killed collection continues where
     each part stopped; the parts' K is the one they were started with (`parts/workers`)."""
-    from ccrig_data.merge import merge_into  # lerobot: see the imports above
-
     root = Path(config.out)
     parts = parts_dir(root)
     parts.mkdir(parents=True, exist_ok=True)
@@ -338,6 +336,9 @@ def _collect_in_parts(config: CollectConfig, workers: int, progress: bool) -> No
     bar.update(collected() - bar.n)
     bar.close()
     start = time.perf_counter()
+    # lerobot (see the imports above) only now: while the parts write, this process waits
+    from ccrig_data.merge import merge_into
+
     merge_into(root, outs, collection=config)
     (parts / "merged").touch()  # committed: from now on the parts are leftovers
     if progress:

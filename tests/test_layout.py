@@ -22,17 +22,8 @@ def _sources() -> list[Path]:
     return sorted(p for pkg in PACKAGES for p in (ROOT / pkg).rglob("*.py"))
 
 
-def test_the_configs_load_and_validate_without_torch_or_lerobot():
-    """Importing ccrig_train.configs and validating each config loads no torch, lerobot, numpy."""
-    code = (
-        "import ccrig_train.configs as c\n"
-        "c.VAETrainConfig(z_dim=6, context_dim=4, lr=1e-3, weight_decay=0.0).validate()\n"
-        "c.TD3Config().validate(); c.RelabelConfig().validate()\n"
-        "c.OfflineRLConfig(dataset='d', out='o', method='oracle').validate()\n"
-        "c.FinetuneConfig(run='r', dataset='d', env='nav2d', out='o').validate()\n"
-        "c.EvalConfig(run='r', env='nav2d').validate()\n"
-        "c.ReproduceConfig().validate(); c.CollectConfig().validate()\n"
-    )
+def _heavy_imports(code: str) -> tuple[set[str], list[str]]:
+    """The modules `python -c code` imports, and those of them from torch, lerobot or numpy."""
     result = subprocess.run(
         [sys.executable, "-X", "importtime", "-c", code],
         capture_output=True,
@@ -46,9 +37,31 @@ def test_the_configs_load_and_validate_without_torch_or_lerobot():
         for line in result.stderr.splitlines()
         if line.startswith("import time:") and "|" in line
     }
+    return modules, sorted(m for m in modules if m.split(".")[0] in ("torch", "lerobot", "numpy"))
+
+
+def test_the_configs_load_and_validate_without_torch_or_lerobot():
+    """Importing ccrig_train.configs and validating each config loads no torch, lerobot, numpy."""
+    code = (
+        "import ccrig_train.configs as c\n"
+        "c.VAETrainConfig(z_dim=6, context_dim=4, lr=1e-3, weight_decay=0.0).validate()\n"
+        "c.TD3Config().validate(); c.RelabelConfig().validate()\n"
+        "c.OfflineRLConfig(dataset='d', out='o', method='oracle').validate()\n"
+        "c.FinetuneConfig(run='r', dataset='d', env='nav2d', out='o').validate()\n"
+        "c.EvalConfig(run='r', env='nav2d').validate()\n"
+        "c.ReproduceConfig().validate(); c.CollectConfig().validate()\n"
+    )
+    modules, heavy = _heavy_imports(code)
     assert "ccrig_train.configs" in modules
-    heavy = sorted(m for m in modules if m.split(".")[0] in ("torch", "lerobot", "numpy"))
     assert not heavy, f"importing/validating the configs loaded {heavy[:5]}"
+
+
+def test_a_reproduce_worker_process_starts_without_torch_or_lerobot():
+    """A pool worker of `reproduce --jobs N` unpickles its task runner from ccrig_train.jobs:
+    importing it must not cost a worker torch's and lerobot's ~5 s of CPU before its stages."""
+    modules, heavy = _heavy_imports("import ccrig_train.jobs")
+    assert "ccrig_train.jobs" in modules
+    assert not heavy, f"importing ccrig_train.jobs loaded {heavy[:5]}"
 
 
 def test_no_function_is_longer_than_80_lines_or_uses_nonlocal():

@@ -57,7 +57,10 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     assert any(s.startswith("offline-rl oracle seed 1") for s in stages)
     assert any(s.startswith("eval rl-oracle-s1") for s in stages)
 
-    reproduce(config)  # everything is complete: no stage runs again
+    # Each stage decides in itself whether it is complete, the same in a pool's process as
+    # inline: the reruns go inline (jobs 1), without starting two processes each time.
+    inline = dataclasses.replace(config, jobs=1)
+    reproduce(inline)  # everything is complete: no stage runs again
     second = capfd.readouterr().out
     assert "..." not in second
     again = json.loads((out / "results.json").read_text())
@@ -65,7 +68,7 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     assert again["sittings"] == 1 and again["stages"] == timing["stages"]  # nothing ran this time
 
     # --offpolicy adds only the finetunes from untrained networks (and their evaluations)
-    reproduce(dataclasses.replace(config, offpolicy=True))
+    reproduce(dataclasses.replace(inline, offpolicy=True))
     third = capfd.readouterr().out
     ran = [line for line in third.splitlines() if line.endswith("...")]
     assert ran and all("scratch" in line for line in ran), ran
@@ -78,7 +81,7 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     assert json.loads((out / "results.json").read_text())["sittings"] == 2
 
     # the table without --offpolicy again: the from-scratch sitting ran none of its stages
-    reproduce(config)
+    reproduce(inline)
     plain = json.loads((out / "results.json").read_text())
     assert plain["sittings"] == 1 and plain["stages"] == timing["stages"]
 
@@ -126,7 +129,7 @@ def test_killing_reproduce_stops_its_worker_processes(when, tmp_path):
     started = tmp_path / "started"
     started.mkdir()
     code = KILL_WHILE_STARTING if when == "starting" else ""
-    code += "import time; from ccrig_train.reproduce import _in_processes as run\n"
+    code += "import time; from ccrig_train.jobs import in_processes as run\n"
     if when == "swallowed":
         code += "from swallowing import stage\nrun(2, [(stage, 120), (stage, 120)])"
     else:
@@ -174,7 +177,7 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
     no margin is guessed: a loaded machine that starts call 1's process late only waits longer."""
     import subprocess
 
-    from ccrig_train.reproduce import _in_processes
+    from ccrig_train.jobs import in_processes
 
     mark = tmp_path / "call-1-ran"
     waits = f"for i in $(seq 1200); do [ -e {mark} ] && break; sleep 0.05; done"
@@ -183,10 +186,10 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
         (subprocess.check_output, ["sh", "-c", f"touch {mark}; date +%s.%N"]),
         (subprocess.check_output, ["date", "+%s.%N"]),
     ]
-    ended, free, after = map(float, _in_processes(2, calls, [set(), set(), {0}]))
+    ended, free, after = map(float, in_processes(2, calls, [set(), set(), {0}]))
     assert free <= ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
     with pytest.raises(ValueError, match="before it"):
-        _in_processes(1, calls, [{1}, set(), set()])
+        in_processes(1, calls, [{1}, set(), set()])
 
 
 def test_a_freed_process_takes_the_earliest_ready_call_not_the_first_queued():
@@ -195,7 +198,7 @@ def test_a_freed_process_takes_the_earliest_ready_call_not_the_first_queued():
     last CC-RIG run then waited for the oracle's and ran alone at the end)."""
     import subprocess
 
-    from ccrig_train.reproduce import _in_processes
+    from ccrig_train.jobs import in_processes
 
     clock = ["date", "+%s.%N"]
     calls = [
@@ -204,7 +207,7 @@ def test_a_freed_process_takes_the_earliest_ready_call_not_the_first_queued():
         (subprocess.check_output, clock),
         (subprocess.check_output, clock),
     ]
-    *_, needed, filler = _in_processes(2, calls, [set(), set(), {0}, set()])
+    *_, needed, filler = in_processes(2, calls, [set(), set(), {0}, set()])
     assert float(needed) < float(filler)
 
 
@@ -215,7 +218,7 @@ def test_parallel_stages_that_finish_leave_no_traceback():
     import subprocess
     import sys
 
-    code = "from ccrig_train.reproduce import _in_processes as run; "
+    code = "from ccrig_train.jobs import in_processes as run; "
     code += "print(run(2, [(exec, 'import torch'), (exec, 'import torch')]))"
     done = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert done.returncode == 0 and done.stdout.strip() == "[None, None]"
