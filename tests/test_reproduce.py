@@ -154,8 +154,8 @@ def test_killing_reproduce_stops_its_worker_processes(when, tmp_path):
         returncode = proc.wait(timeout=60)
     except subprocess.TimeoutExpired:
         returncode = None  # hung: what is left is killed below
-    # a worker stopped while it imports torch runs torch's atexit hooks: give it time (CI, under
-    # load, still had one 0.5 s after reproduce had exited)
+    # a stopped worker may still be exiting (a real stage's torch runs slow atexit hooks; CI,
+    # under load, still had one 0.5 s after reproduce had exited): give it time
     alive = wait_until_gone(token, 10)
     for pid in alive:  # leave no sleeper behind when this fails
         os.kill(pid, signal.SIGKILL)
