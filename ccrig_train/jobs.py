@@ -36,19 +36,24 @@ def in_processes(
 ) -> list[Any]:
     """`fn(*args)` for each `(fn, *args)`, in `jobs` fresh processes at a time (inline for 1).
 
-    `needs[i]`: the indices of the calls that must finish before call i starts (each earlier
-    in `calls` than i); a call starts as soon as they have and a process is free, so stages
-    that need nothing (the oracle's) fill the cores while others wait (the VAEs train). When a
-    process frees, the ready call earliest in `calls` takes it: `calls` is in priority order.
+    `needs[i]`: the indices of the calls that must finish before call i starts (anywhere in
+    `calls`, without a cycle); a call starts as soon as they have and a process is free, so
+    stages that need nothing (the oracle's) fill the cores while others wait (the VAEs train).
+    When a process frees, the ready call earliest in `calls` takes it: `calls` is in priority
+    order, which need not be the order the needs impose (inline too, one call at a time).
     SIGTERM (`kill`) acts as Ctrl-C here and in the workers, and leaving the pool terminates
     them: stopping reproduce stops its stages (each checkpoints first) instead of leaving
     orphans that hold their datasets' writer locks against the next run.
     """
     needs = needs or [set() for _ in calls]
-    if any(j >= i for i, after in enumerate(needs) for j in after):
-        raise ValueError("a call can only need calls before it")
+    _check_needs(needs)
     if jobs == 1 or len(calls) == 1:
-        return [fn(*args) for fn, *args in calls]
+        ran: dict[int, Any] = {}
+        while len(ran) < len(calls):
+            i = next(i for i in range(len(calls)) if i not in ran and needs[i] <= ran.keys())
+            fn, *args = calls[i]
+            ran[i] = fn(*args)
+        return [ran[i] for i in range(len(calls))]
     # A SIGTERM while the pool starts its workers is held until the pool exists: raised inside
     # Pool() it would leave the workers started so far running with nobody to terminate them.
     held: list[int] = []
@@ -66,6 +71,18 @@ def in_processes(
             return results
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def _check_needs(needs: list[set[int]]) -> None:
+    """Every need names a call, and some order runs them all (no call waits on itself)."""
+    if any(not 0 <= j < len(needs) for after in needs for j in after):
+        raise ValueError(f"a call needs one that does not exist (calls 0-{len(needs) - 1})")
+    done: set[int] = set()
+    while len(done) < len(needs):
+        ready = {i for i, after in enumerate(needs) if i not in done and after <= done}
+        if not ready:
+            raise ValueError(f"calls {sorted(set(range(len(needs))) - done)} need each other")
+        done |= ready
 
 
 def _run_in_order(

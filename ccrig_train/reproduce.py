@@ -147,7 +147,7 @@ def _offline(
     work: Path,
     cfg: ReproduceConfig,
 ) -> Path:
-    run = work / f"rl-{method}-s{seed}"
+    run = _run_path(work, method, seed)
     if latest_step(run) == scale.rl_steps:
         return run
     vae = {"ccrig": vaes.get("ccvae"), "rig": vaes.get("vae")}.get(method)
@@ -212,12 +212,12 @@ def _finetune(
 ) -> Path:
     """Finetune `run` (or, `from_scratch`, fresh networks of its shape) on its own copy of the
     data (finetuning appends to it)."""
-    name = f"{run.name}-scratch" if from_scratch else run.name
+    out = _finetune_path(run, from_scratch)
+    name = out.name.removesuffix("-ft")
     copy = work / f"{env}-ft-{name.removeprefix('rl-')}"
     if not copy.exists():
         shutil.copytree(data, copy.with_name(copy.name + ".partial"), dirs_exist_ok=True)
         copy.with_name(copy.name + ".partial").rename(copy)
-    out = work / f"{name}-ft"
     config = FinetuneConfig(
         run=str(run),
         dataset=str(copy),
@@ -288,30 +288,12 @@ def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -
     write_png(path, image_grid(rows))
 
 
-def _method_seed(
-    method: Method, seed: int, env: str, data: Path, vaes: dict, cfg: ReproduceConfig
-) -> dict[str, Any]:
-    """One method and seed, end to end: offline-rl, eval, then finetune, eval (and from scratch).
+def _run_path(work: Path, method: str, seed: int) -> Path:
+    return work / f"rl-{method}-s{seed}"
 
-    Runs in its own process when `--jobs` > 1; everything it writes is under its own names."""
-    scale = _scale_for(env, cfg)
-    work = _work_dir(env, cfg)
-    run = _offline(method, seed, env, data, vaes, scale, work, cfg)
-    metrics = _evaluate(run, env, scale, seed, cfg)
-    out = {
-        "run": run,
-        "offline": metrics["policy"],
-        "baselines": {b: metrics[b] for b in BASELINES},
-    }
-    if cfg.finetune and scale.finetune_episodes:
-        ft = _finetune(run, env, data, scale, seed, work, cfg)
-        out["finetune_run"] = ft
-        out["finetuned"] = _evaluate(ft, env, scale, seed, cfg)["policy"]
-    if cfg.finetune and cfg.offpolicy and scale.finetune_episodes:
-        scratch = _finetune(run, env, data, scale, seed, work, cfg, from_scratch=True)
-        out["scratch_run"] = scratch
-        out["finetuned from scratch"] = _evaluate(scratch, env, scale, seed, cfg)["policy"]
-    return out
+
+def _finetune_path(run: Path, from_scratch: bool) -> Path:
+    return run.with_name(f"{run.name}-scratch-ft" if from_scratch else f"{run.name}-ft")
 
 
 def _scale_for(env: str, cfg: ReproduceConfig) -> Scale:
@@ -326,6 +308,74 @@ def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
     return Path(cfg.work) / env if cfg.work else Path(cfg.out) / env / "work"
 
 
+def _run_stages(
+    env: str, data: Path, vaes: dict[str, Path], scale: Scale, work: Path, cfg: ReproduceConfig
+) -> tuple[dict[str, dict[str, list]], dict[str, dict[str, list[Path]]]]:
+    """Train the VAEs and run every method and seed's stages, `cfg.jobs` at a time; returns
+    the metrics per method and stage (the table's order) and the run dirs per stage and method.
+    """
+    models = list(vaes)
+    seeds = cfg.seeds or scale.seeds
+    # Each method and seed is four calls, each its own stage: offline-rl, finetune (and with
+    # --offpolicy one from scratch), and an evaluation of each. The pool starts the ready call
+    # earliest in this order: offline runs (the finetunes wait for them), then finetunes, then
+    # the evaluations, short calls that fill the cores at the end. One call per method and seed
+    # left a core idle for most of the last finetune (~9 of 123 minutes, performance.md).
+    # Within each kind the longest chains go first: the pixel methods wait for their VAEs and
+    # encode every frame they finetune on (CC-RIG its contexts too); the oracle's runs fill the
+    # cores around them.
+    longest = [*ENCODER_KIND, *cfg.methods]
+    units = [(m, s) for m in sorted(cfg.methods, key=longest.index) for s in seeds]
+    runs = {(m, s): _run_path(work, m, s) for m, s in units}
+    online = scale.finetune_episodes > 0 and cfg.finetune
+    tunings = {"finetuned": False} if online else {}  # a stage's name -> from scratch
+    if online and cfg.offpolicy:
+        tunings["finetuned from scratch"] = True
+    calls: list[tuple[Any, ...]] = [(_train_vae, m, data, scale, work, cfg) for m in models]
+    needs: list[set[int]] = [set() for _ in models]
+
+    def call(fn: Any, *args: Any, after: set[int]) -> int:
+        calls.append((fn, *args))
+        needs.append(after)
+        return len(calls) - 1
+
+    vae_call = {m: {models.index(ENCODER_KIND[m])} for m in cfg.methods if m in ENCODER_KIND}
+    offline = {
+        u: call(_offline, *u, env, data, vaes, scale, work, cfg, after=vae_call.get(u[0], set()))
+        for u in units
+    }
+    tuned = {
+        (u, stage): call(
+            _finetune, runs[u], env, data, scale, u[1], work, cfg, scratch, after={offline[u]}
+        )
+        for stage, scratch in tunings.items()
+        for u in units
+    }
+    evals = {(u, "offline"): (runs[u], offline[u]) for u in units} | {
+        (u, stage): (_finetune_path(runs[u], scratch), tuned[u, stage])
+        for stage, scratch in tunings.items()
+        for u in units
+    }
+    evaluations = {
+        key: call(_evaluate, run, env, scale, key[0][1], cfg, after={needed})
+        for key, (run, needed) in evals.items()
+    }
+    finished = in_processes(cfg.jobs, calls, needs)
+    results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
+    by_stage: dict[str, dict[str, list[Path]]] = {"offline": {}, **{t: {} for t in tunings}}
+    for method in cfg.methods:  # the table's order
+        results[method] = {}
+        for seed in seeds:
+            for stage in by_stage:
+                metrics = finished[evaluations[(method, seed), stage]]
+                results[method].setdefault(stage, []).append(metrics["policy"])
+                by_stage[stage].setdefault(method, []).append(evals[(method, seed), stage][0])
+                if method == cfg.methods[0] and stage == "offline":
+                    for b in BASELINES:
+                        results[b]["-"].append(metrics[b])
+    return results, by_stage
+
+
 def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     """Run (or finish) one env's reproduction and write its tables and figures."""
     scale = _scale_for(env, cfg)
@@ -338,44 +388,15 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     data = _collect(env, scale, work)
     models = [ENCODER_KIND[m] for m in ENCODER_KIND if m in cfg.methods]
     vaes = {m: work / m for m in models}  # where _train_vae trains each
-    # The longest chains start first: the pixel methods wait for their VAEs and encode every
-    # frame they finetune on (CC-RIG its contexts too); the oracle's runs fill the cores around
-    # them. In the methods' order instead, the last CC-RIG run ran alone at the end.
-    longest = [*ENCODER_KIND, *cfg.methods]
-    units = [(m, s) for m in sorted(cfg.methods, key=longest.index) for s in seeds]
-    calls: list[tuple[Any, ...]] = [(_train_vae, m, data, scale, work, cfg) for m in models]
-    calls += [(_method_seed, m, s, env, data, vaes, cfg) for m, s in units]
-    vae_call = {m: models.index(ENCODER_KIND[m]) for m in cfg.methods if m in ENCODER_KIND}
-    needs: list[set[int]] = [set() for _ in models] + [
-        {vae_call[m]} if m in vae_call else set() for m, _ in units
-    ]
-    finished = dict(zip(units, in_processes(cfg.jobs, calls, needs)[len(models) :], strict=True))
-    units = [(m, s) for m in cfg.methods for s in seeds]  # the table's order
-    done = [finished[unit] for unit in units]
-    results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
-    runs: dict[str, list[Path]] = {}
-    ft_runs: dict[str, list[Path]] = {}
-    scratch_runs: dict[str, list[Path]] = {}
-    for (method, _), unit in zip(units, done, strict=True):
-        results.setdefault(method, {"offline": []})["offline"].append(unit["offline"])
-        runs.setdefault(method, []).append(unit["run"])
-        if method == cfg.methods[0]:
-            for b in BASELINES:
-                results[b]["-"].append(unit["baselines"][b])
-        if "finetuned" in unit:
-            results[method].setdefault("finetuned", []).append(unit["finetuned"])
-            ft_runs.setdefault(method, []).append(unit["finetune_run"])
-        if "scratch_run" in unit:
-            results[method].setdefault("finetuned from scratch", []).append(
-                unit["finetuned from scratch"]
-            )
-            scratch_runs.setdefault(method, []).append(unit["scratch_run"])
+    results, by_stage = _run_stages(env, data, vaes, scale, work, cfg)
+    runs_of, ft_runs = by_stage["offline"], by_stage.get("finetuned", {})
+    scratch_runs = by_stage.get("finetuned from scratch", {})
     out.mkdir(parents=True, exist_ok=True)
     (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
     # curves.png: the online learning curves (the paper's figure) when the profile finetunes
     names = [env_spec(env).object_metric, "success"]
     offline_png = out / ("offline_curves.png" if ft_runs else "curves.png")
-    plot_curves(runs, "eval.csv", offline_png, f"{env}: offline TD3 updates", names)
+    plot_curves(runs_of, "eval.csv", offline_png, f"{env}: offline TD3 updates", names)
     if ft_runs:
         x = f"{env}: online env steps (after offline pretraining)"
         plot_curves(ft_runs, CURVE_CSV, out / "curves.png", x, names)
@@ -396,7 +417,7 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
             {
                 data,
                 *vaes.values(),
-                *chain(*runs.values(), *ft_runs.values(), *scratch_runs.values()),
+                *chain(*runs_of.values(), *ft_runs.values(), *scratch_runs.values()),
             },
         ),
     }

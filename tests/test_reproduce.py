@@ -188,8 +188,22 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
     ]
     ended, free, after = map(float, in_processes(2, calls, [set(), set(), {0}]))
     assert free <= ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
-    with pytest.raises(ValueError, match="before it"):
-        in_processes(1, calls, [{1}, set(), set()])
+    with pytest.raises(ValueError, match=r"calls \[0, 1\] need each other"):
+        in_processes(1, calls, [{1}, {0}, set()])
+    with pytest.raises(ValueError, match="does not exist"):
+        in_processes(1, calls, [{3}, set(), set()])
+
+
+def test_calls_run_in_priority_order_among_those_ready_inline_too():
+    """reproduce lists offline runs before the finetunes that need them and evaluations last:
+    the order of `calls` is priority, not dependency. Inline, call 0 (which needs call 2) must
+    wait for it while call 1 runs first; the results come back in call order."""
+    from ccrig_train.jobs import in_processes
+
+    ran: list[str] = []
+    calls = [(ran.append, "needs 2"), (ran.append, "first"), (ran.append, "needed")]
+    assert in_processes(1, calls, [{2}, set(), set()]) == [None, None, None]
+    assert ran == ["first", "needed", "needs 2"]
 
 
 def test_a_freed_process_takes_the_earliest_ready_call_not_the_first_queued():
