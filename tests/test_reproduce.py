@@ -174,17 +174,22 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
     """reproduce's oracle runs need no VAE: they must run while the VAEs train, and a pixel
     method's run must wait for its VAE (call 2 needs call 0; call 1 needs nothing). Call 0 ends
     only once call 1 has run (or after 60 s), and each call returns the clock when it ended, so
-    no margin is guessed: a loaded machine that starts call 1's process late only waits longer."""
+    no margin is guessed: a loaded machine that starts call 1's process late only waits longer.
+    The clock is the monotonic one: with `date`'s wall clock, call 2 once read 0.1 ms before
+    call 0 on a loaded VM, though it started only after call 0's process had exited."""
     import subprocess
+    import sys
 
     from ccrig_train.jobs import in_processes
 
-    mark = tmp_path / "call-1-ran"
-    waits = f"for i in $(seq 1200); do [ -e {mark} ] && break; sleep 0.05; done"
+    mark = str(tmp_path / "call-1-ran")
+    clock = "import time; print(time.monotonic())"
+    waits = f"import os, time\nfor _ in range(1200):\n    if os.path.exists({mark!r}): break\n"
+    waits += f"    time.sleep(0.05)\nassert os.path.exists({mark!r})\n"
     calls = [
-        (subprocess.check_output, ["sh", "-c", f"{waits}; test -e {mark} && date +%s.%N"]),
-        (subprocess.check_output, ["sh", "-c", f"touch {mark}; date +%s.%N"]),
-        (subprocess.check_output, ["date", "+%s.%N"]),
+        (subprocess.check_output, [sys.executable, "-c", waits + clock]),
+        (subprocess.check_output, [sys.executable, "-c", f"open({mark!r}, 'w'); {clock}"]),
+        (subprocess.check_output, [sys.executable, "-c", clock]),
     ]
     ended, free, after = map(float, in_processes(2, calls, [set(), set(), {0}]))
     assert free <= ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
