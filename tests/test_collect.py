@@ -130,6 +130,8 @@ def test_resume_equals_uninterrupted_and_commits_every_flush(tmp_path, nav2d_dat
     assert recorded["episodes"] == 24 and recorded["flush_episodes"] == 5  # not the first 7's
 
 
+@pytest.mark.slow  # two worker processes, each importing lerobot (~17 s of CPU of test-fast's
+# ~235); test_merge's slow three-worker collection checks the same pixel for pixel
 def test_worker_processes_write_the_same_dataset(tmp_path, nav2d_dataset):
     from ccrig_data.collect import collect
 

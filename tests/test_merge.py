@@ -184,6 +184,7 @@ def test_shards_of_different_collections_merge_with_a_note_saying_which_setting_
     assert quiet.returncode == 0 and "different collections" not in quiet.stderr
 
 
+@pytest.mark.slow  # a kill -9 of a merge in a process of its own, like the other kill tests
 def test_an_interrupted_merge_leaves_no_output_and_the_next_one_completes(shards, tmp_path):
     _, parts = shards
     out = tmp_path / "merged"
