@@ -94,10 +94,13 @@ class PeriodicEval:
 
 def plot_curves(
     runs: dict[str, list[Path]], csv_name: str, path: Path, x: str, names: list[str] | None = None
-) -> None:
+) -> dict[str, Any]:
     """Evaluation curves (`csv_name` of each run: offline eval.csv, finetune curve.csv) against
     `x`: per label the mean over its runs, the min-max band shaded, beside the baselines (random
-    dashed, still dotted). `names`: the metrics (default: every policy metric of the CSV)."""
+    dashed, still dotted). `names`: the metrics (default: every policy metric of the CSV).
+    Returns the numbers it drew: per label the steps and each metric's values, one list per run
+    (cut to the label's shortest run), and the baselines, so that a results file can hold the
+    figure's numbers."""
     import matplotlib  # only for a plot: a run without curves never loads it (~1 s)
 
     matplotlib.use("Agg")
@@ -107,20 +110,27 @@ def plot_curves(
     first = next(iter(tables.values()))[0][0]
     names = names or [k.split("/", 1)[1] for k in first if k.startswith("policy/")]
     fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3), squeeze=False)
+    drawn: dict[str, dict[str, list]] = {}
     for label, label_tables in tables.items():
         n = min(len(t) for t in label_tables)
         steps = [int(float(r["step"])) for r in label_tables[0][:n]]
+        drawn[label] = {"step": steps}
         for ax, name in zip(axes[0], names, strict=True):
             values = np.array([[float(r[f"policy/{name}"]) for r in t[:n]] for t in label_tables])
             ax.plot(steps, values.mean(0), marker=".", label=label)
             ax.fill_between(steps, values.min(0), values.max(0), alpha=0.2)
+            drawn[label][name] = values.tolist()
+    baselines: dict[str, dict[str, float]] = {}
     for ax, name in zip(axes[0], names, strict=True):
         for baseline, style in zip(BASELINES, ("--", ":"), strict=True):
             if first.get(f"{baseline}/{name}"):
-                ax.axhline(float(first[f"{baseline}/{name}"]), ls=style, c="grey", label=baseline)
+                value = float(first[f"{baseline}/{name}"])
+                ax.axhline(value, ls=style, c="grey", label=baseline)
+                baselines.setdefault(baseline, {})[name] = value
         ax.set_title(f"final {name}")
         ax.set_xlabel(x)
     axes[0][0].legend()
     fig.tight_layout()
     fig.savefig(path, dpi=100)
     plt.close(fig)
+    return {"x": x, "runs": drawn, "baselines": baselines}

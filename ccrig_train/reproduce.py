@@ -8,7 +8,8 @@ seed's mean over eval episodes; offline and finetuned), curves.png (the online l
 curves when the profile finetunes, beside offline_curves.png; else the offline ones),
 offpolicy.png with `--offpolicy` (the paper's off-policy figure: per method, finetunes from the
 offline policy against finetunes from untrained networks with the same data in the buffer),
-samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and results.json.
+samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and results.json (the
+tables' metrics, every figure's numbers under `curves`, and the sitting's wall time and stages).
 Every stage is skipped when its output is already complete, so an interrupted reproduction
 continues where it stopped.
 
@@ -396,17 +397,21 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     # curves.png: the online learning curves (the paper's figure) when the profile finetunes
     names = [env_spec(env).object_metric, "success"]
     offline_png = out / ("offline_curves.png" if ft_runs else "curves.png")
-    plot_curves(runs_of, "eval.csv", offline_png, f"{env}: offline TD3 updates", names)
+    curves = {  # each figure's numbers, also in results.json
+        offline_png.name: plot_curves(
+            runs_of, "eval.csv", offline_png, f"{env}: offline TD3 updates", names
+        )
+    }
     if ft_runs:
         x = f"{env}: online env steps (after offline pretraining)"
-        plot_curves(ft_runs, CURVE_CSV, out / "curves.png", x, names)
+        curves["curves.png"] = plot_curves(ft_runs, CURVE_CSV, out / "curves.png", x, names)
     if scratch_runs:  # the paper's off-policy figure: the same online data, two starts
         starts = {}
         for method, scratch in scratch_runs.items():
             starts[f"{method}: offline-pretrained"] = ft_runs[method]
             starts[f"{method}: from scratch"] = scratch
         x = f"{env}: online env steps (same offline data in the buffer)"
-        plot_curves(starts, CURVE_CSV, out / "offpolicy.png", x, names)
+        curves["offpolicy.png"] = plot_curves(starts, CURVE_CSV, out / "offpolicy.png", x, names)
     if "ccvae" in vaes:
         _samples(data, vaes, out / "samples.png")
     write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
@@ -421,7 +426,12 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
             },
         ),
     }
-    results_json = {"config": dataclasses.asdict(cfg), **sitting, "results": results}
+    results_json = {
+        "config": dataclasses.asdict(cfg),
+        **sitting,
+        "results": results,
+        "curves": curves,
+    }
     write_json(out / "results.json", results_json)
     _log(f"{env}: wrote {out}/table.md and figures; {sitting['wall_s']:.0f} s this sitting")
     return results

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import dataclasses
 import json
 from pathlib import Path
@@ -72,11 +73,21 @@ def test_parallel_reproduction_writes_every_result_and_a_rerun_skips_all(tmp_pat
     third = capfd.readouterr().out
     ran = [line for line in third.splitlines() if line.endswith("...")]
     assert ran and all("scratch" in line for line in ran), ran
-    final = json.loads((out / "results.json").read_text())["results"]
+    written = json.loads((out / "results.json").read_text())
+    final = written["results"]
     for method in ("ccrig", "rig", "oracle"):
         assert final[method]["finetuned"] == results[method]["finetuned"]
         assert len(final[method]["finetuned from scratch"]) == 2
     assert (out / "offpolicy.png").is_file()
+    # the figure's numbers are in results.json: per method and start, each seed's curve
+    drawn = written["curves"]["offpolicy.png"]["runs"]
+    starts = ("offline-pretrained", "from scratch")
+    assert set(drawn) == {f"{m}: {start}" for m in ("ccrig", "rig", "oracle") for start in starts}
+    with open(out / "work" / "rl-rig-s1-scratch-ft" / "curve.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert drawn["rig: from scratch"]["distance"][1] == [float(r["policy/distance"]) for r in rows]
+    assert drawn["rig: from scratch"]["step"] == [int(r["step"]) for r in rows]
+    assert set(written["curves"]) == {"offline_curves.png", "curves.png", "offpolicy.png"}
     assert "| ccrig | finetuned from scratch |" in (out / "table.md").read_text()
     assert json.loads((out / "results.json").read_text())["sittings"] == 2
 
