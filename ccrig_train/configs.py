@@ -482,7 +482,7 @@ class ReproduceConfig:
     device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
     threads: int = option(0, "torch CPU threads per process (0: torch's default)")
     work: str | None = option(None, "where datasets and runs go (default OUT/<env>/work)")
-    jobs: int = option(1, "runs at once, each its own process (use --threads 1 on a small CPU)")
+    jobs: int = option(1, "stages at once, in that many processes (use --threads 1 on a small CPU)")
     overrides: dict[str, Any] | None = option(None, "Scale fields to replace", cli=False)
 
     def scale_for(self, env: str) -> Scale:
@@ -499,5 +499,8 @@ class ReproduceConfig:
         for method in self.methods:
             if method not in METHODS:
                 raise CcrigError(f"unknown method {method!r}; choose from {', '.join(METHODS)}")
+        for flag, values in (("--methods", self.methods), ("--seeds", self.seeds or ())):
+            if len(set(values)) != len(values):
+                raise CcrigError(f"{flag} names one twice ({values}); give each once")
         if self.jobs < 1:
             raise CcrigError(f"--jobs must be at least 1, got {self.jobs}")

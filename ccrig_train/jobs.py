@@ -34,7 +34,7 @@ def _call_then_stop(fn: Any, *args: Any) -> Any:
 def in_processes(
     jobs: int, calls: list[tuple[Any, ...]], needs: list[set[int]] | None = None
 ) -> list[Any]:
-    """`fn(*args)` for each `(fn, *args)`, in `jobs` fresh processes at a time (inline for 1).
+    """`fn(*args)` for each `(fn, *args)`, in a pool of `jobs` fresh processes (inline for 1).
 
     `needs[i]`: the indices of the calls that must finish before call i starts (anywhere in
     `calls`, without a cycle); a call starts as soon as they have and a process is free, so
@@ -46,7 +46,7 @@ def in_processes(
     orphans that hold their datasets' writer locks against the next run.
     """
     needs = needs or [set() for _ in calls]
-    _check_needs(needs)
+    _check_needs(needs, len(calls))
     if jobs == 1 or len(calls) == 1:
         ran: dict[int, Any] = {}
         while len(ran) < len(calls):
@@ -73,15 +73,18 @@ def in_processes(
         signal.signal(signal.SIGTERM, previous)
 
 
-def _check_needs(needs: list[set[int]]) -> None:
-    """Every need names a call, and some order runs them all (no call waits on itself)."""
-    if any(not 0 <= j < len(needs) for after in needs for j in after):
-        raise ValueError(f"a call needs one that does not exist (calls 0-{len(needs) - 1})")
+def _check_needs(needs: list[set[int]], calls: int) -> None:
+    """One set of needs per call, each naming a call, and some order runs them all (no call
+    waits on a cycle)."""
+    if len(needs) != calls:
+        raise ValueError(f"{len(needs)} sets of needs for {calls} calls")
+    if any(not 0 <= j < calls for after in needs for j in after):
+        raise ValueError(f"a call needs one that does not exist (calls 0-{calls - 1})")
     done: set[int] = set()
-    while len(done) < len(needs):
+    while len(done) < calls:
         ready = {i for i, after in enumerate(needs) if i not in done and after <= done}
         if not ready:
-            raise ValueError(f"calls {sorted(set(range(len(needs))) - done)} need each other")
+            raise ValueError(f"calls {sorted(set(range(calls)) - done)} wait on a cycle")
         done |= ready
 
 

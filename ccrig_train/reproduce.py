@@ -9,7 +9,7 @@ curves when the profile finetunes, beside offline_curves.png; else the offline o
 offpolicy.png with `--offpolicy` (the paper's off-policy figure: per method, finetunes from the
 offline policy against finetunes from untrained networks with the same data in the buffer),
 samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and results.json (the
-tables' metrics, every figure's numbers under `curves`, and the sitting's wall time and stages).
+tables' metrics, every curve figure's numbers under `curves`, and the sitting's wall time and stages).
 Every stage is skipped when its output is already complete, so an interrupted reproduction
 continues where it stopped.
 
@@ -317,8 +317,9 @@ def _run_stages(
     """
     models = list(vaes)
     seeds = cfg.seeds or scale.seeds
-    # Each method and seed is four calls, each its own stage: offline-rl, finetune (and with
-    # --offpolicy one from scratch), and an evaluation of each. The pool starts the ready call
+    # Each stage of a method and seed is a call of its own: offline-rl, each finetune (from
+    # the offline policy; with --offpolicy also from scratch), an evaluation of each. The pool
+    # starts the ready call
     # earliest in this order: offline runs (the finetunes wait for them), then finetunes, then
     # the evaluations, short calls that fill the cores at the end. One call per method and seed
     # left a core idle for most of the last finetune (~9 of 123 minutes, performance.md).

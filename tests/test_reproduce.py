@@ -1,4 +1,4 @@
-"""`ccrig reproduce`: every method and seed in parallel processes, tables, curves; a rerun resumes."""
+"""`ccrig reproduce`: every stage in parallel processes, tables, curves; a rerun resumes."""
 
 from __future__ import annotations
 
@@ -204,7 +204,7 @@ def test_a_stage_starts_when_the_stages_it_needs_are_done_and_others_fill_the_co
     ]
     ended, free, after = map(float, in_processes(2, calls, [set(), set(), {0}]))
     assert free <= ended <= after  # call 1 beside call 0; call 2 only once call 0 was done
-    with pytest.raises(ValueError, match=r"calls \[0, 1\] need each other"):
+    with pytest.raises(ValueError, match=r"calls \[0, 1\] wait on a cycle"):
         in_processes(1, calls, [{1}, {0}, set()])
     with pytest.raises(ValueError, match="does not exist"):
         in_processes(1, calls, [{3}, set(), set()])
@@ -227,10 +227,11 @@ def test_a_freed_process_takes_the_earliest_ready_call_not_the_first_queued():
     2 must take its process. Queued in the pool from the start, call 3 took it (reproduce's
     last CC-RIG run then waited for the oracle's and ran alone at the end)."""
     import subprocess
+    import sys
 
     from ccrig_train.jobs import in_processes
 
-    clock = ["date", "+%s.%N"]
+    clock = [sys.executable, "-c", "import time; print(time.monotonic())"]  # see the test above
     calls = [
         (subprocess.check_output, ["sleep", "1"]),
         (subprocess.check_output, ["sleep", "3"]),
@@ -266,3 +267,16 @@ def test_an_evaluation_overwritten_by_hand_is_not_reused(tmp_path):
     assert not _same_eval(path, config)  # a quick 2-episode `ccrig eval` replaced it
     path.write_text(json.dumps({"config": {"env": "pusher", "episodes": 50, "seed": 1000}}))
     assert _same_eval(path, config)
+
+
+@pytest.mark.parametrize(("flag", "value"), [("--methods", "rig,oracle,rig"), ("--seeds", "0,1,0")])
+def test_a_method_or_seed_given_twice_is_a_one_line_refusal(tmp_path, flag, value):
+    """Twice the same method or seed would run two stages on one run dir at once."""
+    from conftest import ccrig_cli
+
+    out = tmp_path / "results"
+    result = ccrig_cli("reproduce", "--env", "nav2d", "--out", out, flag, value)
+    assert result.returncode == 2, result.stdout + result.stderr
+    assert f"{flag} names one twice" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
+    assert not out.exists()
