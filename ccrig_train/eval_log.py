@@ -109,7 +109,10 @@ def plot_curves(
     tables = {label: [_read_csv(run / csv_name) for run in rs] for label, rs in runs.items()}
     first = next(iter(tables.values()))[0][0]
     names = names or [k.split("/", 1)[1] for k in first if k.startswith("policy/")]
-    fig, axes = plt.subplots(1, len(names), figsize=(4 * len(names), 3), squeeze=False)
+    # constrained layout makes room outside the axes for the shared legend and x label
+    fig, axes = plt.subplots(
+        1, len(names), figsize=(4 * len(names) + 2, 3), squeeze=False, layout="constrained"
+    )
     drawn: dict[str, dict[str, list]] = {}
     for label, label_tables in tables.items():
         n = min(len(t) for t in label_tables)
@@ -128,9 +131,8 @@ def plot_curves(
                 ax.axhline(value, ls=style, c="grey", label=baseline)
                 baselines.setdefault(baseline, {})[name] = value
         ax.set_title(f"final {name}")
-        ax.set_xlabel(x)
-    axes[0][0].legend()
-    fig.tight_layout()
+    fig.supxlabel(x, fontsize="medium")
+    fig.legend(*axes[0][0].get_legend_handles_labels(), loc="outside right upper")
     fig.savefig(path, dpi=100)
     plt.close(fig)
     return {"x": x, "runs": drawn, "baselines": baselines}
