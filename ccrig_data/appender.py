@@ -118,7 +118,8 @@ class DatasetAppender:
             )
         else:
             stage_metadata(self.root, self.staging)
-            writer = LeRobotDataset.resume(repo_id_for(self.root), root=self.staging, **knobs)
+            with lerobot_speedups():  # its episode metadata read without datasets' cache
+                writer = LeRobotDataset.resume(repo_id_for(self.root), root=self.staging, **knobs)
         for rel, obj in self.metadata.items():  # a grown collection records its new size
             write_json(self.staging / rel, obj)
         return writer

@@ -1,8 +1,9 @@
 """Everything ccrig knows about lerobot's internals, in one place: lerobot 0.6.1 exactly.
 
 ccrig writes and merges LeRobot v3.0 datasets through lerobot's own `LeRobotDataset` and
-`aggregate_datasets`. Four private lerobot functions (five attributes: `embed_images` is bound
-in two modules) are slow enough to dominate collection or merging, so `lerobot_speedups()`
+`aggregate_datasets`. Five lerobot functions (eight attributes: `embed_images` is bound in two
+modules, `load_episodes` in three) are slow enough to dominate collection, merging or a
+finetune's dataset commits, so `lerobot_speedups()`
 swaps in replacements that write what lerobot writes (each difference below is named), only
 while ccrig's writer (`DatasetAppender`) or `ccrig merge` runs, and only on the lerobot release
 they were verified on, `SPEEDUPS_VERIFIED_FOR` = 0.6.1 (pyproject pins `lerobot[dataset]==0.6.1`);
@@ -17,6 +18,12 @@ on any other release lerobot's own code runs. Each replacement, and why it exist
 - `_aggregate_metadata_one_file_per_input` for `aggregate.aggregate_metadata`: lerobot rewrites
   one growing `meta/episodes` file per input file (quadratic: a 1M-frame merge took 2,057 s);
   the same rows, each input's in a file of its own that their indices name.
+- `_load_episodes_in_memory` for `load_episodes` (in `io_utils`, `dataset_metadata` and
+  `dataset_writer`): lerobot reads `meta/episodes` through `datasets.Dataset.from_parquet`,
+  which first converts the files into an arrow cache under ~/.cache/huggingface/datasets, anew
+  whenever they changed: each commit of an appender (every few finetune episodes) wrote ~1 MB
+  there and never removed it (~1 GB on this machine after a few days). The same rows, columns
+  and features, read with pyarrow into memory, and only the columns lerobot keeps.
 - `_stats_update_by_pixel_value` for `compute_stats.RunningQuantileStats.update`: a uint8
   image's stats from per-channel value counts instead of `np.histogram` on 5000 edges (~30 ms
   of an episode's ~50 ms of stats), with exact float64 mean and std.
@@ -44,6 +51,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 import pyarrow as pa
+import pyarrow.parquet as pq
 
 # lerobot logs a long torchcodec traceback at import when FFmpeg libs are absent; image
 # datasets never decode video, so keep that out of users' terminals.
@@ -51,9 +59,11 @@ logging.getLogger("lerobot.utils.import_utils").setLevel(logging.ERROR)
 
 import lerobot.datasets.aggregate as _lerobot_aggregate  # noqa: E402
 import lerobot.datasets.compute_stats as _lerobot_stats  # noqa: E402
+import lerobot.datasets.dataset_metadata as _lerobot_meta  # noqa: E402
 import lerobot.datasets.dataset_writer as _lerobot_writer  # noqa: E402
 import lerobot.datasets.io_utils as _lerobot_io  # noqa: E402
-from datasets.table import embed_table_storage  # noqa: E402
+from datasets.fingerprint import generate_random_fingerprint  # noqa: E402
+from datasets.table import InMemoryTable, embed_table_storage, table_cast  # noqa: E402
 
 import datasets  # noqa: E402
 
@@ -122,6 +132,32 @@ def _aggregate_metadata_one_file_per_input(
     return meta_idx
 
 
+def _load_episodes_in_memory(local_dir: Path) -> datasets.Dataset:
+    """lerobot's `load_episodes` read with pyarrow: the same rows, columns and features.
+
+    lerobot 0.6.1 loads the episode metadata with `datasets.Dataset.from_parquet`, whose builder
+    converts the files into an arrow cache first, ~0.2 s for 1,000 episodes and a new cache
+    directory each time the files changed, i.e. at every appender commit. As that builder does,
+    the features are the first file's and every file's table is cast to them; unlike it, only
+    the columns lerobot keeps are read (it drops `stats/*`), into memory, with a random
+    fingerprint (what `datasets` gives a dataset it does not cache)."""
+    directory = Path(local_dir) / _lerobot_io.EPISODES_DIR
+    paths = sorted(directory.glob("*/*.parquet"))
+    if not paths:
+        raise FileNotFoundError(
+            f"Provided directory does not contain any parquet file: {directory}"
+        )
+    first = datasets.Features.from_arrow_schema(pq.read_schema(paths[0]))
+    features = datasets.Features({k: v for k, v in first.items() if not k.startswith("stats/")})
+    schema = features.arrow_schema
+    tables = [table_cast(pq.read_table(p, columns=list(features)), schema) for p in paths]
+    return datasets.Dataset(
+        InMemoryTable(pa.concat_tables(tables)),
+        info=datasets.DatasetInfo(features=features),
+        fingerprint=generate_random_fingerprint(),
+    )
+
+
 _lerobot_stats_update = _lerobot_stats.RunningQuantileStats.update
 
 
@@ -165,6 +201,9 @@ _SWAPS = (
     (_lerobot_aggregate, "to_parquet_with_hf_images", _to_parquet_with_hf_images_arrow),
     (_lerobot_aggregate, "aggregate_metadata", _aggregate_metadata_one_file_per_input),
     (_lerobot_stats.RunningQuantileStats, "update", _stats_update_by_pixel_value),
+    (_lerobot_io, "load_episodes", _load_episodes_in_memory),
+    (_lerobot_meta, "load_episodes", _load_episodes_in_memory),
+    (_lerobot_writer, "load_episodes", _load_episodes_in_memory),
 )
 # Guards _swap_depth and _swapped_out together. Held only around the swaps, never across the
 # `yield`, so a plain Lock: no thread ever re-acquires it while holding it.

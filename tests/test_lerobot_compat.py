@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import lerobot.datasets.aggregate as aggregate
 import lerobot.datasets.compute_stats as cs
+import lerobot.datasets.dataset_metadata as meta
 import lerobot.datasets.dataset_writer as writer
 import lerobot.datasets.io_utils as io_utils
 import numpy as np
@@ -35,6 +36,7 @@ LEROBOTS = {
     "to_parquet_with_hf_images": aggregate.to_parquet_with_hf_images,
     "aggregate_metadata": aggregate.aggregate_metadata,
     "update": cs.RunningQuantileStats.update,
+    "load_episodes": io_utils.load_episodes,
 }
 
 
@@ -45,6 +47,7 @@ def lerobots_own_in_place() -> bool:
         and aggregate.to_parquet_with_hf_images is LEROBOTS["to_parquet_with_hf_images"]
         and aggregate.aggregate_metadata is LEROBOTS["aggregate_metadata"]
         and cs.RunningQuantileStats.update is LEROBOTS["update"]
+        and all(m.load_episodes is LEROBOTS["load_episodes"] for m in (io_utils, meta, writer))
     )
 
 
@@ -55,6 +58,9 @@ def replacements_in_place() -> bool:
         and aggregate.to_parquet_with_hf_images is compat._to_parquet_with_hf_images_arrow
         and aggregate.aggregate_metadata is compat._aggregate_metadata_one_file_per_input
         and cs.RunningQuantileStats.update is compat._stats_update_by_pixel_value
+        and all(
+            m.load_episodes is compat._load_episodes_in_memory for m in (io_utils, meta, writer)
+        )
     )
 
 
@@ -171,6 +177,35 @@ def test_episodes_metadata_one_file_per_input_matches_lerobots_own(
     assert rows.to_json() == lerobots[0][1].drop(columns=where).to_json()
     info = json.loads((ours / "meta/info.json").read_text())
     assert info["total_episodes"] == 5
+
+
+@pytest.fixture
+def hf_cache(tmp_path, monkeypatch) -> Path:
+    """`datasets`' cache directory, empty, where this test can see what is written to it."""
+    cache = tmp_path / "hf-datasets-cache"
+    monkeypatch.setattr(datasets.config, "HF_DATASETS_CACHE", cache)
+    return cache
+
+
+def test_episodes_read_in_memory_match_lerobots_own(two_inputs, hf_cache):
+    """The episode metadata of a dataset with a file per episode and of one with one file: the
+    same features, columns and rows as lerobot's `load_episodes`, with nothing cached."""
+    ours = [compat._load_episodes_in_memory(root) for root in two_inputs]
+    assert not hf_cache.exists()
+    for mine, root in zip(ours, two_inputs, strict=True):
+        theirs = LEROBOTS["load_episodes"](root)
+        assert mine.features == theirs.features and mine.column_names == theirs.column_names
+        assert mine.data.table.equals(theirs.data.table) and len(mine) == len(theirs) > 1
+        assert mine[-1] == theirs[-1]
+    assert hf_cache.exists()  # lerobot's own read went through the cache
+    assert len(list((two_inputs[0] / "meta/episodes").glob("*/*.parquet"))) > 1
+
+
+def test_a_growing_dataset_leaves_the_datasets_cache_alone(tmp_path, hf_cache):
+    """Every commit after the first resumes lerobot's writer on the grown dataset (as each
+    finetune checkpoint does): none writes to ~/.cache/huggingface/datasets."""
+    collect_small(tmp_path / "grown", "nav2d", 3, 5, flush_episodes=1)
+    assert not hf_cache.exists()
 
 
 def test_image_stats_match_lerobots_own(forced):
