@@ -78,9 +78,16 @@ def _embed_images_batched(dataset: datasets.Dataset) -> datasets.Dataset:
     """lerobot's `embed_images` with `batched=True`: the same table, far less per-row overhead.
 
     lerobot 0.6.1 maps `embed_table_storage` one row at a time, ~1.8 ms per frame (cProfile) and
-    the largest cost of collection; batched, ~0.25 ms."""
+    the largest cost of collection; batched, ~0.25 ms. The result's fingerprint is a random one:
+    `datasets` would otherwise hash the mapped function's module with dill for each episode
+    (~14% of a finetune's dataset writing) to name a cache that an in-memory map never writes."""
     fmt = dataset.format
-    dataset = dataset.with_format("arrow").map(embed_table_storage, batched=True, batch_size=1000)
+    dataset = dataset.with_format("arrow").map(
+        embed_table_storage,
+        batched=True,
+        batch_size=1000,
+        new_fingerprint=generate_random_fingerprint(),
+    )
     return dataset.with_format(**fmt)
 
 
