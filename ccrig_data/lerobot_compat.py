@@ -21,9 +21,9 @@ on any other release lerobot's own code runs. Each replacement, and why it exist
 - `_load_episodes_in_memory` for `load_episodes` (in `io_utils`, `dataset_metadata` and
   `dataset_writer`): lerobot reads `meta/episodes` through `datasets.Dataset.from_parquet`,
   which first converts the files into an arrow cache under ~/.cache/huggingface/datasets, anew
-  whenever they changed: each commit of an appender (every few finetune episodes) wrote ~1 MB
-  there and never removed it (~1 GB on this machine after a few days). The same rows, columns
-  and features, read with pyarrow into memory, and only the columns lerobot keeps.
+  whenever they changed: each commit of an appender (every few finetune episodes) left one
+  there (10,916 entries, 981 MB on the machine of 2026-12-25). The same rows, columns and
+  features, read with pyarrow into memory, and only the columns lerobot keeps.
 - `_stats_update_by_pixel_value` for `compute_stats.RunningQuantileStats.update`: a uint8
   image's stats from per-channel value counts instead of `np.histogram` on 5000 edges (~30 ms
   of an episode's ~50 ms of stats), with exact float64 mean and std.
@@ -143,7 +143,7 @@ def _load_episodes_in_memory(local_dir: Path) -> datasets.Dataset:
     """lerobot's `load_episodes` read with pyarrow: the same rows, columns and features.
 
     lerobot 0.6.1 loads the episode metadata with `datasets.Dataset.from_parquet`, whose builder
-    converts the files into an arrow cache first, ~0.2 s for 1,000 episodes and a new cache
+    converts the files into an arrow cache first (~0.2 s a commit at 1,000 episodes) and a new cache
     directory each time the files changed, i.e. at every appender commit. As that builder does,
     the features are the first file's and every file's table is cast to them; unlike it, only
     the columns lerobot keeps are read (it drops `stats/*`), into memory, with a random

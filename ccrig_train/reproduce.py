@@ -320,8 +320,9 @@ def _run_stages(
     # Each stage of a method and seed is a call of its own: offline-rl, each finetune (from
     # the offline policy; with --offpolicy also from scratch), an evaluation of each. The pool
     # starts the ready call earliest in this order: offline runs (the finetunes wait for them),
-    # then finetunes, then the evaluations, short calls that fill the cores at the end. One call per method and seed
-    # left a core idle for most of the last finetune (~9 of 123 minutes, performance.md).
+    # then finetunes, then the evaluations, short calls that fill the cores at the end. One
+    # call per method and seed left a core idle for most of the last finetune (~9 of 123
+    # minutes, performance.md).
     # Within each kind the longest chains go first: the pixel methods wait for their VAEs and
     # encode every frame they finetune on (CC-RIG its contexts too); the oracle's runs fill the
     # cores around them.

@@ -201,7 +201,7 @@ def test_episodes_read_in_memory_match_lerobots_own(two_inputs, hf_cache):
     assert len(list((two_inputs[0] / "meta/episodes").glob("*/*.parquet"))) > 1
 
 
-def test_a_growing_dataset_leaves_the_datasets_cache_alone(tmp_path, hf_cache):
+def test_a_growing_dataset_leaves_the_datasets_cache_alone(tmp_path, hf_cache, forced):
     """Every commit after the first resumes lerobot's writer on the grown dataset (as each
     finetune checkpoint does): none writes to ~/.cache/huggingface/datasets."""
     collect_small(tmp_path / "grown", "nav2d", 3, 5, flush_episodes=1)
