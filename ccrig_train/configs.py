@@ -479,6 +479,12 @@ class ReproduceConfig:
         "also finetune each method and seed from untrained networks (same data, 0 offline "
         "updates): the paper's off-policy figure, OUT/<env>/offpolicy.png (doubles the finetunes)",
     )
+    vae_per_seed: bool = option(
+        False,
+        "train each seed its own CC-VAE and VAE (the authors' launcher trains one per run), so "
+        "the table's ± holds the representation's spread too; default: seed 0's, shared by "
+        "the seeds (the VAE stages cost seeds x as much)",
+    )
     device: Device = option("auto", "where to train: auto (CUDA when available), cpu or cuda")
     threads: int = option(0, "torch CPU threads per process (0: torch's default)")
     work: str | None = option(None, "where datasets and runs go (default OUT/<env>/work)")

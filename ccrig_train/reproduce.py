@@ -1,15 +1,16 @@
 """`ccrig reproduce` / `ccrig demo`: does CC-RIG beat RIG here? The whole pipeline, one command.
 
 Per env: collect one random dataset; train a CC-VAE and a VAE on it (seed 0, shared by the RL
-seeds) and report their probes; for each method (ccrig, rig, oracle) and seed, run offline-rl
-with periodic evaluation (the learning curves), evaluate the final policy on goal images, and
-optionally finetune online. Results land in OUT/<env>/: table.md (mean ± std over seeds of each
-seed's mean over eval episodes; offline and finetuned), curves.png (the online learning
-curves when the profile finetunes, beside offline_curves.png; else the offline ones),
-offpolicy.png with `--offpolicy` (the paper's off-policy figure: per method, finetunes from the
-offline policy against finetunes from untrained networks with the same data in the buffer),
-samples.png (contexts / CC-VAE samples / VAE samples), vae_report.json and results.json (the
-tables' metrics, every curve figure's numbers under `curves`, and the sitting's wall time and stages).
+seeds; with `--vae-per-seed` one of each per seed) and report their probes; for each method
+(ccrig, rig, oracle) and seed, run offline-rl with periodic evaluation (the learning curves),
+evaluate the final policy on goal images, and optionally finetune online. Results land in
+OUT/<env>/: table.md (mean ± std over seeds of each seed's mean over eval episodes; offline and
+finetuned), curves.png (the online learning curves when the profile finetunes, beside
+offline_curves.png; else the offline ones), offpolicy.png with `--offpolicy` (the paper's
+off-policy figure: per method, finetunes from the offline policy against finetunes from
+untrained networks with the same data in the buffer), samples.png (contexts / CC-VAE samples /
+VAE samples), vae_report.json and results.json (the tables' metrics, every curve figure's
+numbers under `curves`, and the sitting's wall time and stages).
 Every stage is skipped when its output is already complete, so an interrupted reproduction
 continues where it stopped.
 
@@ -35,6 +36,7 @@ import torch
 
 from ccrig_data.collect import COLLECT_CONFIG, collect
 from ccrig_data.envs import env_spec
+from ccrig_data.errors import CcrigError
 from ccrig_data.frames import load_frames
 from ccrig_data.io import read_json, write_json
 from ccrig_train.checkpoint import latest_step
@@ -117,13 +119,21 @@ def _collect(env: str, scale: Scale, work: Path) -> Path:
         return collect(config, resume=True, progress=False)  # starts it, or its parts, afresh
 
 
-def _train_vae(model: VAEKind, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig) -> Path:
-    run = work / model
+def _vae_path(work: Path, model: str, seed: int) -> Path:
+    """Where the `model` VAE of `seed` trains; seed 0's is the one the seeds share by default."""
+    return work / (model if seed == 0 else f"{model}-s{seed}")
+
+
+def _train_vae(
+    model: VAEKind, seed: int, data: Path, scale: Scale, work: Path, cfg: ReproduceConfig
+) -> Path:
+    run = _vae_path(work, model, seed)
     if latest_step(run) != scale.vae_steps:
         config = VAETrainConfig(
             dataset=str(data),
             out=str(run),
             model=model,
+            seed=seed,
             steps=scale.vae_steps,
             batch_size=scale.vae_batch,
             device=cfg.device,
@@ -131,7 +141,7 @@ def _train_vae(model: VAEKind, data: Path, scale: Scale, work: Path, cfg: Reprod
             save_every=max(scale.vae_steps // 4, 1),
             threads=cfg.threads,
         )
-        with _stage(f"train-vae {model}: {scale.vae_steps} steps -> {run}", work, run):
+        with _stage(f"train-vae {run.name}: {scale.vae_steps} steps -> {run}", work, run):
             train_vae(config, resume=(run / "config.json").is_file(), progress=False)
     if not (run / "report.json").is_file():
         vae_report(run, data, cfg.device)
@@ -143,7 +153,7 @@ def _offline(
     seed: int,
     env: str,
     data: Path,
-    vaes: dict,
+    vae: Path | None,
     scale: Scale,
     work: Path,
     cfg: ReproduceConfig,
@@ -151,7 +161,6 @@ def _offline(
     run = _run_path(work, method, seed)
     if latest_step(run) == scale.rl_steps:
         return run
-    vae = {"ccrig": vaes.get("ccvae"), "rig": vaes.get("vae")}.get(method)
     config = OfflineRLConfig(
         dataset=str(data),
         out=str(run),
@@ -175,6 +184,19 @@ def _offline(
     )
     with _stage(f"offline-rl {method} seed {seed}: {scale.rl_steps} updates -> {run}", work, run):
         return train_offline(config, resume=(run / "config.json").is_file(), progress=False)
+
+
+def _check_trained_on(run: Path, vae: Path | None) -> None:
+    """Refuse, before any stage runs, to go on with an RL run of the work dir that another VAE
+    trained (`--vae-per-seed` switched on or off for it): it is kept as it is."""
+    if not (run / "config.json").is_file():
+        return
+    trained_on = read_json(run / "config.json").get("vae")
+    if (Path(trained_on).name if trained_on else None) != (vae.name if vae else None):
+        raise CcrigError(
+            f"{run} was trained on the VAE {trained_on}, this reproduction's is {vae} "
+            "(--vae-per-seed switched?): give another --work, or move the run away"
+        )
 
 
 def _evaluate(run: Path, env: str, scale: Scale, seed: int, cfg: ReproduceConfig) -> dict:
@@ -249,16 +271,22 @@ def _mean_std(values: list[float]) -> str:
     return f"{np.mean(values):.3f} ± {np.std(values):.3f}"
 
 
-def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int, ...]) -> str:
+def _table(env: str, results: dict[str, Any], cfg: ReproduceConfig, seeds: tuple[int, ...]) -> str:
     spec = env_spec(env)
     columns = [spec.object_metric, *spec.other_metrics, "success", "latent_distance"]
+    vaes = (
+        "each seed trains its own CC-VAE and VAE"
+        if cfg.vae_per_seed
+        else "the seeds share one CC-VAE and one VAE (seed 0's): ± is the RL seeds' spread alone"
+    )
     lines = [
-        f"# {env}: goal reaching from images ({scale_name} scale, seeds {list(seeds)})",
+        f"# {env}: goal reaching from images ({cfg.scale} scale, seeds {list(seeds)})",
         "",
         "Final-step metrics on env-sampled goal images, each seed's mean over its eval episodes,",
-        "then mean ± std over seeds. `latent_distance` is in each method's own space (not",
-        "comparable across methods). `random` is a uniform-random policy on the same episodes,",
-        "`still` one that never moves (the task's start as it is).",
+        f"then mean ± std over seeds; {vaes}.",
+        "`latent_distance` is in each method's own space (not comparable across methods).",
+        "`random` is a uniform-random policy on the same episodes, `still` one that never moves",
+        "(the task's start as it is).",
         "",
         "| method | stage | " + " | ".join(columns) + " |",
         "|---|---|" + "---|" * len(columns),
@@ -271,7 +299,8 @@ def _table(env: str, results: dict[str, Any], scale_name: str, seeds: tuple[int,
 
 
 def _samples(data: Path, vaes: dict[str, Path], path: Path, contexts: int = 8) -> None:
-    """The paper's figure: contexts s0 / CC-VAE samples with that z_c / VAE prior samples."""
+    """The paper's figure: contexts s0 / CC-VAE samples with that z_c / VAE prior samples;
+    `vaes`: kind -> run (one seed's)."""
     ccvae = load_encoder(vaes["ccvae"], "cpu")
     frames = load_frames(data, image_size=ccvae.image_size)
     starts = np.unique(frames.first_frame)
@@ -310,12 +339,17 @@ def _work_dir(env: str, cfg: ReproduceConfig) -> Path:
 
 
 def _run_stages(
-    env: str, data: Path, vaes: dict[str, Path], scale: Scale, work: Path, cfg: ReproduceConfig
+    env: str,
+    data: Path,
+    vaes: dict[tuple[str, int], Path],
+    scale: Scale,
+    work: Path,
+    cfg: ReproduceConfig,
 ) -> tuple[dict[str, dict[str, list]], dict[str, dict[str, list[Path]]]]:
-    """Train the VAEs and run every method and seed's stages, `cfg.jobs` at a time; returns
-    the metrics per method and stage (the table's order) and the run dirs per stage and method.
+    """Train the VAEs (`vaes`: (kind, seed) -> run) and run every method and seed's stages,
+    `cfg.jobs` at a time; returns the metrics per method and stage (the table's order) and the
+    run dirs per stage and method.
     """
-    models = list(vaes)
     seeds = cfg.seeds or scale.seeds
     # Each stage of a method and seed is a call of its own: offline-rl, each finetune (from
     # the offline policy; with --offpolicy also from scratch), an evaluation of each. The pool
@@ -333,17 +367,36 @@ def _run_stages(
     tunings = {"finetuned": False} if online else {}  # a stage's name -> from scratch
     if online and cfg.offpolicy:
         tunings["finetuned from scratch"] = True
-    calls: list[tuple[Any, ...]] = [(_train_vae, m, data, scale, work, cfg) for m in models]
-    needs: list[set[int]] = [set() for _ in models]
+    calls: list[tuple[Any, ...]] = [(_train_vae, m, s, data, scale, work, cfg) for m, s in vaes]
+    needs: list[set[int]] = [set() for _ in vaes]
 
     def call(fn: Any, *args: Any, after: set[int]) -> int:
         calls.append((fn, *args))
         needs.append(after)
         return len(calls) - 1
 
-    vae_call = {m: {models.index(ENCODER_KIND[m])} for m in cfg.methods if m in ENCODER_KIND}
+    # each image method's VAE: its seed's with --vae-per-seed, else seed 0's
+    vae_key = {
+        u: (ENCODER_KIND[u[0]], u[1] if cfg.vae_per_seed else 0)
+        for u in units
+        if u[0] in ENCODER_KIND
+    }
+    vae_run = {u: vaes[key] for u, key in vae_key.items()}
+    for u, run in runs.items():
+        _check_trained_on(run, vae_run.get(u))
+    vae_calls = list(vaes)  # the first calls, in this order
     offline = {
-        u: call(_offline, *u, env, data, vaes, scale, work, cfg, after=vae_call.get(u[0], set()))
+        u: call(
+            _offline,
+            *u,
+            env,
+            data,
+            vae_run.get(u),
+            scale,
+            work,
+            cfg,
+            after={vae_calls.index(vae_key[u])} if u in vae_key else set(),
+        )
         for u in units
     }
     tuned = {
@@ -389,12 +442,13 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
     os.environ[SITTING_ENV] = f"{time.time():.0f}-{os.getpid()}"
     data = _collect(env, scale, work)
     models = [ENCODER_KIND[m] for m in ENCODER_KIND if m in cfg.methods]
-    vaes = {m: work / m for m in models}  # where _train_vae trains each
+    vae_seeds = seeds if cfg.vae_per_seed else (0,)
+    vaes = {(m, s): _vae_path(work, m, s) for s in vae_seeds for m in models}
     results, by_stage = _run_stages(env, data, vaes, scale, work, cfg)
     runs_of, ft_runs = by_stage["offline"], by_stage.get("finetuned", {})
     scratch_runs = by_stage.get("finetuned from scratch", {})
     out.mkdir(parents=True, exist_ok=True)
-    (out / "table.md").write_text(_table(env, results, cfg.scale, seeds))
+    (out / "table.md").write_text(_table(env, results, cfg, seeds))
     # curves.png: the online learning curves (the paper's figure) when the profile finetunes
     names = [env_spec(env).object_metric, "success"]
     offline_png = out / ("offline_curves.png" if ft_runs else "curves.png")
@@ -413,9 +467,10 @@ def reproduce_env(env: str, cfg: ReproduceConfig) -> dict[str, Any]:
             starts[f"{method}: from scratch"] = scratch
         x = f"{env}: online env steps (same offline data in the buffer)"
         curves["offpolicy.png"] = plot_curves(starts, CURVE_CSV, out / "offpolicy.png", x, names)
-    if "ccvae" in vaes:
-        _samples(data, vaes, out / "samples.png")
-    write_json(out / "vae_report.json", {k: read_json(v / "report.json") for k, v in vaes.items()})
+    if "ccvae" in models:  # the first seed's VAEs
+        _samples(data, {m: vaes[m, vae_seeds[0]] for m in models}, out / "samples.png")
+    reports = {run.name: read_json(run / "report.json") for run in vaes.values()}
+    write_json(out / "vae_report.json", reports)  # keyed ccvae, vae (seed 0), ccvae-s1, ...
     sitting = {
         "wall_s": round(time.perf_counter() - t0, 1),  # this sitting, skipped stages included
         **_sittings(

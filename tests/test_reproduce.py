@@ -10,6 +10,7 @@ from pathlib import Path
 import pytest
 from conftest import processes_marked, wait_until_gone
 
+from ccrig_data.errors import CcrigError
 from ccrig_train.configs import ReproduceConfig
 from ccrig_train.reproduce import reproduce
 
@@ -280,3 +281,46 @@ def test_a_method_or_seed_given_twice_is_a_one_line_refusal(tmp_path, flag, valu
     assert f"{flag} names one twice" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1
     assert not out.exists()
+
+
+def test_vae_per_seed_trains_each_seed_its_own_vae_and_a_switch_refuses_up_front(tmp_path):
+    """The table's ± can hold the representation's spread: seed s's policy runs on a VAE of
+    seed s. Switching the flag on a work dir refuses before any stage runs, losing nothing."""
+    from safetensors.torch import load_file
+
+    out, work = tmp_path / "results", tmp_path / "work"
+    shared = ReproduceConfig(
+        out=str(out),
+        envs=("nav2d",),
+        scale="cpu",
+        methods=("ccrig",),
+        finetune=False,
+        device="cpu",
+        threads=1,
+        work=str(work),
+        overrides=TINY,
+    )
+    reproduce(shared)
+    runs = work / "nav2d"
+    assert "the seeds share one CC-VAE" in (out / "nav2d" / "table.md").read_text()
+    before = (out / "nav2d" / "results.json").read_bytes()
+    per_seed = dataclasses.replace(shared, vae_per_seed=True)
+    with pytest.raises(CcrigError, match="rl-ccrig-s1 was trained on the VAE .*ccvae, .*--work"):
+        reproduce(per_seed)
+    assert not (runs / "ccvae-s1").exists()  # refused before training a VAE it would not use
+    assert (out / "nav2d" / "results.json").read_bytes() == before
+
+    (runs / "rl-ccrig-s1").rename(tmp_path / "moved-away")  # what the refusal suggests
+    seed0 = {p: p.stat().st_mtime_ns for p in (runs / "rl-ccrig-s0").rglob("*") if p.is_file()}
+    reproduce(per_seed)
+    assert seed0 == {p: p.stat().st_mtime_ns for p in seed0}  # seed 0's VAE is the shared one
+    for seed, vae in ((0, "ccvae"), (1, "ccvae-s1")):
+        assert json.loads((runs / vae / "config.json").read_text())["seed"] == seed
+        trained_on = json.loads((runs / f"rl-ccrig-s{seed}" / "config.json").read_text())["vae"]
+        assert Path(trained_on) == runs / vae
+    weights = [
+        load_file(next((runs / v).glob("**/model.safetensors"))) for v in ("ccvae", "ccvae-s1")
+    ]
+    assert any(not weights[0][k].equal(weights[1][k]) for k in weights[0])
+    assert set(json.loads((out / "nav2d" / "vae_report.json").read_text())) == {"ccvae", "ccvae-s1"}
+    assert "each seed trains its own CC-VAE" in (out / "nav2d" / "table.md").read_text()
