@@ -13,6 +13,12 @@
   sample and of s0; `chance` is the same distance between two different episodes' s0.
 - Reconstruction MSE (per pixel) of held-out frames, which is all that datasets without
   descriptors get.
+- Temporal coherence, label-free (a real robot's data has no true positions): per held-out
+  episode, the rank correlation between two frames' distance in time and their latents'
+  (z_t; a VAE's z), averaged over episodes. A latent that folds the moving object's position
+  puts frames far apart in time close together. On nav2d it ordered three CC-VAE seeds as the
+  labelled probe of the ball's position did (docs/reproduction.md, 9b): a way to compare VAE
+  seeds on data without positions, a diagnostic rather than a guarantee.
 """
 
 from __future__ import annotations
@@ -62,6 +68,31 @@ def ridge_r2(
     """`ridge_r2_per_dim` averaged over the target dims that vary in the test set."""
     r2 = ridge_r2_per_dim(x_train, y_train, x_test, y_test, lam=lam)
     return float(np.nanmean(r2)) if np.isfinite(r2).any() else float("nan")
+
+
+def _average_ranks(x: np.ndarray) -> np.ndarray:
+    """Ranks 0..n-1, ties sharing their mean rank (many frame pairs share a time gap)."""
+    _, inverse, counts = np.unique(x, return_inverse=True, return_counts=True)
+    ends = np.cumsum(counts)
+    return ((ends - counts + ends - 1) / 2.0)[inverse]
+
+
+def temporal_coherence(
+    latents: np.ndarray, episode_index: np.ndarray, frame_index: np.ndarray
+) -> float:
+    """Mean over episodes of Spearman's rho between two frames' time gap and their latents'
+    distance, over all frame pairs of the episode; episodes whose latent never moves count not."""
+    rhos = []
+    for episode in np.unique(episode_index):
+        mine = episode_index == episode
+        z, t = latents[mine], frame_index[mine]
+        i, j = np.triu_indices(len(z), 1)
+        distance = np.linalg.norm(z[i] - z[j], axis=1)
+        if len(distance) < 2 or np.ptp(distance) == 0:
+            continue
+        gap = _average_ranks(np.abs(t[j] - t[i]))
+        rhos.append(np.corrcoef(gap, _average_ranks(distance))[0, 1])
+    return float(np.mean(rhos)) if rhos else float("nan")
 
 
 def _targets(ds: Dataset) -> dict[str, np.ndarray]:
@@ -150,6 +181,12 @@ def vae_report(
     sources = {"z": latents}
     if encoder.kind == "ccvae":
         sources = {"z_t": latents[:, :z], "z_c": latents[:, z:], "zbar": latents}
+    moving = "z_t" if encoder.kind == "ccvae" else "z"
+    report["temporal_coherence"] = {
+        moving: temporal_coherence(
+            sources[moving][test], frames.episode_index[test], frames.frame_index[test]
+        )
+    }
     targets = _targets(ds)
     if targets and len(test_eps):
         report["probes"] = {
@@ -175,6 +212,8 @@ def format_report(report: dict) -> str:
         f"{report['kind']} run {report['run']} on {report['dataset']} ({report['frames']} frames)",
         "reconstruction MSE (held-out): " + ", ".join(f"{k} {v:.5f}" for k, v in rec),
     ]
+    for source, rho in report.get("temporal_coherence", {}).items():
+        lines.append(f"temporal coherence of {source} (label-free, rank correlation): {rho:.3f}")
     if "probes" in report:
         sources = list(next(iter(report["probes"].values())))
         lines.append(f"{'linear probe R^2':<24}" + "".join(f"{s:>9}" for s in sources))

@@ -18,7 +18,7 @@ from ccrig_train.checkpoint import latest_step
 from ccrig_train.configs import VAETrainConfig
 from ccrig_train.encoder import load_encoder
 from ccrig_train.models import build_model
-from ccrig_train.vae_report import vae_report
+from ccrig_train.vae_report import temporal_coherence, vae_report
 from ccrig_train.vae_train import beta_at, lr_at, train_vae
 from cli.options import load_saved
 
@@ -238,10 +238,27 @@ def test_report_on_pusher(pusher, ccvae_run, vae_run):
     assert list(probes["z_t"]) == ["hand_x", "hand_y", "puck_x", "puck_y"]
     mean = np.nanmean(list(probes["zbar"].values()))
     assert mean == pytest.approx(saved["probes"]["observation.state"]["zbar"])
+    assert saved["temporal_coherence"].keys() == {"z_t"}
+    assert -1 <= saved["temporal_coherence"]["z_t"] <= 1
     vae = vae_report(vae_run, pusher, device="cpu")
     assert vae["probes"]["observation.state"].keys() == {"z"} and vae["state_probes"].keys() == {
         "z"
     }
+    assert vae["temporal_coherence"].keys() == {"z"}
+
+
+def test_temporal_coherence_ranks_a_latent_that_follows_time_above_one_that_folds_it():
+    t = np.tile(np.arange(20), 3)
+    episodes = np.repeat(np.arange(3), 20)
+    order = np.random.default_rng(0).permutation(60)  # frames of a dataset need not be in order
+    line = np.stack([t, np.zeros(60)], 1).astype(float)
+    assert temporal_coherence(line[order], episodes[order], t[order]) == pytest.approx(1.0)
+    folded = np.stack([np.abs(t - 10), np.zeros(60)], 1).astype(float)  # 0 and 20 meet again
+    noise = np.random.default_rng(1).normal(size=(60, 2))
+    assert temporal_coherence(folded, episodes, t) < 0.5
+    assert abs(temporal_coherence(noise, episodes, t)) < 0.2
+    still = np.zeros((60, 2))
+    assert np.isnan(temporal_coherence(still, episodes, t))  # no episode moves: no measure
 
 
 def test_cli_train_and_report(pusher, tmp_path):
