@@ -26,7 +26,7 @@ import json
 import os
 import shutil
 import time
-from collections.abc import Iterator
+from collections.abc import Iterator, Sequence
 from itertools import chain
 from pathlib import Path
 from typing import Any
@@ -416,18 +416,31 @@ def _run_stages(
         for key, (run, needed) in evals.items()
     }
     finished = in_processes(cfg.jobs, calls, needs)
+    metrics = {key: finished[i] for key, i in evaluations.items()}
+    return _gather(metrics, {key: run for key, (run, _) in evals.items()}, seeds, cfg)
+
+
+def _gather(
+    metrics: dict[tuple[tuple[str, int], str], dict],
+    evaluated: dict[tuple[tuple[str, int], str], Path],
+    seeds: Sequence[int],
+    cfg: ReproduceConfig,
+) -> tuple[dict[str, dict[str, list]], dict[str, dict[str, list[Path]]]]:
+    """The evaluations' metrics per method and stage in the table's order (the baselines from
+    the first method's offline evaluations), and the evaluated run dirs per stage and method."""
+    stages = list(dict.fromkeys(stage for _, stage in metrics))
     results: dict[str, dict[str, list]] = {b: {"-": []} for b in BASELINES}
-    by_stage: dict[str, dict[str, list[Path]]] = {"offline": {}, **{t: {} for t in tunings}}
-    for method in cfg.methods:  # the table's order
+    by_stage: dict[str, dict[str, list[Path]]] = {stage: {} for stage in stages}
+    for method in cfg.methods:
         results[method] = {}
         for seed in seeds:
-            for stage in by_stage:
-                metrics = finished[evaluations[(method, seed), stage]]
-                results[method].setdefault(stage, []).append(metrics["policy"])
-                by_stage[stage].setdefault(method, []).append(evals[(method, seed), stage][0])
+            for stage in stages:
+                found = metrics[(method, seed), stage]
+                results[method].setdefault(stage, []).append(found["policy"])
+                by_stage[stage].setdefault(method, []).append(evaluated[(method, seed), stage])
                 if method == cfg.methods[0] and stage == "offline":
                     for b in BASELINES:
-                        results[b]["-"].append(metrics[b])
+                        results[b]["-"].append(found[b])
     return results, by_stage
 
 
