@@ -16,7 +16,7 @@
 - Temporal coherence, label-free (a real robot's data has no true positions): per held-out
   episode, the rank correlation between two frames' distance in time and their latents'
   (z_t; a VAE's z), averaged over episodes. A latent that folds the moving object's position
-  puts frames far apart in time close together. Of seven nav2d CC-VAEs the highest value was
+  puts frames far apart in time close together. Of nine nav2d CC-VAEs the highest value was
   the best policy's, but the rest it ranked only loosely (docs/reproduction.md, 9b): a
   diagnostic for data without positions, not a rule that picks the best seed.
 """
