@@ -41,12 +41,12 @@ def bench_training(frames, threads: int, blocks: int, steps: int) -> tuple[float
         opt.step()
 
     for _ in range(3):  # warm-up
-        step(*sample_batch(frames, rows, rng, batch, device, "ccvae"))
+        step(*sample_batch(frames, rows, rng, batch, device, "ccvae")[:2])
     real = random = 0.0
     for _ in range(blocks):  # alternate so a noisy neighbour hits both sides alike
         t = time.perf_counter()
         for _ in range(steps):
-            step(*sample_batch(frames, rows, rng, batch, device, "ccvae"))
+            step(*sample_batch(frames, rows, rng, batch, device, "ccvae")[:2])
         real += time.perf_counter() - t
         t = time.perf_counter()
         for _ in range(steps):

@@ -364,6 +364,37 @@ def split_episodes(
     return np.sort(perm[n_val:]), np.sort(perm[:n_val])
 
 
+@dataclass(frozen=True)
+class EpisodeOrder:
+    """The frames sorted by (episode, frame_index), however the dataset stores them: each frame's
+    neighbour and other frames of its episode, the pairs a slowness term compares."""
+
+    order: np.ndarray  # rows sorted by episode, then frame_index
+    place: np.ndarray  # each row's position in `order`
+    start: np.ndarray  # each row's episode's first position in `order`
+    count: np.ndarray  # each row's episode's number of frames
+
+    @classmethod
+    def of(cls, frames: Frames) -> EpisodeOrder:
+        order = np.lexsort((frames.frame_index, frames.episode_index))
+        place = np.empty_like(order)
+        place[order] = np.arange(len(order))
+        _, first, inverse, counts = np.unique(
+            frames.episode_index[order], return_index=True, return_inverse=True, return_counts=True
+        )
+        return cls(order, place, first[inverse][place], counts[inverse][place])
+
+    def neighbour(self, rows: np.ndarray) -> np.ndarray:
+        """Each row's next frame (its previous one for an episode's last frame; itself alone)."""
+        at, start = self.place[rows], self.start[rows]
+        last = at == start + self.count[rows] - 1
+        return self.order[np.where(last, np.maximum(at - 1, start), at + 1)]
+
+    def same_episode(self, rows: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+        """A random frame of each row's episode (the row itself among them)."""
+        return self.order[self.start[rows] + rng.integers(0, self.count[rows])]
+
+
 def pair_rows(frames: Frames, episodes: np.ndarray) -> np.ndarray:
     """Rows usable as s_t: frames of `episodes` whose episode has at least 2 frames. The matching
     s0 row is `frames.first_frame[row]`, so a pair never crosses an episode."""

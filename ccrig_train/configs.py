@@ -86,6 +86,13 @@ class VAETrainConfig:
     beta_start: float = option(1e-5, "KL weight at step 0 (authors: 1; see vae_train's docstring)")
     beta_end: float = option(1e-5, "KL weight at --beta-steps (authors: 50)")
     beta_steps: int | None = option(None, "steps of the linear beta ramp (default: --steps)")
+    temporal_weight: float = option(
+        0.0,
+        "weight of a slowness term on the z_t means: the squared distance between consecutive "
+        "frames' means over the batch's spread of means (scale-free), so that z_t lays the "
+        "episode's motion out without folding it (0: off, the authors' loss; "
+        "docs/reproduction.md, section 9b)",
+    )
     lr: float = option(1e-3, "Adam learning rate")
     lr_schedule: Literal["constant", "cosine"] = option(
         "cosine",
@@ -129,6 +136,7 @@ class VAETrainConfig:
         check_range("--seed", self.seed, 0, 2**32 - 1)
         if self.beta_start < 0 or self.beta_end < 0:
             raise CcrigError("--beta-start and --beta-end must be >= 0")
+        check_range("--temporal-weight", self.temporal_weight, 0.0, 1e6)
 
 
 class _Encoder(Protocol):

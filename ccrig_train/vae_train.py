@@ -42,7 +42,7 @@ from torch import nn
 from ccrig_data.dataset import Dataset, check_run_dataset, record_run_dataset
 from ccrig_data.envs import EnvSpec, env_spec
 from ccrig_data.errors import CcrigError
-from ccrig_data.frames import Frames, load_frames, pair_rows, split_episodes
+from ccrig_data.frames import EpisodeOrder, Frames, load_frames, pair_rows, split_episodes
 from ccrig_data.io import check_batch_size, load_config, prepare_run_dir, save_config, write_atomic
 from ccrig_train.checkpoint import latest_step, load_checkpoint, save_checkpoint
 from ccrig_train.configs import VAETrainConfig, resolved
@@ -100,11 +100,17 @@ def vae_loss(
     s0: torch.Tensor,
     beta: float,
     context_weight: float,
+    temporal_weight: float = 0.0,
 ) -> dict[str, torch.Tensor]:
-    """-(log p(s_t|z_t,z_c) + w log p(s0|z_c)) + beta KL(q(z_t) || N(0, I)).
+    """-(log p(s_t|z_t,z_c) + w log p(s0|z_c)) + beta KL(q(z_t) || N(0, I)) [+ slowness].
 
     log p is -MSE averaged over pixels; the KL is summed over latent dims and averaged over the
-    batch (the authors' scaling). The VAE has no context term.
+    batch (the authors' scaling). The VAE has no context term. With `mu_others` in `out` (the
+    means of each s_t's neighbouring frame, then of a random frame of its episode), the slowness
+    term is E||mu - mu_next||^2 / E||mu - mu_other||^2: a step of the episode against the
+    episode's spread. It is unchanged by rescaling z_t, so it shapes the layout of z_t without
+    pulling on its size (which the KL holds), and a z_t that held only what is constant within
+    an episode would not minimise it (its spread would vanish too).
     """
     recon = F.mse_loss(out["recon"], s_t)
     mu, logvar = out["mu"], out["logvar"]
@@ -114,6 +120,12 @@ def vae_loss(
     if "recon_context" in out:
         terms["recon_context"] = F.mse_loss(out["recon_context"], s0)
         loss = loss + context_weight * terms["recon_context"]
+    if "mu_others" in out:
+        mu_next, mu_other = out["mu_others"].chunk(2)
+        step = (mu - mu_next).pow(2).sum(dim=1).mean()
+        spread = (mu - mu_other).pow(2).sum(dim=1).mean()
+        terms["temporal"] = step / spread.clamp_min(1e-12)
+        loss = loss + temporal_weight * terms["temporal"]
     terms["loss"] = loss
     return terms
 
@@ -131,16 +143,32 @@ def sample_batch(
     device: torch.device,
     kind: str,
     group: ProcessGroup | None = None,
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """(s_t, s0) for `batch_size` random rows: one fancy-index gather each from the memmap.
-    In a process group every process draws the same rows and keeps its own slice of them."""
+    episodes: EpisodeOrder | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """(s_t, s0, others) for `batch_size` random rows: one fancy-index gather each from the
+    memmap; with `episodes`, others = each row's neighbouring frame, then a random frame of its
+    episode (`episode_others`). In a process group every process draws the same rows and keeps
+    its own slice of them."""
     picked = rows[rng.integers(0, len(rows), batch_size)]
     if group is not None:
         picked = group.part(picked)
     s_t = to_tensor(frames.images[picked], device)
+    others = None if episodes is None else episode_others(frames, picked, episodes, rng, device)
     if kind != "ccvae":
-        return s_t, s_t  # the VAE ignores s0: skip the second gather
-    return s_t, to_tensor(frames.images[frames.first_frame[picked]], device)
+        return s_t, s_t, others  # the VAE ignores s0: skip the second gather
+    return s_t, to_tensor(frames.images[frames.first_frame[picked]], device), others
+
+
+def episode_others(
+    frames: Frames,
+    rows: np.ndarray,
+    episodes: EpisodeOrder,
+    rng: np.random.Generator,
+    device: torch.device,
+) -> torch.Tensor:
+    """The slowness term's frames: each row's neighbour, then a random frame of its episode."""
+    picked = np.concatenate([episodes.neighbour(rows), episodes.same_episode(rows, rng)])
+    return to_tensor(frames.images[picked], device)
 
 
 def image_grid(rows: list[np.ndarray], scale: int = 2) -> np.ndarray:
@@ -216,6 +244,9 @@ class Evaluator:
     device: torch.device
     run_dir: Path
 
+    def __post_init__(self) -> None:
+        self.episodes = EpisodeOrder.of(self.frames) if self.config.temporal_weight else None
+
     def _images(self, rows: np.ndarray) -> torch.Tensor:
         return to_tensor(self.frames.images[rows], self.device)
 
@@ -223,13 +254,18 @@ class Evaluator:
     def __call__(self, step: int) -> dict[str, float]:
         cfg = self.config
         gen = torch.Generator(self.device).manual_seed(cfg.seed + 1)
+        rng = np.random.default_rng(cfg.seed + 1)
         self.model.eval()
         sums: dict[str, float] = {}
         for i in range(0, len(self.rows), 256):
             rows = self.rows[i : i + 256]
             s_t, s0 = self._images(rows), self._images(self.frames.first_frame[rows])
-            out = self.model(s_t, s0, generator=gen)
-            for k, v in vae_loss(out, s_t, s0, beta_at(cfg, step), cfg.context_weight).items():
+            others = None
+            if self.episodes is not None:
+                others = episode_others(self.frames, rows, self.episodes, rng, self.device)
+            out = self.model(s_t, s0, generator=gen, others=others)
+            weights = (beta_at(cfg, step), cfg.context_weight, cfg.temporal_weight)
+            for k, v in vae_loss(out, s_t, s0, *weights).items():
                 sums[k] = sums.get(k, 0.0) + v.item() * len(rows)
         self._figures(gen)
         self.model.train()
@@ -308,9 +344,10 @@ class Checkpoints:
 
 @dataclasses.dataclass(eq=False)
 class VAEUpdate:
-    """One training step: a batch of (s_t, s0) pairs (colour-jittered alike with --color-jitter),
-    `vae_loss` at the step's beta, one Adam update. A non-finite loss stops the run before the
-    update, with the same verdict in every process of a group."""
+    """One training step: a batch of (s_t, s0) pairs (with two more frames of each s_t's episode
+    under --temporal-weight; colour-jittered alike with --color-jitter), `vae_loss` at the step's
+    beta, one Adam update. A non-finite loss stops the run before the update, with the same verdict in
+    every process of a group."""
 
     model: nn.Module  # the module to call: DDP-wrapped in a process group (`group.prepare`)
     opt: torch.optim.Optimizer
@@ -330,17 +367,28 @@ class VAEUpdate:
             from torchvision.transforms import v2
 
             self.jitter = v2.ColorJitter(*jitter)
+        self.episodes = EpisodeOrder.of(self.frames) if self.config.temporal_weight else None
 
     def __call__(self, done: int) -> dict[str, torch.Tensor | float]:
         config = self.config
-        s_t, s0 = sample_batch(
-            self.frames, self.rows, self.rng, config.batch_size, self.device, self.kind, self.group
+        s_t, s0, others = sample_batch(
+            self.frames,
+            self.rows,
+            self.rng,
+            config.batch_size,
+            self.device,
+            self.kind,
+            self.group,
+            self.episodes,
         )
         if self.jitter is not None:  # one draw of parameters per pair, shared by s_t and its s0
-            pairs = torch.stack([self.jitter(pair) for pair in torch.stack([s_t, s0], dim=1)])
+            images = [s_t, s0] if others is None else [s_t, s0, *others.chunk(2)]
+            pairs = torch.stack([self.jitter(pair) for pair in torch.stack(images, dim=1)])
             s_t, s0 = pairs[:, 0], pairs[:, 1]
+            others = None if others is None else torch.cat([pairs[:, 2], pairs[:, 3]])
         beta = beta_at(config, done - 1)
-        terms = vae_loss(self.model(s_t, s0), s_t, s0, beta, config.context_weight)
+        out = self.model(s_t, s0, others=others)
+        terms = vae_loss(out, s_t, s0, beta, config.context_weight, config.temporal_weight)
         self.opt.zero_grad(set_to_none=True)
         terms["loss"].backward()  # DDP all-reduces the gradients here
         terms = self.group.mean({k: v.detach() for k, v in terms.items()})

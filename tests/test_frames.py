@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -15,6 +16,7 @@ from ccrig_data.config import CollectConfig
 from ccrig_data.dataset import dataset_fingerprint
 from ccrig_data.errors import CcrigError
 from ccrig_data.frames import (
+    EpisodeOrder,
     load_frames,
     pair_rows,
     pick_image_key,
@@ -106,6 +108,20 @@ def test_pairs_never_cross_episodes_and_split_by_episode(nav2d, tmp_path):
     rows = pair_rows(f, train)
     assert set(f.episode_index[rows]) == set(train)
     assert (f.episode_index[f.first_frame[rows]] == f.episode_index[rows]).all()
+
+
+def test_episode_order_finds_neighbours_and_draws_within_each_episode():
+    episode_index = np.array([1, 0, 1, 0, 0, 2, 1])  # stored out of order
+    frame_index = np.array([2, 1, 0, 0, 2, 0, 1])
+    images = np.zeros((7, 1, 1, 3), np.uint8)
+    f = frames_mod.Frames(Path("."), "x", images, episode_index, frame_index, np.zeros(7, int))
+    episodes = EpisodeOrder.of(f)
+    # episode 0: rows 3, 1, 4; episode 1: rows 2, 6, 0; episode 2: row 5 alone
+    assert list(episodes.neighbour(np.arange(7))) == [6, 4, 6, 1, 1, 5, 0]
+    rows = np.repeat(np.arange(7), 200)
+    drawn = episodes.same_episode(rows, np.random.default_rng(0))
+    assert (episode_index[drawn] == episode_index[rows]).all()
+    assert {int(d) for d in drawn[rows == 0]} == {0, 2, 6}  # every frame of episode 1, itself too
 
 
 def test_cache_reused_and_invalidated_on_append(nav2d, tmp_path, monkeypatch):

@@ -13,6 +13,7 @@ from conftest import collect_small
 from safetensors.torch import load_file
 
 from ccrig_data.errors import CcrigError
+from ccrig_data.frames import EpisodeOrder, load_frames
 from ccrig_train import vae_train
 from ccrig_train.checkpoint import latest_step
 from ccrig_train.configs import VAETrainConfig
@@ -74,6 +75,9 @@ def test_shapes(kind, size):
     assert ((out["recon"] >= 0) & (out["recon"] <= 1)).all()
     if kind == "ccvae":
         assert out["recon_context"].shape == x.shape and out["z_c"].shape == (2, 4)
+    paired = model(x, x, others=torch.cat([x.flip(0), x]))  # encoded, not decoded
+    assert paired["mu_others"].shape == (4, 6) and paired["recon"].shape == x.shape
+    assert paired["logvar"].shape == (2, 6)
 
 
 def test_original_network_at_48():
@@ -144,6 +148,67 @@ def test_resume_equals_uninterrupted_run(pusher, tmp_path):
     train_vae(dataclasses.replace(config, out=str(fresh), seed=1, steps=2, save_every=2))
     c = load_file(str(fresh / "checkpoints" / "00000002" / "model.safetensors"))
     assert not torch.equal(a["model.fc_mu.weight"], c["model.fc_mu.weight"])
+
+
+def test_the_slowness_term_is_scale_free_and_off_by_default():
+    mu = torch.randn(64, 2)
+    out = {"recon": torch.zeros(64, 3), "mu": mu, "logvar": torch.zeros(64, 2)}
+    x = torch.zeros(64, 3)
+    plain = vae_train.vae_loss(out, x, x, beta=1.0, context_weight=1.0)
+    assert "temporal" not in plain
+    far = torch.randn(64, 2)  # other frames of the episode: as far as the spread
+    near = {**out, "mu_others": torch.cat([mu + 0.1 * torch.randn(64, 2), far])}
+    terms = vae_train.vae_loss(near, x, x, beta=1.0, context_weight=1.0, temporal_weight=2.0)
+    scaled = {**out, "mu": 5 * mu, "mu_others": 5 * near["mu_others"]}
+    big = vae_train.vae_loss(scaled, x, x, beta=0.0, context_weight=1.0, temporal_weight=2.0)
+    assert big["temporal"] == pytest.approx(terms["temporal"].item(), rel=1e-5)
+    assert terms["loss"] == pytest.approx((plain["loss"] + 2 * terms["temporal"]).item())
+    jumpy = {**out, "mu_others": torch.cat([torch.randn(64, 2), far])}  # steps as wide
+    assert vae_train.vae_loss(jumpy, x, x, 1.0, 1.0, 1.0)["temporal"] > 10 * terms["temporal"]
+    with pytest.raises(CcrigError, match="--temporal-weight"):
+        VAETrainConfig(temporal_weight=-1.0, z_dim=6, context_dim=4).validate()
+
+
+def test_a_run_with_the_slowness_term_learns_slow_latents_and_resumes_exactly(pusher, tmp_path):
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    config = tiny(
+        pusher,
+        tmp_path / "a",
+        temporal_weight=5.0,
+        batch_size=32,
+        steps=40,
+        save_every=20,
+        log_every=1,
+        lr=3e-3,
+        color_jitter=[0.2, 0.2, 0.2, 0.05],
+    )
+    without = dataclasses.replace(config, out=str(tmp_path / "c"), temporal_weight=0.0)
+
+    def slowness(run) -> float:  # consecutive frames' step over the spread, of the frozen z_t
+        frames = load_frames(pusher)
+        encoder = load_encoder(run, device="cpu")
+        z = encoder.encode(frames.images, frames.images[frames.first_frame])[:, : encoder.z_dim]
+        episodes, rows = EpisodeOrder.of(frames), np.arange(len(z))
+        step = (z - z[episodes.neighbour(rows)]).pow(2).sum(1).mean()
+        other = episodes.same_episode(rows, np.random.default_rng(0))
+        return float(step / (z - z[other]).pow(2).sum(1).mean())
+
+    assert slowness(train_vae(config)) < 0.85 * slowness(train_vae(without))  # 0.57 vs 0.76
+    events = EventAccumulator(str(tmp_path / "a" / "tb")).Reload()
+    assert {"train/temporal", "eval/temporal"} <= set(events.Tags()["scalars"])
+    assert (
+        "train/temporal"
+        not in EventAccumulator(str(tmp_path / "c" / "tb")).Reload().Tags()["scalars"]
+    )
+    interrupted = tmp_path / "b"
+    shutil.copytree(tmp_path / "a", interrupted)
+    shutil.rmtree(interrupted / "checkpoints" / "00000040")
+    (interrupted / "checkpoints" / "last").write_text("20\n")
+    train_vae(dataclasses.replace(config, out=str(interrupted)), resume=True)
+    a = load_file(str(tmp_path / "a" / "checkpoints" / "00000040" / "model.safetensors"))
+    b = load_file(str(interrupted / "checkpoints" / "00000040" / "model.safetensors"))
+    assert all(torch.equal(a[k], b[k]) for k in a)
 
 
 def test_a_run_saved_before_the_lr_schedule_resumes_at_its_constant_rate(pusher, tmp_path):

@@ -53,10 +53,22 @@ class CCVAE(nn.Module):
         return self.decoder(torch.cat([z_t, z_c], dim=1))
 
     def forward(
-        self, s_t: torch.Tensor, s0: torch.Tensor, generator: torch.Generator | None = None
+        self,
+        s_t: torch.Tensor,
+        s0: torch.Tensor,
+        generator: torch.Generator | None = None,
+        others: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
+        """`others`: k more frames of each s_t's episode, as k blocks of the batch; their z_t means
+        come back as `mu_others`, encoded with s_t (one set of batch-norm statistics), not decoded."""
         z_c = self.encode_context(s0)
-        mu, logvar = self.encode(s_t, z_c)
+        out = {}
+        if others is None:
+            mu, logvar = self.encode(s_t, z_c)
+        else:
+            blocks = 1 + len(others) // len(s_t)
+            mu, logvar = self.encode(torch.cat([s_t, others]), z_c.repeat(blocks, 1))
+            mu, out["mu_others"], logvar = mu[: len(s_t)], mu[len(s_t) :], logvar[: len(s_t)]
         z_t = reparameterize(mu, logvar, generator)
         return {
             "recon": self.decode(z_t, z_c),
@@ -64,4 +76,5 @@ class CCVAE(nn.Module):
             "mu": mu,
             "logvar": logvar,
             "z_c": z_c,
+            **out,
         }

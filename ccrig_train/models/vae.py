@@ -42,7 +42,14 @@ class VAE(nn.Module):
         s_t: torch.Tensor,
         s0: torch.Tensor | None = None,
         generator: torch.Generator | None = None,
+        others: torch.Tensor | None = None,
     ) -> dict[str, torch.Tensor]:
-        mu, logvar = self.encode(s_t)
+        """With `others`, their means come back as `mu_others` (as the CC-VAE's forward does)."""
+        out = {}
+        if others is None:
+            mu, logvar = self.encode(s_t)
+        else:
+            mu, logvar = self.encode(torch.cat([s_t, others]))
+            mu, out["mu_others"], logvar = mu[: len(s_t)], mu[len(s_t) :], logvar[: len(s_t)]
         z = reparameterize(mu, logvar, generator)
-        return {"recon": self.decode(z), "mu": mu, "logvar": logvar}
+        return {"recon": self.decode(z), "mu": mu, "logvar": logvar, **out}
