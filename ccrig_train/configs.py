@@ -89,9 +89,9 @@ class VAETrainConfig:
     temporal_weight: float = option(
         0.0,
         "weight of a slowness term on the z_t means: the squared distance between consecutive "
-        "frames' means over the batch's spread of means (scale-free), so that z_t lays the "
-        "episode's motion out without folding it (0: off, the authors' loss; "
-        "docs/reproduction.md, section 9b)",
+        "frames' means over that between two frames of the same episode (scale-free), so that "
+        "z_t lays the episode's motion out without folding it (0: off, the authors' loss; 0.01 "
+        "did not help on nav2d: docs/reproduction.md, section 9b)",
     )
     lr: float = option(1e-3, "Adam learning rate")
     lr_schedule: Literal["constant", "cosine"] = option(

@@ -346,8 +346,8 @@ class Checkpoints:
 class VAEUpdate:
     """One training step: a batch of (s_t, s0) pairs (with two more frames of each s_t's episode
     under --temporal-weight; colour-jittered alike with --color-jitter), `vae_loss` at the step's
-    beta, one Adam update. A non-finite loss stops the run before the update, with the same verdict in
-    every process of a group."""
+    beta, one Adam update. A non-finite loss stops the run before the update, with the same
+    verdict in every process of a group."""
 
     model: nn.Module  # the module to call: DDP-wrapped in a process group (`group.prepare`)
     opt: torch.optim.Optimizer

@@ -125,6 +125,22 @@ def test_loss_falls(pusher, tmp_path):
     assert (run / "figures" / "reconstructions.png").is_file()
 
 
+def assert_resuming_equals_the_run(config: VAETrainConfig, run, at: int) -> dict:
+    """A copy of the finished `run` cut back to its step-`at` checkpoint and resumed to the end
+    must write the same final weights; returns them."""
+    end = f"{config.steps:08d}"
+    interrupted = run.parent / f"{run.name}-resumed"
+    shutil.copytree(run, interrupted)
+    shutil.rmtree(interrupted / "checkpoints" / end)
+    (interrupted / "checkpoints" / "last").write_text(f"{at}\n")
+    train_vae(dataclasses.replace(config, out=str(interrupted)), resume=True)
+    a = load_file(str(run / "checkpoints" / end / "model.safetensors"))
+    b = load_file(str(interrupted / "checkpoints" / end / "model.safetensors"))
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    return a
+
+
 def test_resume_equals_uninterrupted_run(pusher, tmp_path):
     """With the cosine schedule: each step's rate must come back with the resumed run."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -135,15 +151,7 @@ def test_resume_equals_uninterrupted_run(pusher, tmp_path):
         e.value for e in EventAccumulator(str(tmp_path / "a" / "tb")).Reload().Scalars("train/lr")
     ]
     assert rates[0] > rates[-1] > 0 and rates == sorted(rates, reverse=True)  # the optimizer's
-    interrupted = tmp_path / "b"
-    shutil.copytree(tmp_path / "a", interrupted)
-    shutil.rmtree(interrupted / "checkpoints" / "00000020")
-    (interrupted / "checkpoints" / "last").write_text("10\n")
-    train_vae(dataclasses.replace(config, out=str(interrupted)), resume=True)
-    a = load_file(str(tmp_path / "a" / "checkpoints" / "00000020" / "model.safetensors"))
-    b = load_file(str(interrupted / "checkpoints" / "00000020" / "model.safetensors"))
-    assert a.keys() == b.keys()
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    a = assert_resuming_equals_the_run(config, tmp_path / "a", at=10)
     fresh = tmp_path / "c"
     train_vae(dataclasses.replace(config, out=str(fresh), seed=1, steps=2, save_every=2))
     c = load_file(str(fresh / "checkpoints" / "00000002" / "model.safetensors"))
@@ -201,14 +209,7 @@ def test_a_run_with_the_slowness_term_learns_slow_latents_and_resumes_exactly(pu
         "train/temporal"
         not in EventAccumulator(str(tmp_path / "c" / "tb")).Reload().Tags()["scalars"]
     )
-    interrupted = tmp_path / "b"
-    shutil.copytree(tmp_path / "a", interrupted)
-    shutil.rmtree(interrupted / "checkpoints" / "00000040")
-    (interrupted / "checkpoints" / "last").write_text("20\n")
-    train_vae(dataclasses.replace(config, out=str(interrupted)), resume=True)
-    a = load_file(str(tmp_path / "a" / "checkpoints" / "00000040" / "model.safetensors"))
-    b = load_file(str(interrupted / "checkpoints" / "00000040" / "model.safetensors"))
-    assert all(torch.equal(a[k], b[k]) for k in a)
+    assert_resuming_equals_the_run(config, tmp_path / "a", at=20)
 
 
 def test_a_run_saved_before_the_lr_schedule_resumes_at_its_constant_rate(pusher, tmp_path):
